@@ -1,0 +1,67 @@
+//! `cbfd simulate`: in-process Monte-Carlo of a policy under a disturbance.
+
+use crate::table::markdown;
+use cbfd_core::disturbance::DisturbanceSpec;
+use cbfd_core::policy::{ExpertKind, ExpertPolicy};
+use cbfd_core::simulate::{simulate, Summary};
+use cbfd_core::Scenario;
+use std::sync::Arc;
+
+/// Runs the Monte-Carlo for a named policy.
+pub fn run(
+    scenario: &Arc<Scenario>,
+    policy: &str,
+    disturbance: &DisturbanceSpec,
+    episodes: usize,
+    seed: u64,
+) -> anyhow::Result<Summary> {
+    let kind: ExpertKind = policy.parse()?;
+    Ok(simulate(
+        scenario,
+        || ExpertPolicy::new(scenario.clone(), kind),
+        policy,
+        disturbance,
+        episodes,
+        seed,
+    )?)
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or("-".into(), |t| format!("{t:.2}"))
+}
+
+/// The summaries as a table.
+pub fn table(summaries: &[Summary]) -> String {
+    let rows: Vec<Vec<String>> = summaries
+        .iter()
+        .map(|s| {
+            vec![
+                s.policy.clone(),
+                s.disturbance.clone(),
+                s.episodes.to_string(),
+                s.reached.to_string(),
+                s.collisions.to_string(),
+                s.timeouts.to_string(),
+                format!("{:.4}", s.min_h),
+                s.relaxed_steps.to_string(),
+                s.infeasible_steps.to_string(),
+                fmt_opt(s.mean_time_to_goal),
+            ]
+        })
+        .collect();
+    markdown(
+        &[
+            "policy",
+            "disturbance",
+            "episodes",
+            "reached",
+            "collisions",
+            "timeouts",
+            "min h",
+            "relaxed steps",
+            "infeasible steps",
+            "mean time to goal [s]",
+        ],
+        &rows,
+    )
+}

@@ -1,0 +1,465 @@
+//! Robust high-order control barrier functions (the paper's HOCBFD).
+//!
+//! For a barrier `h` of relative degree `m` with linear class-K functions
+//! `alpha_i(y) = k_i y`, the psi series (eq. series) is
+//! `psi_0 = h`, `psi_i = d/dt psi_{i-1} + k_i psi_{i-1}`, the time derivative taken
+//! along `x' = f + g u + M w` with `w` held constant. Its last member splits as
+//! (eq. HOCBFD)
+//!
+//! ```text
+//! psi_m(x, u, w) = Lg Lf^{m-1} h(x) . u  +  Psi(x)  +  P(x, w),     P(x, 0) = 0
+//! ```
+//!
+//! and the robust row (eq. HOCBD2) is `Lg Lf^{m-1} h . u >= -Psi(x) - P(x, w_opt)`
+//! with `w_opt = argmin_{w in W} P(x, w)`. For `m = 1`, `P = LM h . w` is linear in
+//! `w`; for `m = 2`, `P = c(x) . w + w' Q(x) w` is quadratic, with
+//!
+//! ```text
+//! c = M'(grad Lf h) + M' H f + (k1 + k2) M' grad h,   Q = M' H M,   H = hess h
+//! Psi = Lf^2 h + (k1 + k2) Lf h + k1 k2 h
+//! ```
+//!
+//! These come from first and second derivatives of `h` and the Jacobian of `f`:
+//! closed form for the built-in shapes and systems (the fast path), or from
+//! `num-dual` (the general path); tests hold the two equal, and equal to the
+//! formulas the paper prints.
+
+use crate::error::{Error, Result};
+use crate::limits::*;
+use crate::system::{BoxSet, System, SystemAt};
+use num_dual::DualNum;
+
+/// The geometry of a barrier; `h >= 0` is the safe side.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Shape {
+    /// `h = sum_j (x[states[j]] - center[j])^2 - radius_sq`: outside a disc (ball).
+    Circle {
+        states: Vec<usize>,
+        center: Vec<f64>,
+        radius_sq: f64,
+    },
+    /// `h = normal . x - offset`: one side of a hyperplane.
+    HalfSpace { normal: Vec<f64>, offset: f64 },
+}
+
+/// A barrier of relative degree 1 or 2 with gains `k_i` of `alpha_i(y) = k_i y`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Barrier {
+    pub name: String,
+    pub shape: Shape,
+    pub relative_degree: usize,
+    /// `k_1 .. k_m`; unused entries are zero.
+    pub gains: [f64; 2],
+}
+
+/// `h`, its gradient and Hessian at one state.
+#[derive(Clone, Debug)]
+pub struct BarrierAt {
+    pub h: f64,
+    pub grad: [f64; MAX_STATES],
+    pub hess: [[f64; MAX_STATES]; MAX_STATES],
+}
+
+impl Barrier {
+    /// `h(x)` for any scalar type.
+    pub fn h<D: DualNum<Primitive = f64>>(&self, x: &[D]) -> D {
+        match &self.shape {
+            Shape::Circle {
+                states,
+                center,
+                radius_sq,
+            } => {
+                let mut acc = D::from(-*radius_sq);
+                for (s, c) in states.iter().zip(center) {
+                    let d = x[*s].clone() - *c;
+                    acc += d.clone() * d;
+                }
+                acc
+            }
+            Shape::HalfSpace { normal, offset } => {
+                let mut acc = D::from(-*offset);
+                for (xi, a) in x.iter().zip(normal) {
+                    acc += xi.clone() * *a;
+                }
+                acc
+            }
+        }
+    }
+
+    /// `h`, gradient and Hessian in closed form (fast path).
+    pub fn at(&self, x: &[f64]) -> BarrierAt {
+        let mut b = BarrierAt {
+            h: 0.0,
+            grad: [0.0; MAX_STATES],
+            hess: [[0.0; MAX_STATES]; MAX_STATES],
+        };
+        match &self.shape {
+            Shape::Circle {
+                states,
+                center,
+                radius_sq,
+            } => {
+                b.h = -radius_sq;
+                for (s, c) in states.iter().zip(center) {
+                    let d = x[*s] - c;
+                    b.h += d * d;
+                    b.grad[*s] = 2.0 * d;
+                    b.hess[*s][*s] = 2.0;
+                }
+            }
+            Shape::HalfSpace { normal, offset } => {
+                b.h = -offset;
+                for (i, a) in normal.iter().enumerate() {
+                    b.h += a * x[i];
+                    b.grad[i] = *a;
+                }
+            }
+        }
+        b
+    }
+
+    /// `h`, gradient and Hessian by automatic differentiation (num-dual).
+    pub fn at_autodiff(&self, x: &[f64]) -> BarrierAt {
+        use nalgebra::DVector;
+        use num_dual::{hessian, Dual2DVec64};
+        let n = x.len();
+        let (h, grad, hess) = hessian(
+            |v: DVector<Dual2DVec64>| self.h(v.as_slice()),
+            &DVector::from_column_slice(x),
+        );
+        let mut b = BarrierAt {
+            h,
+            grad: [0.0; MAX_STATES],
+            hess: [[0.0; MAX_STATES]; MAX_STATES],
+        };
+        for i in 0..n {
+            b.grad[i] = grad[i];
+            for k in 0..n {
+                b.hess[i][k] = hess[(i, k)];
+            }
+        }
+        b
+    }
+
+    /// The robust row at `x` by the fast path.
+    pub fn row(&self, sys: &System, at: &SystemAt, x: &[f64]) -> RobustRow {
+        RobustRow::new(self, sys, at, &self.at(x))
+    }
+
+    /// The robust row at `x` with every derivative from automatic differentiation.
+    pub fn row_autodiff(&self, sys: &System, x: &[f64]) -> RobustRow {
+        RobustRow::new(self, sys, &sys.at_autodiff(x), &self.at_autodiff(x))
+    }
+
+    /// Refuses a barrier whose relative degree is not the configured one, or whose
+    /// `psi_m` couples `u` and `w` (then the row is not linear in `u` for the worst `w`),
+    /// checked at the given sample states.
+    pub fn check(&self, sys: &System, samples: &[Vec<f64>]) -> Result<()> {
+        const TOL: f64 = 1e-9;
+        let err = |message: String| Error::Barrier {
+            name: self.name.clone(),
+            message,
+        };
+        let mut max_u_gain: f64 = 0.0;
+        for x in samples {
+            let row = self.row_autodiff(sys, x);
+            let lg_h = row.lg_h[..sys.m()]
+                .iter()
+                .fold(0.0f64, |a, v| a.max(v.abs()));
+            if self.relative_degree == 2 && lg_h > TOL {
+                return Err(err(format!(
+                    "configured with relative_degree = 2, but Lg h = {lg_h:.3e} != 0 at x = {x:?}: \
+                     the input appears in the first derivative (relative degree 1)"
+                )));
+            }
+            if row.coupling > TOL {
+                return Err(err(format!(
+                    "psi_{} couples u and w (d2 psi / du dw = {:.3e} at x = {x:?}); \
+                     the robust row would not be linear in u, refused",
+                    self.relative_degree, row.coupling
+                )));
+            }
+            let gain = row.lg_lf_h[..sys.m()]
+                .iter()
+                .fold(0.0f64, |a, v| a.max(v.abs()));
+            max_u_gain = max_u_gain.max(gain);
+        }
+        if max_u_gain <= TOL {
+            return Err(err(format!(
+                "the input does not appear in psi_{m} at any sampled state: the relative degree \
+                 is higher than the configured {m}",
+                m = self.relative_degree
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The pieces of `psi_m` at one state (see the module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RobustRow {
+    pub relative_degree: usize,
+    pub gains: [f64; 2],
+    pub m: usize,
+    pub l: usize,
+    pub h: f64,
+    pub lf_h: f64,
+    pub lm_h: [f64; MAX_DISTURBANCES],
+    pub lg_h: [f64; MAX_INPUTS],
+    /// The coefficient of `u` in `psi_m`: `Lg Lf^{m-1} h`.
+    pub lg_lf_h: [f64; MAX_INPUTS],
+    /// `Psi(x)`: the part of `psi_m` that depends on `x` alone.
+    pub psi_x: f64,
+    /// `P(x, w) = p_lin . w + w' p_quad w`.
+    pub p_lin: [f64; MAX_DISTURBANCES],
+    pub p_quad: [[f64; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+    /// `max |d2 psi_m / du_j dw_k|`; must be zero for the row to be valid.
+    pub coupling: f64,
+}
+
+impl RobustRow {
+    /// Assembles the row from the derivatives of the system and the barrier.
+    pub fn new(barrier: &Barrier, sys: &System, at: &SystemAt, b: &BarrierAt) -> Self {
+        let (n, m, l) = (sys.n(), sys.m(), sys.l());
+        let mm = &sys.disturbance_matrix;
+        let dot = |a: &[f64; MAX_STATES], c: &[f64; MAX_STATES]| -> f64 {
+            (0..n).map(|i| a[i] * c[i]).sum()
+        };
+        let col_g = |j: usize| -> [f64; MAX_STATES] {
+            let mut c = [0.0; MAX_STATES];
+            for i in 0..n {
+                c[i] = at.g[i][j];
+            }
+            c
+        };
+        let col_m = |k: usize| -> [f64; MAX_STATES] {
+            let mut c = [0.0; MAX_STATES];
+            for i in 0..n {
+                c[i] = mm[i][k];
+            }
+            c
+        };
+        let mut row = RobustRow {
+            relative_degree: barrier.relative_degree,
+            gains: barrier.gains,
+            m,
+            l,
+            h: b.h,
+            lf_h: dot(&b.grad, &at.f),
+            lm_h: [0.0; MAX_DISTURBANCES],
+            lg_h: [0.0; MAX_INPUTS],
+            lg_lf_h: [0.0; MAX_INPUTS],
+            psi_x: 0.0,
+            p_lin: [0.0; MAX_DISTURBANCES],
+            p_quad: [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+            coupling: 0.0,
+        };
+        for k in 0..l {
+            row.lm_h[k] = dot(&b.grad, &col_m(k));
+        }
+        for j in 0..m {
+            row.lg_h[j] = dot(&b.grad, &col_g(j));
+        }
+        let k1 = barrier.gains[0];
+        if barrier.relative_degree == 1 {
+            // psi_1 = Lf h + Lg h u + LM h w + k1 h
+            row.lg_lf_h = row.lg_h;
+            row.psi_x = row.lf_h + k1 * row.h;
+            row.p_lin = row.lm_h;
+            return row;
+        }
+        let k2 = barrier.gains[1];
+        // H v for the vectors we need.
+        let hess_times = |v: &[f64; MAX_STATES]| -> [f64; MAX_STATES] {
+            let mut r = [0.0; MAX_STATES];
+            for i in 0..n {
+                r[i] = (0..n).map(|k| b.hess[i][k] * v[k]).sum();
+            }
+            r
+        };
+        // grad(Lf h) = H f + Jf' grad h
+        let hf = hess_times(&at.f);
+        let mut grad_lf_h = hf;
+        for i in 0..n {
+            for k in 0..n {
+                grad_lf_h[i] += at.jf[k][i] * b.grad[k];
+            }
+        }
+        for j in 0..m {
+            row.lg_lf_h[j] = dot(&grad_lf_h, &col_g(j)) + k1 * row.lg_h[j];
+        }
+        let lf2_h = dot(&grad_lf_h, &at.f);
+        row.psi_x = lf2_h + (k1 + k2) * row.lf_h + k1 * k2 * row.h;
+        for k in 0..l {
+            let mk = col_m(k);
+            let hmk = hess_times(&mk);
+            row.p_lin[k] = dot(&grad_lf_h, &mk) + dot(&hf, &mk) + (k1 + k2) * row.lm_h[k];
+            for q in 0..l {
+                row.p_quad[k][q] = dot(&hmk, &col_m(q));
+            }
+            for j in 0..m {
+                row.coupling = row.coupling.max(dot(&hmk, &col_g(j)).abs());
+            }
+        }
+        row
+    }
+
+    /// `P(x, w)`: the part of `psi_m` that depends on `w`.
+    pub fn p(&self, w: &[f64]) -> f64 {
+        let mut p = 0.0;
+        for k in 0..self.l {
+            p += self.p_lin[k] * w[k];
+            for q in 0..self.l {
+                p += w[k] * self.p_quad[k][q] * w[q];
+            }
+        }
+        p
+    }
+
+    /// `psi_m(x, u, w)`.
+    pub fn psi_m(&self, u: &[f64], w: &[f64]) -> f64 {
+        let au: f64 = (0..self.m).map(|j| self.lg_lf_h[j] * u[j]).sum();
+        au + self.psi_x + self.p(w)
+    }
+
+    /// `[psi_0, .., psi_{m-1}]` at disturbance `w` (they are free of `u`).
+    pub fn psi_series(&self, w: &[f64]) -> Vec<f64> {
+        let mut psi = vec![self.h];
+        if self.relative_degree == 2 {
+            let lm_w: f64 = (0..self.l).map(|k| self.lm_h[k] * w[k]).sum();
+            psi.push(self.lf_h + lm_w + self.gains[0] * self.h);
+        }
+        psi
+    }
+
+    /// `w_opt = argmin_{w in W} P(x, w)` and `P(x, w_opt)`, exactly.
+    pub fn worst_case(&self, w_box: &BoxSet) -> ([f64; MAX_DISTURBANCES], f64) {
+        minimize_box_quadratic(&self.p_lin, &self.p_quad, w_box)
+    }
+}
+
+/// Exact minimum of `c . w + w' Q w` over a box, `Q` symmetric and possibly
+/// indefinite. One dimension: the clamped stationary point when convex, else the
+/// better vertex. More: the minimum lies at a stationary point of the relative
+/// interior of some face, so every face (each coordinate at its lower bound, its
+/// upper bound or free; `3^l` of them, `l <= 4`) is tried.
+pub fn minimize_box_quadratic(
+    c: &[f64; MAX_DISTURBANCES],
+    q: &[[f64; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+    w_box: &BoxSet,
+) -> ([f64; MAX_DISTURBANCES], f64) {
+    let l = w_box.dim;
+    let eval = |w: &[f64; MAX_DISTURBANCES]| -> f64 {
+        let mut p = 0.0;
+        for k in 0..l {
+            p += c[k] * w[k];
+            for j in 0..l {
+                p += w[k] * q[k][j] * w[j];
+            }
+        }
+        p
+    };
+    let mut best = [0.0; MAX_DISTURBANCES];
+    if l == 0 {
+        return (best, 0.0);
+    }
+    if l == 1 {
+        let (lo, hi) = (w_box.lower[0], w_box.upper[0]);
+        let a = q[0][0];
+        let candidate = |w: f64| c[0] * w + a * w * w;
+        let w = if a > 0.0 {
+            (-c[0] / (2.0 * a)).clamp(lo, hi)
+        } else if candidate(lo) <= candidate(hi) {
+            lo
+        } else {
+            hi
+        };
+        best[0] = w;
+        return (best, candidate(w));
+    }
+    let mut best_p = f64::INFINITY;
+    let faces = 3usize.pow(l as u32);
+    for face in 0..faces {
+        // role[k]: 0 = at lower, 1 = at upper, 2 = free
+        let mut role = [0u8; MAX_DISTURBANCES];
+        let mut code = face;
+        let mut free = [0usize; MAX_DISTURBANCES];
+        let mut nf = 0;
+        let mut w = [0.0; MAX_DISTURBANCES];
+        for k in 0..l {
+            role[k] = (code % 3) as u8;
+            code /= 3;
+            match role[k] {
+                0 => w[k] = w_box.lower[k],
+                1 => w[k] = w_box.upper[k],
+                _ => {
+                    free[nf] = k;
+                    nf += 1;
+                }
+            }
+        }
+        if nf > 0 {
+            // Q_ff w_f = -(c_f / 2 + Q_fb w_b), by Gaussian elimination with pivoting.
+            let mut a = [[0.0; MAX_DISTURBANCES + 1]; MAX_DISTURBANCES];
+            for (r, &kr) in free[..nf].iter().enumerate() {
+                for (s, &ks) in free[..nf].iter().enumerate() {
+                    a[r][s] = 0.5 * (q[kr][ks] + q[ks][kr]);
+                }
+                let mut rhs = -0.5 * c[kr];
+                for k in 0..l {
+                    if role[k] != 2 {
+                        rhs -= 0.5 * (q[kr][k] + q[k][kr]) * w[k];
+                    }
+                }
+                a[r][nf] = rhs;
+            }
+            match solve_small(&mut a, nf) {
+                Some(sol) => {
+                    let mut inside = true;
+                    for (r, &k) in free[..nf].iter().enumerate() {
+                        w[k] = sol[r];
+                        inside &= w_box.lower[k] <= sol[r] && sol[r] <= w_box.upper[k];
+                    }
+                    if !inside {
+                        continue;
+                    }
+                }
+                // Singular on this face: its minimum is on a smaller face.
+                None => continue,
+            }
+        }
+        let p = eval(&w);
+        if p < best_p {
+            best_p = p;
+            best = w;
+        }
+    }
+    (best, best_p)
+}
+
+/// Solves the `n x n` system in `a[..n][..n] x = a[..n][n]`; `None` when singular.
+fn solve_small(
+    a: &mut [[f64; MAX_DISTURBANCES + 1]; MAX_DISTURBANCES],
+    n: usize,
+) -> Option<[f64; MAX_DISTURBANCES]> {
+    for col in 0..n {
+        let piv = (col..n).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[piv][col].abs() < 1e-12 {
+            return None;
+        }
+        a.swap(col, piv);
+        for r in 0..n {
+            if r != col {
+                let f = a[r][col] / a[col][col];
+                for s in col..=n {
+                    a[r][s] -= f * a[col][s];
+                }
+            }
+        }
+    }
+    let mut x = [0.0; MAX_DISTURBANCES];
+    for i in 0..n {
+        x[i] = a[i][n] / a[i][i];
+    }
+    Some(x)
+}

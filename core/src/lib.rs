@@ -1,0 +1,37 @@
+//! The math of cbfd, with no I/O: control-affine systems under bounded additive
+//! disturbance, robust high-order control barrier functions (the paper's HOCBFD),
+//! the expert QP, and the simulator that steps them.
+//!
+//! Each idea of the paper lives in one module:
+//! - [`system`]: `x' = f(x) + g(x)u + M w` (eq. dist), written once over any scalar;
+//! - [`barrier`]: the psi series (eq. series), the robust row (eq. HOCBD2) and the
+//!   worst-case disturbance `w_opt`;
+//! - [`qp`]: the expert (eq. uni-QP), exact for one input and with Clarabel;
+//! - [`simulate`]: the one stepper used by `cbfd simulate` and the plant.
+
+pub mod barrier;
+pub mod disturbance;
+pub mod error;
+pub mod limits;
+pub mod policy;
+pub mod qp;
+pub mod reference;
+pub mod scenario;
+pub mod simulate;
+pub mod system;
+
+pub use error::{Error, Result};
+pub use scenario::Scenario;
+
+/// The commonly used types, for `use cbfd_core::prelude::*`.
+pub mod prelude {
+    pub use crate::barrier::{Barrier, RobustRow, Shape};
+    pub use crate::disturbance::{Disturbance, DisturbanceSpec};
+    pub use crate::error::{Error, Result};
+    pub use crate::limits::*;
+    pub use crate::policy::{Control, ExpertKind, ExpertPolicy, Policy};
+    pub use crate::qp::{QpStatus, RowSet};
+    pub use crate::scenario::Scenario;
+    pub use crate::simulate::{EpisodeEnd, EpisodeSummary, Stepper, Summary};
+    pub use crate::system::{BoxSet, Dynamics, System};
+}

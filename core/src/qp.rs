@@ -1,0 +1,355 @@
+//! The expert (the paper's eq. uni-QP):
+//!
+//! ```text
+//! min_u |u - u_ref(x)|^2   s.t.   Lg Lf^{m-1} h_i . u >= -Psi_i(x) - P_i(x, w_opt,i)   for all i,
+//!                                 u in U
+//! ```
+//!
+//! solved exactly in closed form for one input ([`solve_exact`]) or by Clarabel
+//! ([`ClarabelQp`]). When the rows admit no `u`, both solve the same slack-relaxed
+//! problem `min |u - u_ref|^2 + RHO sum s_i^2`, `a_i . u + s_i >= b_i`, `s >= 0`,
+//! `u in U`, and say so (`relaxed`); nothing panics.
+
+use crate::limits::*;
+use crate::scenario::Scenario;
+use crate::system::BoxSet;
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT,
+    SolverStatus,
+};
+
+/// Weight of the squared slacks in the relaxed problem.
+pub const RHO: f64 = 1e6;
+/// A coefficient below this is taken as zero by the exact solver.
+const ZERO_GAIN: f64 = 1e-12;
+
+/// How the expert's problem was solved.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum QpStatus {
+    /// Every robust row and `U` hold.
+    #[default]
+    Solved,
+    /// The rows admit no `u`; the slack-relaxed problem was solved.
+    Relaxed,
+    /// Not even the relaxed problem was solved (solver failure).
+    Infeasible,
+}
+
+impl QpStatus {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            QpStatus::Solved => "solved",
+            QpStatus::Relaxed => "relaxed",
+            QpStatus::Infeasible => "infeasible",
+        }
+    }
+}
+
+/// One linear constraint `a . u >= b`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Constraint {
+    pub a: [f64; MAX_INPUTS],
+    pub b: f64,
+}
+
+/// The constraint rows of the expert at one state, on the stack.
+#[derive(Clone, Debug)]
+pub struct RowSet {
+    pub len: usize,
+    pub rows: [Constraint; MAX_BARRIERS],
+}
+
+impl RowSet {
+    /// Builds every barrier's row at `x`: robust (eq. HOCBD2, the worst `w`) or
+    /// nominal (`w = 0`, the standard HOCBF).
+    pub fn build(scenario: &Scenario, x: &[f64], robust: bool) -> RowSet {
+        let sys = &scenario.system;
+        let at = sys.at(x);
+        let mut set = RowSet {
+            len: scenario.barriers.len(),
+            rows: [Constraint::default(); MAX_BARRIERS],
+        };
+        for (c, barrier) in set.rows.iter_mut().zip(&scenario.barriers) {
+            let row = barrier.row(sys, &at, x);
+            let p = if robust {
+                row.worst_case(&sys.w_box).1
+            } else {
+                0.0
+            };
+            c.a = row.lg_lf_h;
+            c.b = -row.psi_x - p;
+        }
+        set
+    }
+
+    pub fn rows(&self) -> &[Constraint] {
+        &self.rows[..self.len]
+    }
+
+    /// The largest violation `max_i (b_i - a_i . u)^+` of `u`.
+    pub fn violation(&self, u: &[f64]) -> f64 {
+        self.rows()
+            .iter()
+            .map(|c| c.b - (0..u.len()).map(|j| c.a[j] * u[j]).sum::<f64>())
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Closed-form solution for one input: the rows are bounds on `u`, so the QP is a
+/// clamp of `u_ref` to their intersection with `U`. Allocation-free.
+pub fn solve_exact(u_ref: f64, rows: &RowSet, u_box: Option<&BoxSet>) -> (f64, QpStatus) {
+    let (box_lo, box_hi) = u_box.map_or((f64::NEG_INFINITY, f64::INFINITY), |b| {
+        (b.lower[0], b.upper[0])
+    });
+    let (mut lo, mut hi) = (box_lo, box_hi);
+    let mut feasible = true;
+    for c in rows.rows() {
+        let a = c.a[0];
+        if a > ZERO_GAIN {
+            lo = lo.max(c.b / a);
+        } else if a < -ZERO_GAIN {
+            hi = hi.min(c.b / a);
+        } else if c.b > 0.0 {
+            feasible = false;
+        }
+    }
+    if feasible && lo <= hi {
+        return (u_ref.clamp(lo, hi), QpStatus::Solved);
+    }
+    let u = relaxed_1d(u_ref, rows).clamp(box_lo, box_hi);
+    if u.is_finite() {
+        (u, QpStatus::Relaxed)
+    } else {
+        (u_ref.clamp(box_lo, box_hi), QpStatus::Infeasible)
+    }
+}
+
+/// Minimizer of the convex, C1, piecewise-quadratic
+/// `F(u) = (u - r)^2 + RHO sum_i max(0, b_i - a_i u)^2`: on each interval between the
+/// rows' breakpoints `b_i / a_i` the active set is fixed and `F' = 0` is linear.
+fn relaxed_1d(r: f64, rows: &RowSet) -> f64 {
+    let mut bp = [0.0; MAX_BARRIERS];
+    let mut nb = 0;
+    for c in rows.rows() {
+        if c.a[0].abs() > ZERO_GAIN {
+            bp[nb] = c.b / c.a[0];
+            nb += 1;
+        }
+    }
+    bp[..nb].sort_unstable_by(f64::total_cmp);
+    for k in 0..=nb {
+        let left = if k == 0 { f64::NEG_INFINITY } else { bp[k - 1] };
+        let right = if k == nb { f64::INFINITY } else { bp[k] };
+        let probe = match (left.is_finite(), right.is_finite()) {
+            (true, true) => 0.5 * (left + right),
+            (false, true) => right - 1.0,
+            (true, false) => left + 1.0,
+            (false, false) => 0.0,
+        };
+        let (mut num, mut den) = (r, 1.0);
+        for c in rows.rows() {
+            let a = c.a[0];
+            if a.abs() > ZERO_GAIN && c.b - a * probe > 0.0 {
+                num += RHO * a * c.b;
+                den += RHO * a * a;
+            }
+        }
+        let u = num / den;
+        if u >= left && u <= right {
+            return u;
+        }
+    }
+    r
+}
+
+/// The expert QP by Clarabel, for any number of inputs.
+pub struct ClarabelQp {
+    /// Tried in order until one converges: on some of these tiny, badly scaled
+    /// problems Clarabel's iterates cycle to MaxIterations (seen: period 4), and
+    /// which setting avoids it differs from problem to problem.
+    ladder: Vec<DefaultSettings<f64>>,
+}
+
+impl Default for ClarabelQp {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ClarabelQp {
+    pub fn new() -> Self {
+        let base = || {
+            let mut b = DefaultSettingsBuilder::default();
+            b.verbose(false);
+            b
+        };
+        let ladder = vec![
+            base().build(),
+            base().equilibrate_enable(false).build(),
+            base().max_step_fraction(0.9).build(),
+        ]
+        .into_iter()
+        .map(|s| s.expect("static Clarabel settings are valid"))
+        .collect();
+        ClarabelQp { ladder }
+    }
+
+    /// Solves the QP; on primal infeasibility, the relaxed problem.
+    pub fn solve(
+        &self,
+        u_ref: &[f64],
+        rows: &RowSet,
+        u_box: Option<&BoxSet>,
+        u: &mut [f64],
+    ) -> QpStatus {
+        match self.solve_once(u_ref, rows, u_box, false, u) {
+            Some(SolverStatus::Solved | SolverStatus::AlmostSolved) => QpStatus::Solved,
+            _ => match self.solve_once(u_ref, rows, u_box, true, u) {
+                Some(SolverStatus::Solved | SolverStatus::AlmostSolved) => QpStatus::Relaxed,
+                _ => {
+                    u.copy_from_slice(u_ref);
+                    if let Some(b) = u_box {
+                        b.clamp(u);
+                    }
+                    QpStatus::Infeasible
+                }
+            },
+        }
+    }
+
+    /// Variables `[u; s]` (`s` only when relaxed). Clarabel's form:
+    /// `min 1/2 z'Pz + q'z` s.t. `A z + slack = b`, slack in the nonnegative cone.
+    fn solve_once(
+        &self,
+        u_ref: &[f64],
+        rows: &RowSet,
+        u_box: Option<&BoxSet>,
+        relaxed: bool,
+        u: &mut [f64],
+    ) -> Option<SolverStatus> {
+        let m = u_ref.len();
+        let k = rows.len;
+        let nv = if relaxed { m + k } else { m };
+        let mut p_diag = vec![2.0; m];
+        if relaxed {
+            p_diag.extend(std::iter::repeat_n(2.0 * RHO, k));
+        }
+        let p = CscMatrix::new(nv, nv, (0..=nv).collect(), (0..nv).collect(), p_diag);
+        let mut q: Vec<f64> = u_ref.iter().map(|r| -2.0 * r).collect();
+        q.resize(nv, 0.0);
+        // Dense constraint rows, then to CSC.
+        let mut dense: Vec<Vec<f64>> = Vec::new();
+        let mut b = Vec::new();
+        for (i, c) in rows.rows().iter().enumerate() {
+            let mut r = vec![0.0; nv];
+            for j in 0..m {
+                r[j] = -c.a[j];
+            }
+            if relaxed {
+                r[m + i] = -1.0;
+            }
+            dense.push(r);
+            b.push(-c.b);
+        }
+        if relaxed {
+            for i in 0..k {
+                let mut r = vec![0.0; nv];
+                r[m + i] = -1.0;
+                dense.push(r);
+                b.push(0.0);
+            }
+        }
+        if let Some(bx) = u_box {
+            for j in 0..m {
+                let mut r = vec![0.0; nv];
+                r[j] = 1.0;
+                dense.push(r);
+                b.push(bx.upper[j]);
+                let mut r = vec![0.0; nv];
+                r[j] = -1.0;
+                dense.push(r);
+                b.push(-bx.lower[j]);
+            }
+        }
+        let nr = dense.len();
+        let a = dense_to_csc(&dense, nr, nv);
+        let cones = [NonnegativeConeT(nr)];
+        let mut last = None;
+        for settings in &self.ladder {
+            let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings.clone()).ok()?;
+            solver.solve();
+            let status = solver.solution.status;
+            let x = &solver.solution.x;
+            if !relaxed && x.iter().all(|v| v.is_finite()) {
+                if let Some(polished) = polish(u_ref, &dense, &b, x, &solver.solution.z) {
+                    u.copy_from_slice(&polished);
+                    return Some(SolverStatus::Solved);
+                }
+            }
+            match status {
+                SolverStatus::Solved | SolverStatus::AlmostSolved => {
+                    u.copy_from_slice(&x[..m]);
+                    return Some(SolverStatus::Solved);
+                }
+                SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+                    return Some(status)
+                }
+                _ => last = Some(status),
+            }
+        }
+        last
+    }
+}
+
+/// Solution polishing (as in OSQP): guess the active set from Clarabel's iterate,
+/// solve the equality-constrained problem `min |u - u_ref|^2, D u = b_D` exactly and
+/// keep it only if it is feasible with nonnegative multipliers, i.e. a certified KKT
+/// point. Interior point iterates stop near, not at, the optimum; this lands on it.
+fn polish(u_ref: &[f64], rows: &[Vec<f64>], b: &[f64], x: &[f64], z: &[f64]) -> Option<Vec<f64>> {
+    use nalgebra::{DMatrix, DVector};
+    let m = u_ref.len();
+    let active: Vec<usize> = (0..rows.len())
+        .filter(|&i| {
+            let slack = b[i] - rows[i].iter().zip(x).map(|(a, v)| a * v).sum::<f64>();
+            z[i] > slack
+        })
+        .collect();
+    let r = DVector::from_column_slice(u_ref);
+    let u = if active.is_empty() {
+        r.clone()
+    } else {
+        let d = DMatrix::from_fn(active.len(), m, |i, j| rows[active[i]][j]);
+        let bd = DVector::from_iterator(active.len(), active.iter().map(|&i| b[i]));
+        let ddt = &d * d.transpose();
+        // mu = 2 (D D')^{-1} (D u_ref - b_D),  u = u_ref - D' mu / 2
+        let mu = ddt.lu().solve(&(2.0 * (&d * &r - &bd)))?;
+        if mu.iter().any(|v| !v.is_finite() || *v < -1e-9) {
+            return None;
+        }
+        &r - d.transpose() * mu * 0.5
+    };
+    for (row, bi) in rows.iter().zip(b) {
+        let au: f64 = row.iter().zip(u.iter()).map(|(a, v)| a * v).sum();
+        if au > bi + 1e-9 * (1.0 + bi.abs()) {
+            return None;
+        }
+    }
+    Some(u.iter().copied().collect())
+}
+
+fn dense_to_csc(rows: &[Vec<f64>], nr: usize, nc: usize) -> CscMatrix<f64> {
+    let mut colptr = vec![0];
+    let mut rowval = Vec::new();
+    let mut nzval = Vec::new();
+    for j in 0..nc {
+        for (i, r) in rows.iter().enumerate() {
+            if r[j] != 0.0 {
+                rowval.push(i);
+                nzval.push(r[j]);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    CscMatrix::new(nr, nc, colptr, rowval, nzval)
+}

@@ -1,0 +1,265 @@
+//! The one stepper (used by `cbfd simulate`, DAgger rollouts and the plant) and the
+//! Monte-Carlo runner.
+
+use crate::disturbance::{Disturbance, DisturbanceSpec};
+use crate::error::Result;
+use crate::limits::*;
+use crate::policy::{Control, Policy};
+use crate::qp::QpStatus;
+use crate::scenario::Scenario;
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// Why an episode ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeEnd {
+    Goal,
+    Collision,
+    Horizon,
+}
+
+/// One step as it happened: the state before it and what was applied.
+#[derive(Clone, Debug)]
+pub struct StepRecord {
+    pub step: usize,
+    pub t: f64,
+    pub x: [f64; MAX_STATES],
+    pub u: [f64; MAX_INPUTS],
+    pub w: [f64; MAX_DISTURBANCES],
+    pub h_min: f64,
+    pub control: Control,
+}
+
+/// Steps one episode of the disturbed system: `w` from the generator, RK4 at `dt`,
+/// the end at the goal, a collision (`h_i < 0`) or the horizon.
+pub struct Stepper<'a> {
+    scenario: &'a Scenario,
+    disturbance: Disturbance,
+    x: [f64; MAX_STATES],
+    step: usize,
+    min_h: f64,
+    end: Option<EpisodeEnd>,
+}
+
+impl<'a> Stepper<'a> {
+    pub fn new(scenario: &'a Scenario, disturbance: Disturbance, x0: &[f64]) -> Self {
+        let mut x = [0.0; MAX_STATES];
+        x[..x0.len()].copy_from_slice(x0);
+        let mut s = Stepper {
+            scenario,
+            disturbance,
+            x,
+            step: 0,
+            min_h: f64::INFINITY,
+            end: None,
+        };
+        s.end = s.classify();
+        s
+    }
+
+    pub fn state(&self) -> &[f64] {
+        &self.x[..self.scenario.system.n()]
+    }
+    pub fn step_index(&self) -> usize {
+        self.step
+    }
+    pub fn time(&self) -> f64 {
+        self.step as f64 * self.scenario.dt
+    }
+    pub fn min_h(&self) -> f64 {
+        self.min_h
+    }
+    pub fn end(&self) -> Option<EpisodeEnd> {
+        self.end
+    }
+
+    /// The disturbance that the next step will apply.
+    pub fn disturbance_now(&self) -> [f64; MAX_DISTURBANCES] {
+        let x = self.state();
+        self.disturbance
+            .value(self.time(), || self.scenario.worst_disturbance(x))
+    }
+
+    /// Applies `u` (and `w`, if given, else the generator's) over one step.
+    /// Returns the applied `w` and the episode's end, if this step ended it.
+    pub fn advance(
+        &mut self,
+        u: &[f64],
+        w: Option<&[f64; MAX_DISTURBANCES]>,
+    ) -> ([f64; MAX_DISTURBANCES], Option<EpisodeEnd>) {
+        let w = w.copied().unwrap_or_else(|| self.disturbance_now());
+        if self.end.is_some() {
+            return (w, self.end);
+        }
+        let n = self.scenario.system.n();
+        self.scenario
+            .system
+            .rk4_step(&mut self.x[..n], u, &w, self.scenario.dt);
+        self.step += 1;
+        self.end = self.classify();
+        (w, self.end)
+    }
+
+    fn classify(&mut self) -> Option<EpisodeEnd> {
+        let x = &self.x[..self.scenario.system.n()];
+        let (h, _) = self.scenario.min_h(x);
+        self.min_h = self.min_h.min(h);
+        if h < 0.0 {
+            Some(EpisodeEnd::Collision)
+        } else if self.scenario.goal.as_ref().is_some_and(|g| g.contains(x)) {
+            Some(EpisodeEnd::Goal)
+        } else if self.step >= self.scenario.horizon {
+            Some(EpisodeEnd::Horizon)
+        } else {
+            None
+        }
+    }
+}
+
+/// What one episode did.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpisodeSummary {
+    pub end: EpisodeEnd,
+    pub steps: usize,
+    pub time: f64,
+    pub min_h: f64,
+    pub infeasible_steps: usize,
+    pub relaxed_steps: usize,
+    pub interventions: usize,
+}
+
+/// Runs one episode of `policy` from `x0`; `on_step` sees every step.
+pub fn run_episode(
+    scenario: &Scenario,
+    policy: &mut dyn Policy,
+    disturbance: Disturbance,
+    x0: &[f64],
+    mut on_step: impl FnMut(&StepRecord),
+) -> EpisodeSummary {
+    let m = scenario.system.m();
+    let mut stepper = Stepper::new(scenario, disturbance, x0);
+    let (mut infeasible, mut relaxed, mut interventions) = (0, 0, 0);
+    while stepper.end().is_none() {
+        let mut u = [0.0; MAX_INPUTS];
+        let mut x = [0.0; MAX_STATES];
+        x[..stepper.state().len()].copy_from_slice(stepper.state());
+        let control = policy.control(stepper.state(), &mut u[..m]);
+        match control.status {
+            QpStatus::Solved => {}
+            QpStatus::Relaxed => relaxed += 1,
+            QpStatus::Infeasible => infeasible += 1,
+        }
+        interventions += control.intervened as usize;
+        let (h_min, _) = scenario.min_h(stepper.state());
+        let (step, t) = (stepper.step_index(), stepper.time());
+        let (w, _) = stepper.advance(&u[..m], None);
+        on_step(&StepRecord {
+            step,
+            t,
+            x,
+            u,
+            w,
+            h_min,
+            control,
+        });
+    }
+    EpisodeSummary {
+        end: stepper.end().unwrap_or(EpisodeEnd::Horizon),
+        steps: stepper.step_index(),
+        time: stepper.time(),
+        min_h: stepper.min_h(),
+        infeasible_steps: infeasible,
+        relaxed_steps: relaxed,
+        interventions,
+    }
+}
+
+/// The Monte-Carlo summary (the `cbfd simulate --json` object).
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub policy: String,
+    pub disturbance: String,
+    pub seed: u64,
+    pub episodes: usize,
+    pub reached: usize,
+    pub collisions: usize,
+    pub timeouts: usize,
+    pub min_h: f64,
+    pub infeasible_steps: usize,
+    pub relaxed_steps: usize,
+    pub interventions: usize,
+    pub steps: usize,
+    /// Mean over the episodes that reached the goal, in seconds (null when none did).
+    pub mean_time_to_goal: Option<f64>,
+}
+
+impl Summary {
+    pub fn from_episodes(
+        policy: &str,
+        disturbance: &DisturbanceSpec,
+        seed: u64,
+        eps: &[EpisodeSummary],
+    ) -> Summary {
+        let reached: Vec<&EpisodeSummary> =
+            eps.iter().filter(|e| e.end == EpisodeEnd::Goal).collect();
+        Summary {
+            policy: policy.to_string(),
+            disturbance: disturbance.to_string(),
+            seed,
+            episodes: eps.len(),
+            reached: reached.len(),
+            collisions: eps
+                .iter()
+                .filter(|e| e.end == EpisodeEnd::Collision)
+                .count(),
+            timeouts: eps.iter().filter(|e| e.end == EpisodeEnd::Horizon).count(),
+            min_h: eps.iter().map(|e| e.min_h).fold(f64::INFINITY, f64::min),
+            infeasible_steps: eps.iter().map(|e| e.infeasible_steps).sum(),
+            relaxed_steps: eps.iter().map(|e| e.relaxed_steps).sum(),
+            interventions: eps.iter().map(|e| e.interventions).sum(),
+            steps: eps.iter().map(|e| e.steps).sum(),
+            mean_time_to_goal: if reached.is_empty() {
+                None
+            } else {
+                Some(reached.iter().map(|e| e.time).sum::<f64>() / reached.len() as f64)
+            },
+        }
+    }
+}
+
+/// The disturbance seed of episode `i` of a run seeded with `seed`.
+pub fn episode_seed(seed: u64, i: usize) -> u64 {
+    seed.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        .wrapping_add(i as u64)
+        .rotate_left(17)
+}
+
+/// Runs `episodes` episodes from initial states sampled with `seed`, in parallel;
+/// `make_policy` builds one policy per worker.
+pub fn simulate<P: Policy>(
+    scenario: &Scenario,
+    make_policy: impl Fn() -> Result<P> + Sync,
+    policy_name: &str,
+    spec: &DisturbanceSpec,
+    episodes: usize,
+    seed: u64,
+) -> Result<Summary> {
+    let x0s = scenario.sample_initial_states(episodes, seed);
+    // Validate the disturbance once, up front, so workers cannot fail on it.
+    Disturbance::new(spec, &scenario.system.w_box, 0)?;
+    make_policy()?;
+    let eps: Vec<EpisodeSummary> = x0s
+        .par_iter()
+        .enumerate()
+        .map_init(
+            || make_policy().expect("validated above"),
+            |policy, (i, x0)| {
+                let d = Disturbance::new(spec, &scenario.system.w_box, episode_seed(seed, i))
+                    .expect("validated above");
+                run_episode(scenario, policy, d, x0, |_| {})
+            },
+        )
+        .collect();
+    Ok(Summary::from_episodes(policy_name, spec, seed, &eps))
+}

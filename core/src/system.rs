@@ -1,0 +1,264 @@
+//! Control-affine systems with additive disturbance (the paper's eq. dist):
+//! `x' = f(x) + g(x) u + M w`, `w` in a box `W`, `u` optionally in a box `U`.
+//!
+//! `f` and `g` are written once, generic over the scalar, so that the Lie
+//! derivatives of [`crate::barrier`] can come from automatic differentiation
+//! (`num-dual`); the hand-derived Jacobian of `f` is the fast path, held equal to
+//! the autodiff one by tests.
+
+use crate::limits::*;
+use num_dual::DualNum;
+
+/// An axis-aligned box `[lower, upper]` of dimension `dim`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BoxSet {
+    pub dim: usize,
+    pub lower: [f64; MAX_STATES],
+    pub upper: [f64; MAX_STATES],
+}
+
+impl BoxSet {
+    pub fn new(lower: &[f64], upper: &[f64]) -> Self {
+        assert_eq!(lower.len(), upper.len());
+        assert!(lower.len() <= MAX_STATES);
+        let mut b = BoxSet {
+            dim: lower.len(),
+            lower: [0.0; MAX_STATES],
+            upper: [0.0; MAX_STATES],
+        };
+        b.lower[..b.dim].copy_from_slice(lower);
+        b.upper[..b.dim].copy_from_slice(upper);
+        b
+    }
+    pub fn lower(&self) -> &[f64] {
+        &self.lower[..self.dim]
+    }
+    pub fn upper(&self) -> &[f64] {
+        &self.upper[..self.dim]
+    }
+    pub fn contains(&self, v: &[f64]) -> bool {
+        v.iter()
+            .zip(self.lower().iter().zip(self.upper()))
+            .all(|(x, (lo, hi))| *lo <= *x && *x <= *hi)
+    }
+    pub fn clamp(&self, v: &mut [f64]) {
+        for (i, x) in v.iter_mut().enumerate().take(self.dim) {
+            *x = x.clamp(self.lower[i], self.upper[i]);
+        }
+    }
+}
+
+/// The drift and input gain of a built-in system. Add a variant to add a system.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Dynamics {
+    /// The paper's water vehicle (eq. uni-model): state `(x1, x2, theta)`, steering input,
+    /// constant forward speed.
+    Unicycle { speed: f64 },
+    /// The paper's Example: `x1' = x2 (+ w)`, `x2' = u`.
+    DoubleIntegrator,
+}
+
+impl Dynamics {
+    pub fn state_dim(&self) -> usize {
+        match self {
+            Dynamics::Unicycle { .. } => 3,
+            Dynamics::DoubleIntegrator => 2,
+        }
+    }
+
+    pub fn input_dim(&self) -> usize {
+        1
+    }
+
+    /// `f(x)` for any scalar type (f64 or a dual number).
+    pub fn drift<D: DualNum<Primitive = f64>>(&self, x: &[D], f: &mut [D]) {
+        match self {
+            Dynamics::Unicycle { speed } => {
+                let (s, c) = x[2].sin_cos();
+                f[0] = c * *speed;
+                f[1] = s * *speed;
+                f[2] = D::from(0.0);
+            }
+            Dynamics::DoubleIntegrator => {
+                f[0] = x[1].clone();
+                f[1] = D::from(0.0);
+            }
+        }
+    }
+
+    /// `g(x)` for any scalar type, row-major `n x m`: `g[i * m + j]`.
+    pub fn input_gain<D: DualNum<Primitive = f64>>(&self, _x: &[D], g: &mut [D]) {
+        match self {
+            Dynamics::Unicycle { .. } => {
+                g[0] = D::from(0.0);
+                g[1] = D::from(0.0);
+                g[2] = D::from(1.0);
+            }
+            Dynamics::DoubleIntegrator => {
+                g[0] = D::from(0.0);
+                g[1] = D::from(1.0);
+            }
+        }
+    }
+
+    /// Hand-derived `df/dx`, `jf[i][k] = d f_i / d x_k` (fast path; tests hold it
+    /// equal to the autodiff Jacobian).
+    pub fn drift_jacobian(&self, x: &[f64], jf: &mut [[f64; MAX_STATES]; MAX_STATES]) {
+        match self {
+            Dynamics::Unicycle { speed } => {
+                let (s, c) = x[2].sin_cos();
+                jf[0][..3].copy_from_slice(&[0.0, 0.0, -speed * s]);
+                jf[1][..3].copy_from_slice(&[0.0, 0.0, speed * c]);
+                jf[2][..3].copy_from_slice(&[0.0, 0.0, 0.0]);
+            }
+            Dynamics::DoubleIntegrator => {
+                jf[0][..2].copy_from_slice(&[0.0, 1.0]);
+                jf[1][..2].copy_from_slice(&[0.0, 0.0]);
+            }
+        }
+    }
+
+    /// Puts a state into its canonical chart (the heading into `[-pi, pi)`); the
+    /// dynamics are periodic in it, so this changes nothing physical.
+    pub fn normalize(&self, x: &mut [f64]) {
+        if let Dynamics::Unicycle { .. } = self {
+            x[2] = wrap_angle(x[2]);
+        }
+    }
+}
+
+/// Wraps an angle into `[-pi, pi)`.
+pub fn wrap_angle(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    let r = (a + PI).rem_euclid(TAU) - PI;
+    if r.is_finite() {
+        r
+    } else {
+        a
+    }
+}
+
+/// A complete system: dynamics, disturbance matrix `M` (`n x l`), `W` and optional `U`.
+#[derive(Clone, Debug)]
+pub struct System {
+    pub dynamics: Dynamics,
+    /// `M[i][k]`: how disturbance channel `k` enters state `i`.
+    pub disturbance_matrix: [[f64; MAX_DISTURBANCES]; MAX_STATES],
+    pub w_box: BoxSet,
+    pub u_box: Option<BoxSet>,
+}
+
+/// `f`, `df/dx` and `g` at one state: shared by every barrier's row at that state.
+#[derive(Clone, Debug)]
+pub struct SystemAt {
+    pub f: [f64; MAX_STATES],
+    pub jf: [[f64; MAX_STATES]; MAX_STATES],
+    /// `g[i][j]`
+    pub g: [[f64; MAX_INPUTS]; MAX_STATES],
+}
+
+impl System {
+    pub fn n(&self) -> usize {
+        self.dynamics.state_dim()
+    }
+    pub fn m(&self) -> usize {
+        self.dynamics.input_dim()
+    }
+    pub fn l(&self) -> usize {
+        self.w_box.dim
+    }
+
+    /// `f(x)`, `df/dx(x)` and `g(x)` by the hand-derived fast path.
+    pub fn at(&self, x: &[f64]) -> SystemAt {
+        let (n, m) = (self.n(), self.m());
+        let mut at = SystemAt {
+            f: [0.0; MAX_STATES],
+            jf: [[0.0; MAX_STATES]; MAX_STATES],
+            g: [[0.0; MAX_INPUTS]; MAX_STATES],
+        };
+        self.dynamics.drift(x, &mut at.f[..n]);
+        self.dynamics.drift_jacobian(x, &mut at.jf);
+        let mut g = [0.0; MAX_STATES * MAX_INPUTS];
+        self.dynamics.input_gain(x, &mut g[..n * m]);
+        for i in 0..n {
+            for j in 0..m {
+                at.g[i][j] = g[i * m + j];
+            }
+        }
+        at
+    }
+
+    /// `f(x)`, `df/dx(x)` and `g(x)` by automatic differentiation (num-dual).
+    pub fn at_autodiff(&self, x: &[f64]) -> SystemAt {
+        use nalgebra::DVector;
+        use num_dual::{jacobian, DualDVec64};
+        let (n, m) = (self.n(), self.m());
+        let xv = DVector::from_column_slice(x);
+        let (f, jac) = jacobian(
+            |v: DVector<DualDVec64>| {
+                let mut out = vec![DualDVec64::from(0.0); n];
+                self.dynamics.drift(v.as_slice(), &mut out);
+                DVector::from_vec(out)
+            },
+            &xv,
+        );
+        let mut at = self.at(x);
+        for i in 0..n {
+            at.f[i] = f[i];
+            for k in 0..n {
+                at.jf[i][k] = jac[(i, k)];
+            }
+        }
+        let mut g = vec![0.0; n * m];
+        self.dynamics.input_gain(x, &mut g);
+        for i in 0..n {
+            for j in 0..m {
+                at.g[i][j] = g[i * m + j];
+            }
+        }
+        at
+    }
+
+    /// The disturbed vector field `f(x) + g(x) u + M w`.
+    pub fn vector_field(&self, x: &[f64], u: &[f64], w: &[f64], dx: &mut [f64]) {
+        let (n, m, l) = (self.n(), self.m(), self.l());
+        self.dynamics.drift(x, &mut dx[..n]);
+        let mut g = [0.0; MAX_STATES * MAX_INPUTS];
+        self.dynamics.input_gain(x, &mut g[..n * m]);
+        for i in 0..n {
+            for j in 0..m {
+                dx[i] += g[i * m + j] * u[j];
+            }
+            for k in 0..l {
+                dx[i] += self.disturbance_matrix[i][k] * w[k];
+            }
+        }
+    }
+
+    /// One RK4 step of length `dt`, with `u` and `w` held over the step (zero-order hold).
+    pub fn rk4_step(&self, x: &mut [f64], u: &[f64], w: &[f64], dt: f64) {
+        let n = self.n();
+        let mut k1 = [0.0; MAX_STATES];
+        let mut k2 = [0.0; MAX_STATES];
+        let mut k3 = [0.0; MAX_STATES];
+        let mut k4 = [0.0; MAX_STATES];
+        let mut tmp = [0.0; MAX_STATES];
+        self.vector_field(x, u, w, &mut k1);
+        for i in 0..n {
+            tmp[i] = x[i] + 0.5 * dt * k1[i];
+        }
+        self.vector_field(&tmp[..n], u, w, &mut k2);
+        for i in 0..n {
+            tmp[i] = x[i] + 0.5 * dt * k2[i];
+        }
+        self.vector_field(&tmp[..n], u, w, &mut k3);
+        for i in 0..n {
+            tmp[i] = x[i] + dt * k3[i];
+        }
+        self.vector_field(&tmp[..n], u, w, &mut k4);
+        for i in 0..n {
+            x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        }
+        self.dynamics.normalize(&mut x[..n]);
+    }
+}

@@ -1,0 +1,162 @@
+//! The exact closed-form expert against a real Clarabel solve, and closed-loop safety.
+
+use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
+use cbfd_core::prelude::*;
+use cbfd_core::qp::{solve_exact, ClarabelQp};
+use cbfd_core::simulate::{run_episode, simulate, EpisodeEnd};
+use rand::rngs::Xoshiro256PlusPlus;
+use rand::{RngExt, SeedableRng};
+use std::path::Path;
+use std::sync::Arc;
+
+fn scenario(name: &str) -> Arc<Scenario> {
+    Arc::new(
+        Scenario::from_file(
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../config")
+                .join(name),
+        )
+        .expect("shipped scenario loads"),
+    )
+}
+
+fn random_safe_state(sc: &Scenario, rng: &mut Xoshiro256PlusPlus) -> Vec<f64> {
+    loop {
+        let x = match sc.system.n() {
+            3 => vec![
+                rng.random_range(0.0..10.0),
+                rng.random_range(0.0..12.0),
+                rng.random_range(-3.2..3.2),
+            ],
+            _ => vec![rng.random_range(-4.0..4.0), rng.random_range(-3.0..3.0)],
+        };
+        if sc.min_h(&x).0 > 0.0 {
+            return x;
+        }
+    }
+}
+
+#[test]
+fn exact_equals_clarabel_where_both_are_feasible() {
+    for (name, robust) in [
+        ("water_vehicle.toml", true),
+        ("water_vehicle.toml", false),
+        ("double_integrator.toml", true),
+    ] {
+        let sc = scenario(name);
+        let clarabel = ClarabelQp::new();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+        let (mut compared, mut relaxed) = (0, 0);
+        for _ in 0..3000 {
+            let x = random_safe_state(&sc, &mut rng);
+            let rows = RowSet::build(&sc, &x, robust);
+            let mut u_ref = [0.0];
+            sc.reference.control(&x, &mut u_ref);
+            let (ue, se) = solve_exact(u_ref[0], &rows, sc.system.u_box.as_ref());
+            let mut uc = [0.0];
+            let sq = clarabel.solve(&u_ref, &rows, sc.system.u_box.as_ref(), &mut uc);
+            assert_ne!(sq, QpStatus::Infeasible, "Clarabel failed at {x:?}");
+            assert_eq!(se, sq, "{name}: statuses differ at {x:?}");
+            if se == QpStatus::Solved {
+                assert!(
+                    (ue - uc[0]).abs() <= 1e-6,
+                    "{name}: exact {ue} vs Clarabel {} at {x:?}",
+                    uc[0]
+                );
+                assert!(rows.violation(&[ue]) <= 1e-9);
+                compared += 1;
+            } else {
+                // Both solve the same slack-relaxed problem.
+                assert!(
+                    (ue - uc[0]).abs() <= 1e-4 * (1.0 + ue.abs()),
+                    "relaxed {ue} vs {}",
+                    uc[0]
+                );
+                relaxed += 1;
+            }
+        }
+        assert!(
+            compared > 2500,
+            "{name}: only {compared} feasible ({relaxed} relaxed)"
+        );
+    }
+}
+
+#[test]
+fn infeasible_rows_are_relaxed_not_panicked() {
+    let sc = scenario("water_vehicle.toml");
+    // Heading straight at obstacle 3's centre from close by: Lg Lf h = 0 and the
+    // row asks for more than any u can give.
+    let x = [7.8, 4.75, std::f64::consts::PI];
+    let rows = RowSet::build(&sc, &x, true);
+    let (u, status) = solve_exact(0.0, &rows, None);
+    assert!(u.is_finite());
+    let mut uc = [0.0];
+    let sq = ClarabelQp::new().solve(&[0.0], &rows, None, &mut uc);
+    assert_eq!(status, sq);
+    assert!(uc[0].is_finite());
+}
+
+/// The acceptance: the robust expert from 100 sampled X0 states under
+/// worst, random and constant +-0.1: zero collisions, every episode at the goal.
+#[test]
+fn robust_expert_is_safe_and_reaches_the_goal_under_every_disturbance() {
+    let sc = scenario("water_vehicle.toml");
+    for d in ["worst", "random", "constant:0.1", "constant:-0.1"] {
+        let spec: DisturbanceSpec = d.parse().unwrap();
+        let s = simulate(
+            &sc,
+            || ExpertPolicy::new(sc.clone(), ExpertKind::Exact),
+            "exact",
+            &spec,
+            100,
+            3,
+        )
+        .unwrap();
+        assert_eq!(s.collisions, 0, "{d}: {s:?}");
+        assert_eq!(s.reached, 100, "{d}: {s:?}");
+        assert!(s.min_h > 0.0);
+    }
+}
+
+/// The worst disturbance really is worse than none for the nominal expert: it
+/// pushes the vehicle closer to the obstacles (the reason the robust rows exist).
+#[test]
+fn worst_case_disturbance_erodes_the_nominal_margin() {
+    let sc = scenario("water_vehicle.toml");
+    let run = |kind, d: &str| {
+        simulate(
+            &sc,
+            || ExpertPolicy::new(sc.clone(), kind),
+            "p",
+            &d.parse().unwrap(),
+            30,
+            9,
+        )
+        .unwrap()
+        .min_h
+    };
+    assert!(run(ExpertKind::NominalQp, "worst") < run(ExpertKind::NominalQp, "none"));
+    assert!(run(ExpertKind::Exact, "worst") > run(ExpertKind::NominalQp, "worst"));
+}
+
+#[test]
+fn double_integrator_stays_out_of_the_unit_interval() {
+    let sc = scenario("double_integrator.toml");
+    for d in ["worst", "random", "constant:0.1", "constant:-0.1"] {
+        let mut policy = ExpertPolicy::new(sc.clone(), ExpertKind::Exact).unwrap();
+        for (i, x0) in sc.sample_initial_states(20, 4).iter().enumerate() {
+            let dist = Disturbance::new(&d.parse().unwrap(), &sc.system.w_box, i as u64).unwrap();
+            let mut min_x1 = f64::INFINITY;
+            let e = run_episode(&sc, &mut policy, dist, x0, |r| min_x1 = min_x1.min(r.x[0]));
+            assert_ne!(e.end, EpisodeEnd::Collision, "{d} from {x0:?}");
+            assert!(min_x1 >= 1.0, "{d}: x1 reached {min_x1}");
+            if d == "worst" {
+                assert!(
+                    min_x1 < 1.05,
+                    "{d}: the worst w should press it against the barrier"
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,254 @@
+//! The robust HOCBF rows against the formulas the paper prints, against the
+//! autodiff path, and against finite differences of the psi series.
+
+use cbfd_core::barrier::{minimize_box_quadratic, BarrierAt, RobustRow, Shape};
+use cbfd_core::prelude::*;
+use rand::rngs::Xoshiro256PlusPlus;
+use rand::{RngExt, SeedableRng};
+use std::path::Path;
+
+fn scenario(name: &str) -> Scenario {
+    Scenario::from_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../config")
+            .join(name),
+    )
+    .expect("shipped scenario loads")
+}
+
+fn close(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol * (1.0 + a.abs().max(b.abs()))
+}
+
+/// The paper's psi-dot_{2,1} for obstacle 1 (p = (4, 2.5), r = 0.7), written out, and
+/// the same expression with each obstacle's p and r (the constant -0.8 is 2 - 4r).
+#[test]
+fn water_vehicle_rows_equal_the_papers_formula() {
+    let sc = scenario("water_vehicle.toml");
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
+    for _ in 0..2000 {
+        let x = [
+            rng.random_range(-1.0..11.0),
+            rng.random_range(-1.0..12.0),
+            rng.random_range(-4.0..4.0),
+        ];
+        let (x1, x2, th) = (x[0], x[1], x[2]);
+        let w = rng.random_range(-0.1..0.1);
+        let u = rng.random_range(-5.0..5.0);
+        let at = sc.system.at(&x);
+        let b1 = &sc.barriers[0];
+        let row = b1.row(&sc.system, &at, &x);
+        // Printed in the paper, obstacle 1:
+        let lg_lf = -(2.0 * th.sin() * (x1 - 4.0) - 2.0 * th.cos() * (x2 - 2.5));
+        let p = 4.0 * w * w + 4.0 * (th.cos() + th.sin() + 2.0 * ((x1 - 4.0) + (x2 - 2.5))) * w;
+        let rest = 4.0 * (x1 - 4.0).powi(2)
+            + 4.0 * (x2 - 2.5).powi(2)
+            + 4.0 * th.cos() * (2.0 * x1 - 8.0)
+            + 4.0 * th.sin() * (2.0 * x2 - 5.0)
+            - 0.8;
+        assert!(close(row.lg_lf_h[0], lg_lf, 1e-12), "Lg Lf h at {x:?}");
+        assert!(close(row.p(&[w]), p, 1e-12), "P(x, w) at {x:?}, w = {w}");
+        assert!(close(row.psi_x, rest, 1e-12), "Psi(x) at {x:?}");
+        assert!(close(row.psi_m(&[u], &[w]), lg_lf * u + p + rest, 1e-12));
+        for b in &sc.barriers {
+            let Shape::Circle {
+                center, radius_sq, ..
+            } = &b.shape
+            else {
+                panic!("circles")
+            };
+            let (p1, p2, r) = (center[0], center[1], *radius_sq);
+            let row = b.row(&sc.system, &at, &x);
+            let lg_lf = -(2.0 * th.sin() * (x1 - p1) - 2.0 * th.cos() * (x2 - p2));
+            let p = 4.0 * w * w + 4.0 * (th.cos() + th.sin() + 2.0 * ((x1 - p1) + (x2 - p2))) * w;
+            let rest = 4.0 * (x1 - p1).powi(2)
+                + 4.0 * (x2 - p2).powi(2)
+                + 4.0 * th.cos() * (2.0 * x1 - 2.0 * p1)
+                + 4.0 * th.sin() * (2.0 * x2 - 2.0 * p2)
+                + 2.0
+                - 4.0 * r;
+            assert!(
+                close(row.psi_m(&[u], &[w]), lg_lf * u + p + rest, 1e-12),
+                "{}",
+                b.name
+            );
+        }
+    }
+}
+
+/// The paper's Example: psi_2 = 2 x1 u + (4 x2 + 4 x1) w + 2 w^2 + 2 x2^2 + 4 x1 x2 + x1^2 - 1.
+#[test]
+fn double_integrator_psi2_equals_the_papers_formula() {
+    let sc = scenario("double_integrator.toml");
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(2);
+    for _ in 0..2000 {
+        let x = [rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0)];
+        let (x1, x2) = (x[0], x[1]);
+        let w = rng.random_range(-0.1..0.1);
+        let u = rng.random_range(-20.0..20.0);
+        let row = sc.barriers[0].row(&sc.system, &sc.system.at(&x), &x);
+        assert!(close(row.lg_lf_h[0], 2.0 * x1, 1e-12));
+        assert!(close(
+            row.p(&[w]),
+            (4.0 * x2 + 4.0 * x1) * w + 2.0 * w * w,
+            1e-12
+        ));
+        assert!(close(
+            row.psi_x,
+            2.0 * x2 * x2 + 4.0 * x1 * x2 + x1 * x1 - 1.0,
+            1e-12
+        ));
+        let expected = 2.0 * x1 * u
+            + (4.0 * x2 + 4.0 * x1) * w
+            + 2.0 * w * w
+            + 2.0 * x2 * x2
+            + 4.0 * x1 * x2
+            + x1 * x1
+            - 1.0;
+        assert!(close(row.psi_m(&[u], &[w]), expected, 1e-12));
+        // w_opt = argmin over [-0.1, 0.1] of 2 w^2 + (4 x2 + 4 x1) w: a clamp of -(x1 + x2).
+        let (w_opt, _) = row.worst_case(&sc.system.w_box);
+        assert!(close(w_opt[0], (-(x1 + x2)).clamp(-0.1, 0.1), 1e-12));
+    }
+}
+
+#[test]
+fn autodiff_equals_the_hand_derived_fast_path() {
+    for name in ["water_vehicle.toml", "double_integrator.toml"] {
+        let sc = scenario(name);
+        let n = sc.system.n();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+        for _ in 0..500 {
+            let x: Vec<f64> = (0..n).map(|_| rng.random_range(-6.0..10.0)).collect();
+            let at = sc.system.at(&x);
+            for b in &sc.barriers {
+                let fast = b.row(&sc.system, &at, &x);
+                let auto = b.row_autodiff(&sc.system, &x);
+                for (f, a) in [
+                    (fast.h, auto.h),
+                    (fast.lf_h, auto.lf_h),
+                    (fast.lg_lf_h[0], auto.lg_lf_h[0]),
+                    (fast.psi_x, auto.psi_x),
+                    (fast.p_lin[0], auto.p_lin[0]),
+                    (fast.p_quad[0][0], auto.p_quad[0][0]),
+                ] {
+                    assert!(close(f, a, 1e-12), "{name} {}: {f} vs {a} at {x:?}", b.name);
+                }
+            }
+        }
+    }
+}
+
+/// psi_i = d/dt psi_{i-1} + k_i psi_{i-1} along x' = f + g u + M w (w, u held),
+/// by central differences of the lower members along the flow.
+#[test]
+fn psi_series_agrees_with_finite_differences() {
+    for name in ["water_vehicle.toml", "double_integrator.toml"] {
+        let sc = scenario(name);
+        let sys = &sc.system;
+        let n = sys.n();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(4);
+        for _ in 0..300 {
+            let x: Vec<f64> = (0..n).map(|_| rng.random_range(-3.0..9.0)).collect();
+            let u = [rng.random_range(-3.0..3.0)];
+            let w = [rng.random_range(-0.1..0.1)];
+            let mut v = vec![0.0; n];
+            sys.vector_field(&x, &u, &w, &mut v);
+            let eps = 1e-5;
+            let shifted =
+                |s: f64| -> Vec<f64> { x.iter().zip(&v).map(|(a, d)| a + s * d).collect() };
+            for b in &sc.barriers {
+                let (xp, xm) = (shifted(eps), shifted(-eps));
+                let psi = |y: &[f64]| b.row(sys, &sys.at(y), y).psi_series(&w);
+                let (pp, pm, p0) = (psi(&xp), psi(&xm), psi(&x));
+                let row = b.row(sys, &sys.at(&x), &x);
+                // psi_1 from h
+                let dh = (pp[0] - pm[0]) / (2.0 * eps);
+                assert!(close(p0[1], dh + b.gains[0] * p0[0], 1e-6), "{name} psi_1");
+                // psi_2 from psi_1
+                let dpsi1 = (pp[1] - pm[1]) / (2.0 * eps);
+                let psi2 = dpsi1 + b.gains[1] * p0[1];
+                assert!(
+                    close(row.psi_m(&u, &w), psi2, 1e-6),
+                    "{name} {}: psi_2 {} vs FD {psi2} at {x:?}",
+                    b.name,
+                    row.psi_m(&u, &w)
+                );
+            }
+        }
+    }
+}
+
+/// The exact box minimizer against a dense grid, for 1-3 channels and indefinite Q.
+#[test]
+fn worst_case_disturbance_is_the_exact_box_minimum() {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+    for l in 1..=3usize {
+        for _ in 0..200 {
+            let mut c = [0.0; MAX_DISTURBANCES];
+            let mut q = [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES];
+            for k in 0..l {
+                c[k] = rng.random_range(-2.0..2.0);
+                for j in 0..=k {
+                    let v = rng.random_range(-3.0..3.0);
+                    q[k][j] = v;
+                    q[j][k] = v;
+                }
+            }
+            let lo: Vec<f64> = (0..l).map(|_| rng.random_range(-1.0..0.0)).collect();
+            let hi: Vec<f64> = lo.iter().map(|a| a + rng.random_range(0.1..1.5)).collect();
+            let w_box = BoxSet::new(&lo, &hi);
+            let (w, p) = minimize_box_quadratic(&c, &q, &w_box);
+            assert!(w_box.contains(&w[..l]));
+            let grid = if l == 3 { 24 } else { 60 };
+            let mut best = f64::INFINITY;
+            let mut idx = vec![0usize; l];
+            loop {
+                let pt: Vec<f64> = (0..l)
+                    .map(|k| lo[k] + (hi[k] - lo[k]) * idx[k] as f64 / grid as f64)
+                    .collect();
+                let val: f64 = (0..l)
+                    .map(|k| c[k] * pt[k] + (0..l).map(|j| pt[k] * q[k][j] * pt[j]).sum::<f64>())
+                    .sum();
+                best = best.min(val);
+                let mut k = 0;
+                while k < l {
+                    idx[k] += 1;
+                    if idx[k] <= grid {
+                        break;
+                    }
+                    idx[k] = 0;
+                    k += 1;
+                }
+                if k == l {
+                    break;
+                }
+            }
+            assert!(
+                p <= best + 1e-12,
+                "l = {l}: exact {p} worse than grid {best}"
+            );
+        }
+    }
+}
+
+/// A barrier whose psi_2 multiplies u by w is flagged (the check refuses it).
+#[test]
+fn u_w_coupling_is_detected() {
+    let sc = scenario("double_integrator.toml");
+    let x = [2.0, 0.5];
+    let mut b = BarrierAt {
+        h: 3.0,
+        grad: [0.0; MAX_STATES],
+        hess: [[0.0; MAX_STATES]; MAX_STATES],
+    };
+    b.grad[0] = 4.0;
+    b.hess[0][0] = 2.0;
+    let ok = RobustRow::new(&sc.barriers[0], &sc.system, &sc.system.at(&x), &b);
+    assert_eq!(ok.coupling, 0.0);
+    // d2h/dx1dx2 != 0 with w entering x1 and u entering x2: psi_2 has a u*w term.
+    b.hess[0][1] = 1.0;
+    b.hess[1][0] = 1.0;
+    let coupled = RobustRow::new(&sc.barriers[0], &sc.system, &sc.system.at(&x), &b);
+    assert!(coupled.coupling > 0.5);
+}
