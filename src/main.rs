@@ -31,6 +31,85 @@ enum Command {
         #[arg(long, default_value_t = 100)]
         episodes: usize,
     },
+    /// Supervisor: starts the controller and the plant, restarts a crashed controller.
+    Up {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long, default_value = "exact")]
+        policy: String,
+        #[arg(long)]
+        weights: Option<String>,
+        #[arg(long, default_value = "realtime", value_parser = ["realtime", "lockstep"])]
+        clock: String,
+        /// Run N episodes from X0 samples, print the summary and exit (else serve until Ctrl-C).
+        #[arg(long)]
+        episodes: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "random", allow_hyphen_values = true)]
+        disturbance: String,
+        /// Busy-poll in both processes (lowest latency, one core each).
+        #[arg(long)]
+        spin: bool,
+        /// Plant rate override in Hz.
+        #[arg(long)]
+        rate: Option<f64>,
+        #[arg(long)]
+        json: bool,
+        /// Extra plant options, e.g. --plant-arg=--trace --plant-arg=FILE.
+        #[arg(long = "plant-arg", allow_hyphen_values = true)]
+        plant_args: Vec<String>,
+    },
+    /// The plant process: steps the disturbed dynamics, talks to the controller.
+    Plant {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long, default_value = "realtime", value_parser = ["realtime", "lockstep"])]
+        clock: String,
+        #[arg(long)]
+        rate: Option<f64>,
+        #[arg(long)]
+        spin: bool,
+        /// Fraction of the period to wait for the control (realtime clock).
+        #[arg(long, default_value_t = 0.5)]
+        deadline: f64,
+        /// How long a lockstep step waits for the control, in ms.
+        #[arg(long, default_value_t = 50)]
+        timeout_ms: u64,
+        /// `hold` (the last control) or a control, comma-separated.
+        #[arg(long, default_value = "hold", allow_hyphen_values = true)]
+        fallback: String,
+        #[arg(long)]
+        episodes: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "random", allow_hyphen_values = true)]
+        disturbance: String,
+        /// Write every step as CSV.
+        #[arg(long)]
+        trace: Option<PathBuf>,
+        #[command(flatten)]
+        rt: RtArgs,
+    },
+    /// The controller process: answers each state with a control.
+    Controller {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long, default_value = "exact")]
+        policy: String,
+        #[arg(long)]
+        weights: Option<String>,
+        /// DAgger's beta, for --policy mix.
+        #[arg(long, default_value_t = 1.0)]
+        beta: f64,
+        #[arg(long)]
+        spin: bool,
+        /// States with an entry beyond this magnitude are refused.
+        #[arg(long, default_value_t = 1e6)]
+        state_limit: f64,
+        #[command(flatten)]
+        rt: RtArgs,
+    },
     /// The robust HOCBF constraint terms at one state, as JSON.
     Eval {
         #[arg(long)]
@@ -59,7 +138,62 @@ enum Command {
         /// Print JSON (one object, or an array when several runs).
         #[arg(long)]
         json: bool,
+        /// Also write every step as CSV (one policy and disturbance only).
+        #[arg(long)]
+        trace: Option<PathBuf>,
     },
+}
+
+/// What every daemon process is told.
+#[derive(clap::Args, Clone)]
+struct Common {
+    #[arg(long)]
+    config: PathBuf,
+    /// The instance: its services are cbfd/<instance>/*.
+    #[arg(long, default_value = "cbfd")]
+    instance: String,
+}
+
+impl Common {
+    fn args(&self) -> Vec<String> {
+        vec![
+            "--config".into(),
+            self.config.display().to_string(),
+            "--instance".into(),
+            self.instance.clone(),
+        ]
+    }
+}
+
+#[derive(clap::Args, Clone)]
+struct RtArgs {
+    /// Pin to this CPU (fails soft).
+    #[arg(long)]
+    cpu: Option<usize>,
+    /// SCHED_FIFO priority (fails soft).
+    #[arg(long)]
+    fifo: Option<i32>,
+    /// mlockall (fails soft).
+    #[arg(long)]
+    mlock: bool,
+}
+
+impl RtArgs {
+    fn options(&self) -> cbfd_daemon::rt::RtOptions {
+        cbfd_daemon::rt::RtOptions {
+            cpu: self.cpu,
+            fifo_priority: self.fifo,
+            mlockall: self.mlock,
+        }
+    }
+}
+
+fn parse_clock(s: &str) -> cbfd_daemon::plant::Clock {
+    if s == "lockstep" {
+        cbfd_daemon::plant::Clock::Lockstep
+    } else {
+        cbfd_daemon::plant::Clock::Realtime
+    }
 }
 
 /// A comma-separated list of numbers on the command line.
@@ -92,6 +226,160 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             })?;
             println!("results in {}", dir.display());
         }
+        Command::Up {
+            common,
+            policy,
+            weights,
+            clock,
+            episodes,
+            seed,
+            disturbance,
+            spin,
+            rate,
+            json,
+            plant_args,
+        } => {
+            let sc = load(&common.config)?;
+            let _: DisturbanceSpec = disturbance.parse()?;
+            // Fail here, with the real message, rather than in a restart loop.
+            cbfd_daemon::policies::build(&policy, sc.clone(), weights.as_deref(), 1.0)?;
+            let mut controller_args = vec!["--policy".to_string(), policy.clone()];
+            if let Some(w) = &weights {
+                controller_args.extend(["--weights".into(), w.clone()]);
+            }
+            let mut plant = vec![
+                "--clock".to_string(),
+                clock.clone(),
+                "--seed".into(),
+                seed.to_string(),
+                "--disturbance".into(),
+                disturbance.clone(),
+            ];
+            if let Some(n) = episodes {
+                plant.extend(["--episodes".into(), n.to_string()]);
+            }
+            if let Some(r) = rate {
+                plant.extend(["--rate".into(), r.to_string()]);
+            }
+            if spin {
+                controller_args.push("--spin".into());
+                plant.push("--spin".into());
+            }
+            plant.extend(plant_args);
+            let report = cbfd_daemon::supervisor::run(
+                cbfd_daemon::supervisor::UpOptions {
+                    instance: cbfd_daemon::services::Instance::new(&common.instance)?,
+                    common_args: common.args(),
+                    controller_args,
+                    plant_args: plant,
+                    extra_children: vec![],
+                    finite: episodes.is_some(),
+                    ready_timeout: std::time::Duration::from_secs(10),
+                },
+                sc.system.n(),
+            )?;
+            if episodes.is_some() {
+                let mut v: serde_json::Value = serde_json::from_str(report.plant_output.trim())
+                    .with_context(|| {
+                        format!(
+                            "the plant ended ({:?}) without a summary",
+                            report.plant_status
+                        )
+                    })?;
+                v["policy"] = policy.into();
+                v["controller_restarts"] = report.controller_restarts.into();
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&v)?);
+                } else {
+                    let s: cbfd_core::simulate::Summary = serde_json::from_value(v.clone())?;
+                    print!("{}", cbfd_clients::simulate::table(&[s]));
+                    println!(
+                        "deadline misses {}, refused steps {}, controller restarts {}",
+                        v["deadline_misses"], v["refused_steps"], v["controller_restarts"]
+                    );
+                }
+            }
+        }
+        Command::Plant {
+            common,
+            clock,
+            rate,
+            spin,
+            deadline,
+            timeout_ms,
+            fallback,
+            episodes,
+            seed,
+            disturbance,
+            trace,
+            rt,
+        } => {
+            let sc = load(&common.config)?;
+            let fallback = if fallback == "hold" {
+                cbfd_daemon::plant::Fallback::Hold
+            } else {
+                let u = parse_list(&fallback)
+                    .map_err(|e| anyhow::anyhow!("argument `--fallback`: {e}"))?
+                    .0;
+                if u.len() != sc.system.m() || u.iter().any(|v| !v.is_finite()) {
+                    anyhow::bail!(
+                        "argument `--fallback`: expected `hold` or {} finite values",
+                        sc.system.m()
+                    );
+                }
+                cbfd_daemon::plant::Fallback::Constant(u)
+            };
+            if !(deadline > 0.0 && deadline <= 1.0) {
+                anyhow::bail!("argument `--deadline`: a fraction of the period in (0, 1]");
+            }
+            if let Some(r) = rate {
+                if !(r.is_finite() && r > 0.0) {
+                    anyhow::bail!("argument `--rate`: must be a positive rate in Hz");
+                }
+            }
+            let summary = cbfd_daemon::plant::run(cbfd_daemon::plant::PlantOptions {
+                instance: cbfd_daemon::services::Instance::new(&common.instance)?,
+                scenario: sc,
+                clock: parse_clock(&clock),
+                rate_hz: rate,
+                spin,
+                deadline_fraction: deadline,
+                lockstep_timeout: std::time::Duration::from_millis(timeout_ms),
+                fallback,
+                episodes,
+                seed,
+                disturbance: disturbance.parse()?,
+                trace,
+                realtime: rt.options(),
+            })?;
+            if let Some(v) = summary {
+                println!("{}", serde_json::to_string(&v)?);
+            }
+        }
+        Command::Controller {
+            common,
+            policy,
+            weights,
+            beta,
+            spin,
+            state_limit,
+            rt,
+        } => {
+            let sc = load(&common.config)?;
+            cbfd_daemon::rt::apply(&rt.options(), "controller");
+            cbfd_daemon::controller::run(
+                cbfd_daemon::controller::ControllerOptions {
+                    instance: cbfd_daemon::services::Instance::new(&common.instance)?,
+                    scenario: sc,
+                    policy,
+                    weights,
+                    beta,
+                    spin,
+                    state_limit,
+                },
+                &cbfd_daemon::policies::build,
+            )?;
+        }
         Command::Eval { config, state, w } => {
             let sc = load(&config)?;
             let v = cbfd_clients::eval::eval(&sc, &state.0, w.as_ref().map(|w| w.0.as_slice()))?;
@@ -104,10 +392,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             episodes,
             seed,
             json,
+            trace,
         } => {
             let sc = load(&config)?;
             if episodes == 0 {
                 anyhow::bail!("argument `--episodes`: must be >= 1");
+            }
+            if let Some(path) = &trace {
+                if policy.len() != 1 || disturbance.len() != 1 {
+                    anyhow::bail!(
+                        "argument `--trace`: needs exactly one --policy and one --disturbance"
+                    );
+                }
+                let text = cbfd_clients::simulate::trace(
+                    &sc,
+                    &policy[0],
+                    &disturbance[0].parse()?,
+                    episodes,
+                    seed,
+                )?;
+                cbfd_clients::files::write_atomic(path, text.as_bytes())?;
             }
             let specs: Vec<DisturbanceSpec> = disturbance
                 .iter()

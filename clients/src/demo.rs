@@ -32,7 +32,10 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         ("double integrator", DOUBLE_INTEGRATOR),
     ] {
         let sc = Arc::new(Scenario::from_toml(text)?);
-        eprintln!("[demo] {label}: robust vs nominal expert, {} episodes per cell", opts.episodes);
+        eprintln!(
+            "[demo] {label}: robust vs nominal expert, {} episodes per cell",
+            opts.episodes
+        );
         let mut rows = Vec::new();
         for policy in ["exact", "nominal-qp"] {
             for d in ["none", "constant:0.1", "constant:-0.1", "random", "worst"] {
@@ -50,4 +53,3 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
     print!("{report}");
     Ok(dir)
 }
-

@@ -26,6 +26,36 @@ pub fn run(
     )?)
 }
 
+/// Runs one policy serially from the same initial states and disturbance seeds as
+/// [`run`] and returns the trajectory trace (CSV), for comparison with the plant's.
+pub fn trace(
+    scenario: &Arc<Scenario>,
+    policy: &str,
+    disturbance: &DisturbanceSpec,
+    episodes: usize,
+    seed: u64,
+) -> anyhow::Result<String> {
+    use cbfd_core::disturbance::Disturbance;
+    use cbfd_core::simulate::{episode_seed, run_episode, trace_header, trace_line};
+    let sys = &scenario.system;
+    let (n, m, l) = (sys.n(), sys.m(), sys.l());
+    let mut p = ExpertPolicy::new(scenario.clone(), policy.parse()?)?;
+    let mut out = trace_header(n, m, l);
+    out.push('\n');
+    for (i, x0) in scenario
+        .sample_initial_states(episodes, seed)
+        .iter()
+        .enumerate()
+    {
+        let d = Disturbance::new(disturbance, &sys.w_box, episode_seed(seed, i))?;
+        run_episode(scenario, &mut p, d, x0, |r| {
+            out.push_str(&trace_line(i as u64 + 1, r, n, m, l));
+            out.push('\n');
+        });
+    }
+    Ok(out)
+}
+
 fn fmt_opt(v: Option<f64>) -> String {
     v.map_or("-".into(), |t| format!("{t:.2}"))
 }

@@ -80,17 +80,18 @@ impl Disturbance {
         let l = w_box.dim;
         let mut constant = [0.0; MAX_DISTURBANCES];
         if let DisturbanceSpec::Constant(v) = spec {
-            let vals: Vec<f64> =
-                match v.len() {
-                    1 => vec![v[0]; l],
-                    k if k == l => v.clone(),
-                    k => return Err(Error::argument(
+            let vals: Vec<f64> = match v.len() {
+                1 => vec![v[0]; l],
+                k if k == l => v.clone(),
+                k => {
+                    return Err(Error::argument(
                         "--disturbance",
                         format!(
                             "constant has {k} values, the scenario has {l} disturbance channels"
                         ),
-                    )),
-                };
+                    ))
+                }
+            };
             if !w_box.contains(&vals) {
                 return Err(Error::argument(
                     "--disturbance",

@@ -19,6 +19,17 @@ pub struct Control {
 pub trait Policy: Send {
     /// Writes `pi(x)` into `u` (one entry per input).
     fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control;
+
+    /// The expert's control at the last state, when this policy computed it (the
+    /// DAgger mixture does): the label that comes back with the control.
+    fn expert_label(&self) -> Option<[f64; crate::limits::MAX_INPUTS]> {
+        None
+    }
+}
+
+/// Builds an expert policy by its command-line name.
+pub fn expert(name: &str, scenario: Arc<Scenario>) -> Result<ExpertPolicy> {
+    ExpertPolicy::new(scenario, name.parse()?)
 }
 
 /// Which expert solves the QP.

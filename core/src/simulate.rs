@@ -176,7 +176,7 @@ pub fn run_episode(
 }
 
 /// The Monte-Carlo summary (the `cbfd simulate --json` object).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct Summary {
     pub policy: String,
     pub disturbance: String,
@@ -262,4 +262,22 @@ pub fn simulate<P: Policy>(
         )
         .collect();
     Ok(Summary::from_episodes(policy_name, spec, seed, &eps))
+}
+
+/// The header of a trajectory trace (CSV), for `n` states, `m` inputs, `l` channels.
+pub fn trace_header(n: usize, m: usize, l: usize) -> String {
+    let mut cols = vec!["episode".to_string(), "step".into(), "t".into()];
+    cols.extend((0..n).map(|i| format!("x{i}")));
+    cols.extend((0..m).map(|j| format!("u{j}")));
+    cols.extend((0..l).map(|k| format!("w{k}")));
+    cols.join(",")
+}
+
+/// One trace line; floats in their shortest exact form, so equal lines mean equal bits.
+pub fn trace_line(episode: u64, r: &StepRecord, n: usize, m: usize, l: usize) -> String {
+    let mut s = format!("{episode},{},{:?}", r.step, r.t);
+    for v in r.x[..n].iter().chain(&r.u[..m]).chain(&r.w[..l]) {
+        s.push_str(&format!(",{v:?}"));
+    }
+    s
 }

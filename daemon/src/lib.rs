@@ -1,1 +1,12 @@
-pub fn x() {}
+//! cbfd's processes over iceoryx2 shared memory: the wire types ([`wire`]), the
+//! services of an instance ([`services`]), the plant, the controller and the
+//! supervisor (`cbfd up`).
+
+pub mod controller;
+pub mod plant;
+pub mod policies;
+pub mod rt;
+pub mod services;
+pub mod signals;
+pub mod supervisor;
+pub mod wire;

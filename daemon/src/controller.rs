@@ -1,0 +1,219 @@
+//! `cbfd controller`: answers each state with a control. Event-driven by default
+//! (it sleeps on an iceoryx2 listener: near-zero CPU when idle), or `--spin` for the
+//! lowest latency. Bad requests get an error reply; the policy can be swapped while
+//! running through the command service.
+
+use crate::services::{self, topic, Instance, Pub, Sub};
+use crate::signals;
+use crate::wire::*;
+use cbfd_core::limits::*;
+use cbfd_core::policy::Policy;
+use cbfd_core::Scenario;
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Builds a policy by name; the daemon's caller supplies the NN-aware factory.
+pub type PolicyFactory =
+    dyn Fn(&str, Arc<Scenario>, Option<&str>, f64) -> anyhow::Result<Box<dyn Policy>>;
+
+pub struct ControllerOptions {
+    pub instance: Instance,
+    pub scenario: Arc<Scenario>,
+    pub policy: String,
+    pub weights: Option<String>,
+    pub beta: f64,
+    pub spin: bool,
+    /// States with an entry beyond this magnitude are refused.
+    pub state_limit: f64,
+}
+
+struct Active {
+    code: PolicyCode,
+    policy: Box<dyn Policy>,
+}
+
+/// Runs until SIGINT/SIGTERM or a shutdown command.
+pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()> {
+    signals::install();
+    let inst = &opts.instance;
+    let sc = opts.scenario.clone();
+    let code = PolicyCode::parse(&opts.policy).ok_or_else(|| {
+        anyhow::anyhow!(
+            "argument `--policy`: unknown policy `{}` (qp, exact, nominal-qp, nn, shielded, mix)",
+            opts.policy
+        )
+    })?;
+    let mut active = Active {
+        code,
+        policy: factory(&opts.policy, sc.clone(), opts.weights.as_deref(), opts.beta)?,
+    };
+    let node = inst.node("controller")?;
+    let state_sub: Sub<StateMsg> = services::subscriber(inst, &node, topic::STATE)?;
+    let control_pub: Pub<ControlMsg> = services::publisher(inst, &node, topic::CONTROL)?;
+    let state_listener = services::listener(inst, &node, topic::STATE_EVENT)?;
+    let control_notifier = services::notifier(inst, &node, topic::CONTROL_EVENT)?;
+    let episodes: Sub<EpisodeMsg> = services::subscriber(inst, &node, topic::EPISODES)?;
+    let commands: Sub<ControllerCommand> =
+        services::subscriber(inst, &node, topic::CONTROLLER_COMMAND)?;
+    let status_pub: Pub<ControllerStatus> =
+        services::publisher(inst, &node, topic::CONTROLLER_STATUS)?;
+
+    let mut current_episode: Option<u64> = None;
+    let mut last_seq: HashMap<u64, u64> = HashMap::new();
+    let mut status_seq = 0u64;
+    let n = sc.system.n();
+    let m = sc.system.m();
+    eprintln!(
+        "[controller] instance `{}`, policy {}, {}",
+        inst.name,
+        active.code.as_str(),
+        if opts.spin {
+            "spinning"
+        } else {
+            "event-driven"
+        }
+    );
+    let mut idle_spins = 0u32;
+    loop {
+        if signals::stop_requested() {
+            break;
+        }
+        if !opts.spin {
+            // Drains every pending event; wakes at least every 100 ms to see signals.
+            let _ = state_listener.timed_wait(|_| {}, Duration::from_millis(100));
+        }
+        // Commands and episode announcements come before the states they precede.
+        while let Ok(Some(cmd)) = commands.receive() {
+            let cmd = *cmd;
+            if cmd.kind == controller_command::SHUTDOWN {
+                signals::request_stop();
+                continue;
+            }
+            let result = PolicyCode::from_code(cmd.policy)
+                .filter(|c| *c != PolicyCode::Fallback)
+                .ok_or_else(|| anyhow::anyhow!("unknown policy code {}", cmd.policy))
+                .and_then(|c| {
+                    factory(c.as_str(), sc.clone(), cmd.path().as_deref(), cmd.beta).map(|p| (c, p))
+                });
+            status_seq += 1;
+            let mut st = ControllerStatus {
+                seq: status_seq,
+                stamp_ns: now_ns(),
+                command_seq: cmd.seq,
+                ok: 0,
+                policy: active.code as u32,
+                message_len: 0,
+                _pad: 0,
+                message: [0; 256],
+            };
+            let msg = match result {
+                Ok((c, p)) => {
+                    active = Active { code: c, policy: p };
+                    st.ok = 1;
+                    st.policy = c as u32;
+                    format!("policy {} active", c.as_str())
+                }
+                // The previous policy stays in place.
+                Err(e) => format!("refused: {e:#}"),
+            };
+            eprintln!("[controller] {msg}");
+            let b = msg.as_bytes();
+            let k = b.len().min(256);
+            st.message[..k].copy_from_slice(&b[..k]);
+            st.message_len = k as u32;
+            let _ = services::send(&status_pub, st);
+        }
+        while let Ok(Some(ep)) = episodes.receive() {
+            if ep.end == 0 {
+                current_episode = Some(ep.episode);
+            }
+        }
+        let mut answered = false;
+        while let Ok(Some(sample)) = state_sub.receive() {
+            let req = *sample;
+            drop(sample);
+            let reply = answer(
+                &req,
+                &mut active,
+                current_episode,
+                &mut last_seq,
+                n,
+                m,
+                &opts,
+            );
+            let _ = services::send(&control_pub, reply);
+            answered = true;
+        }
+        if answered {
+            let _ = control_notifier.notify();
+            idle_spins = 0;
+        } else if opts.spin {
+            idle_spins = idle_spins.saturating_add(1);
+            std::hint::spin_loop();
+        }
+    }
+    eprintln!("[controller] stopped");
+    Ok(())
+}
+
+fn answer(
+    req: &StateMsg,
+    active: &mut Active,
+    current_episode: Option<u64>,
+    last_seq: &mut HashMap<u64, u64>,
+    n: usize,
+    m: usize,
+    opts: &ControllerOptions,
+) -> ControlMsg {
+    let mut reply = ControlMsg {
+        client: req.client,
+        seq: req.seq,
+        episode: req.episode,
+        state_stamp_ns: req.stamp_ns,
+        stamp_ns: 0,
+        compute_ns: 0,
+        error: ReplyError::None as u32,
+        policy: active.code as u32,
+        status: 0,
+        intervened: 0,
+        has_expert: 0,
+        m: m as u32,
+        u: [0.0; MAX_INPUTS],
+        expert_u: [0.0; MAX_INPUTS],
+    };
+    let x = &req.x[..(req.n as usize).min(MAX_STATES)];
+    let error = if req.n as usize != n {
+        ReplyError::BadDimension
+    } else if x.iter().any(|v| !v.is_finite()) {
+        ReplyError::NotFinite
+    } else if x.iter().any(|v| v.abs() > opts.state_limit) {
+        ReplyError::OutOfRange
+    } else if req.episode != 0 && Some(req.episode) != current_episode {
+        // Episode 0 is for ad-hoc queries (bench, tools); others must be the plant's.
+        ReplyError::UnknownEpisode
+    } else if last_seq.get(&req.client).is_some_and(|s| req.seq <= *s) {
+        ReplyError::StaleSequence
+    } else {
+        ReplyError::None
+    };
+    if error == ReplyError::None {
+        last_seq.insert(req.client, req.seq);
+        let t0 = now_ns();
+        let control = active.policy.control(x, &mut reply.u[..m]);
+        reply.compute_ns = now_ns() - t0;
+        reply.status = status_code(control.status);
+        reply.intervened = control.intervened as u32;
+        if let Some(e) = active.policy.expert_label() {
+            reply.has_expert = 1;
+            reply.expert_u[..m].copy_from_slice(&e[..m]);
+        }
+        if reply.u[..m].iter().any(|v| !v.is_finite()) {
+            reply.error = ReplyError::PolicyFailed as u32;
+        }
+    } else {
+        reply.error = error as u32;
+    }
+    reply.stamp_ns = now_ns();
+    reply
+}

@@ -1,0 +1,248 @@
+//! Service names under an instance namespace, and the one place each service's
+//! quality of service is set (every opener must ask for the same).
+
+use crate::wire::*;
+use anyhow::{anyhow, Context};
+use iceoryx2::node::NodeView;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+use std::fmt::Debug;
+
+pub type Svc = ipc::Service;
+pub type Pub<T> = Publisher<Svc, T, ()>;
+pub type Sub<T> = Subscriber<Svc, T, ()>;
+
+/// Environment variable that sets iceoryx2's `global.prefix` (tests give each run its own).
+pub const PREFIX_ENV: &str = "CBFD_IOX_PREFIX";
+
+/// One deployment of cbfd: its service namespace and iceoryx2 configuration.
+#[derive(Clone, Debug)]
+pub struct Instance {
+    pub name: String,
+    pub config: Config,
+}
+
+impl Instance {
+    /// `name` must be a plain word (letters, digits, `-`, `_`); the iceoryx2 prefix
+    /// comes from `CBFD_IOX_PREFIX` when set.
+    pub fn new(name: &str) -> anyhow::Result<Self> {
+        if name.is_empty()
+            || !name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            anyhow::bail!("argument `--instance`: `{name}` must be letters, digits, '-' or '_'");
+        }
+        let mut config = Config::default();
+        if let Ok(prefix) = std::env::var(PREFIX_ENV) {
+            config.global.prefix = FileName::new(prefix.as_bytes())
+                .map_err(|e| anyhow!("{PREFIX_ENV}=`{prefix}` is not a valid prefix: {e:?}"))?;
+        }
+        Ok(Instance {
+            name: name.to_string(),
+            config,
+        })
+    }
+
+    /// A node for `role`, with iceoryx2's own signal handling off (ctrlc owns signals).
+    pub fn node(&self, role: &str) -> anyhow::Result<Node<Svc>> {
+        let name = NodeName::new(&format!("cbfd-{}-{role}", self.name))
+            .map_err(|e| anyhow!("node name: {e:?}"))?;
+        NodeBuilder::new()
+            .name(&name)
+            .config(&self.config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| anyhow!("creating iceoryx2 node `{role}`: {e:?}"))
+    }
+
+    pub fn service_name(&self, topic: &str) -> anyhow::Result<ServiceName> {
+        ServiceName::new(&format!("cbfd/{}/{topic}", self.name))
+            .map_err(|e| anyhow!("service name `{topic}`: {e:?}"))
+    }
+
+    /// Removes the resources of dead nodes under this configuration (after a crash).
+    /// Returns how many dead nodes were cleaned.
+    pub fn remove_stale_resources(&self) -> usize {
+        let mut cleaned = 0;
+        let _ = Node::<Svc>::list(&self.config, |state| {
+            if let NodeState::Dead(view) = state {
+                if view.try_remove_stale_resources().is_ok() {
+                    cleaned += 1;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        cleaned
+    }
+
+    /// Removes the domain's global segment (`/dev/shm/<prefix>..global_mgmt`, a node
+    /// counter iceoryx2 keeps per prefix) when no node of the domain exists any more,
+    /// so that a finished run leaves nothing behind. Returns whether it was removed.
+    pub fn remove_domain_if_unused(&self) -> bool {
+        let mut any = false;
+        let _ = Node::<Svc>::list(&self.config, |_| {
+            any = true;
+            CallbackProgression::Stop
+        });
+        if any {
+            return false;
+        }
+        // SAFETY: no node of this domain exists; a process that starts one right now
+        // re-creates the segment (it only holds a counter for unique ids).
+        matches!(
+            unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(&self.config) },
+            Ok(true)
+        )
+    }
+
+    /// How many nodes of this instance are alive.
+    pub fn alive_nodes(&self) -> usize {
+        let prefix = format!("cbfd-{}-", self.name);
+        let mut alive = 0;
+        let _ = Node::<Svc>::list(&self.config, |state| {
+            if let NodeState::Alive(view) = &state {
+                if view
+                    .details()
+                    .as_ref()
+                    .is_some_and(|d| d.name().as_str().starts_with(&prefix))
+                {
+                    alive += 1;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        alive
+    }
+}
+
+/// The topics of one instance.
+pub mod topic {
+    pub const STATE: &str = "state";
+    pub const CONTROL: &str = "control";
+    pub const STATE_EVENT: &str = "state-event";
+    pub const CONTROL_EVENT: &str = "control-event";
+    pub const TELEMETRY: &str = "telemetry";
+    pub const EPISODES: &str = "episodes";
+    pub const PLANT_COMMAND: &str = "plant-command";
+    pub const CONTROLLER_COMMAND: &str = "controller-command";
+    pub const CONTROLLER_STATUS: &str = "controller-status";
+}
+
+/// Telemetry buffers this many steps per subscriber before the oldest is overwritten.
+pub const TELEMETRY_BUFFER: usize = 8192;
+
+fn pubsub<T: Debug + ZeroCopySend + 'static>(
+    inst: &Instance,
+    node: &Node<Svc>,
+    topic: &str,
+    buffer: usize,
+) -> anyhow::Result<publish_subscribe::PortFactory<Svc, T, ()>> {
+    node.service_builder(&inst.service_name(topic)?)
+        .publish_subscribe::<T>()
+        // A slow or absent subscriber loses its oldest samples; it never blocks a publisher.
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(buffer)
+        .history_size(0)
+        .max_publishers(8)
+        .max_subscribers(16)
+        .max_nodes(32)
+        .open_or_create()
+        .map_err(|e| {
+            anyhow!(
+                "opening service `{topic}` of instance `{}`: {e:?}",
+                inst.name
+            )
+        })
+}
+
+fn event_service(
+    inst: &Instance,
+    node: &Node<Svc>,
+    topic: &str,
+) -> anyhow::Result<event::PortFactory<Svc>> {
+    node.service_builder(&inst.service_name(topic)?)
+        .event()
+        .max_notifiers(16)
+        .max_listeners(16)
+        .max_nodes(32)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening event `{topic}` of instance `{}`: {e:?}", inst.name))
+}
+
+/// A publisher on `topic`.
+pub fn publisher<T: Debug + ZeroCopySend + 'static>(
+    inst: &Instance,
+    node: &Node<Svc>,
+    topic: &str,
+) -> anyhow::Result<Pub<T>> {
+    let buffer = buffer_of(topic);
+    pubsub::<T>(inst, node, topic, buffer)?
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow!("publisher on `{topic}`: {e:?}"))
+}
+
+/// A subscriber on `topic`.
+pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
+    inst: &Instance,
+    node: &Node<Svc>,
+    topic: &str,
+) -> anyhow::Result<Sub<T>> {
+    let buffer = buffer_of(topic);
+    pubsub::<T>(inst, node, topic, buffer)?
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .map_err(|e| anyhow!("subscriber on `{topic}`: {e:?}"))
+}
+
+fn buffer_of(topic: &str) -> usize {
+    match topic {
+        topic::TELEMETRY => TELEMETRY_BUFFER,
+        topic::EPISODES => 256,
+        _ => 16,
+    }
+}
+
+pub fn notifier(inst: &Instance, node: &Node<Svc>, topic: &str) -> anyhow::Result<Notifier<Svc>> {
+    event_service(inst, node, topic)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow!("notifier on `{topic}`: {e:?}"))
+}
+
+pub fn listener(inst: &Instance, node: &Node<Svc>, topic: &str) -> anyhow::Result<Listener<Svc>> {
+    event_service(inst, node, topic)?
+        .listener_builder()
+        .create()
+        .map_err(|e| anyhow!("listener on `{topic}`: {e:?}"))
+}
+
+/// Sends one value by copy.
+pub fn send<T: Debug + ZeroCopySend + Copy>(p: &Pub<T>, v: T) -> anyhow::Result<()> {
+    p.send_copy(v).map(|_| ()).context("iceoryx2 send")
+}
+
+/// The ports every client of a running controller needs.
+pub struct ControllerPorts {
+    pub state: Pub<StateMsg>,
+    pub state_event: Notifier<Svc>,
+    pub control: Sub<ControlMsg>,
+    pub control_event: Listener<Svc>,
+}
+
+impl ControllerPorts {
+    pub fn open(inst: &Instance, node: &Node<Svc>) -> anyhow::Result<Self> {
+        Ok(ControllerPorts {
+            state: publisher(inst, node, topic::STATE)?,
+            state_event: notifier(inst, node, topic::STATE_EVENT)?,
+            control: subscriber(inst, node, topic::CONTROL)?,
+            control_event: listener(inst, node, topic::CONTROL_EVENT)?,
+        })
+    }
+}

@@ -1,0 +1,205 @@
+//! `cbfd up`: cleans what dead nodes left, starts the controller and the plant as
+//! child processes (re-executing this binary), reaps them, restarts a controller
+//! that dies, forwards Ctrl-C/SIGTERM, and leaves nothing of its instance behind.
+
+use crate::services::{ControllerPorts, Instance};
+use crate::signals;
+use crate::wire::*;
+use anyhow::Context;
+use std::io::Read;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+/// The supervisor's client id for its readiness probe.
+const PROBE_CLIENT: u64 = 2;
+
+pub struct UpOptions {
+    pub instance: Instance,
+    /// Arguments shared by both children (`--config F --instance I`).
+    pub common_args: Vec<String>,
+    pub controller_args: Vec<String>,
+    pub plant_args: Vec<String>,
+    /// Extra children (e.g. `record`), started after the plant, stopped at the end.
+    pub extra_children: Vec<Vec<String>>,
+    /// The plant runs a fixed number of episodes and exits.
+    pub finite: bool,
+    /// How long the controller may take to answer its first probe.
+    pub ready_timeout: Duration,
+}
+
+/// What `up` observed.
+pub struct UpReport {
+    pub plant_output: String,
+    pub plant_status: Option<ExitStatus>,
+    pub controller_restarts: u32,
+    pub stale_nodes_cleaned: usize,
+}
+
+fn spawn(args: &[String], capture_stdout: bool) -> anyhow::Result<Child> {
+    let exe = std::env::current_exe().context("locating the cbfd binary")?;
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null()).stderr(Stdio::inherit());
+    cmd.stdout(if capture_stdout {
+        Stdio::piped()
+    } else {
+        Stdio::inherit()
+    });
+    cmd.spawn()
+        .with_context(|| format!("starting `cbfd {}`", args.join(" ")))
+}
+
+/// Asks the controller for a control until it answers: then it is serving.
+fn wait_ready(
+    inst: &Instance,
+    scenario_n: usize,
+    timeout: Duration,
+    child: &mut Child,
+) -> anyhow::Result<()> {
+    let node = inst.node("supervisor")?;
+    let ports = ControllerPorts::open(inst, &node)?;
+    let start = Instant::now();
+    let mut seq = 0;
+    let x = vec![0.0; scenario_n];
+    while start.elapsed() < timeout {
+        if signals::stop_requested() {
+            return Ok(());
+        }
+        if let Some(st) = child.try_wait()? {
+            anyhow::bail!("the controller exited before serving ({st})");
+        }
+        seq += 1;
+        crate::services::send(&ports.state, StateMsg::new(PROBE_CLIENT, seq, 0, &x))?;
+        let _ = ports.state_event.notify();
+        let until = Instant::now() + Duration::from_millis(50);
+        while Instant::now() < until {
+            while let Ok(Some(r)) = ports.control.receive() {
+                if r.client == PROBE_CLIENT {
+                    return Ok(());
+                }
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+    anyhow::bail!("the controller did not answer within {timeout:?}")
+}
+
+fn terminate(children: &mut [&mut Child], grace: Duration) {
+    for c in children.iter() {
+        // SAFETY: kill(2) on the id of a child we started and have not reaped.
+        unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+    }
+    let start = Instant::now();
+    loop {
+        let mut alive = false;
+        for c in children.iter_mut() {
+            if matches!(c.try_wait(), Ok(None)) {
+                alive = true;
+            }
+        }
+        if !alive {
+            return;
+        }
+        if start.elapsed() >= grace {
+            for c in children.iter_mut() {
+                if matches!(c.try_wait(), Ok(None)) {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+            }
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Runs the supervisor until the plant finishes (finite runs) or a signal arrives.
+pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
+    signals::install();
+    let inst = &opts.instance;
+    let stale = inst.remove_stale_resources();
+    if stale > 0 {
+        eprintln!("[up] removed the resources of {stale} dead iceoryx2 node(s)");
+    }
+    let controller_cmd: Vec<String> = ["controller".to_string()]
+        .into_iter()
+        .chain(opts.common_args.iter().cloned())
+        .chain(opts.controller_args.iter().cloned())
+        .collect();
+    let plant_cmd: Vec<String> = ["plant".to_string()]
+        .into_iter()
+        .chain(opts.common_args.iter().cloned())
+        .chain(opts.plant_args.iter().cloned())
+        .collect();
+    let mut controller = spawn(&controller_cmd, false)?;
+    eprintln!("[up] controller started (pid {})", controller.id());
+    if let Err(e) = wait_ready(inst, state_dim, opts.ready_timeout, &mut controller) {
+        terminate(&mut [&mut controller], Duration::from_millis(500));
+        inst.remove_stale_resources();
+        inst.remove_domain_if_unused();
+        return Err(e);
+    }
+    let mut plant = spawn(&plant_cmd, true)?;
+    eprintln!("[up] plant started (pid {})", plant.id());
+    let mut plant_stdout = plant.stdout.take();
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        if let Some(out) = plant_stdout.as_mut() {
+            let _ = out.read_to_string(&mut s);
+        }
+        s
+    });
+    let mut extras: Vec<Child> = Vec::new();
+    for args in &opts.extra_children {
+        let c = spawn(args, false)?;
+        eprintln!("[up] {} started (pid {})", args[0], c.id());
+        extras.push(c);
+    }
+    let mut restarts = 0u32;
+    let mut plant_status = None;
+    let mut last_restart = Instant::now() - Duration::from_secs(10);
+    loop {
+        if signals::stop_requested() {
+            break;
+        }
+        if let Some(st) = plant.try_wait()? {
+            plant_status = Some(st);
+            break;
+        }
+        if let Some(st) = controller.try_wait()? {
+            // Its node died without cleaning up: clean, then start a new one.
+            inst.remove_stale_resources();
+            restarts += 1;
+            eprintln!("[up] controller exited ({st}); restarting (#{restarts})");
+            // Back off when it keeps dying at once (bad weights, bad config).
+            let since = last_restart.elapsed();
+            if since < Duration::from_millis(500) {
+                std::thread::sleep(Duration::from_millis(500) - since);
+            }
+            last_restart = Instant::now();
+            controller = spawn(&controller_cmd, false)?;
+            eprintln!("[up] controller started (pid {})", controller.id());
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    {
+        let mut all: Vec<&mut Child> = vec![&mut plant, &mut controller];
+        all.extend(extras.iter_mut());
+        terminate(&mut all, Duration::from_millis(800));
+    }
+    if plant_status.is_none() {
+        plant_status = plant.try_wait().ok().flatten();
+    }
+    let plant_output = reader.join().unwrap_or_default();
+    let cleaned = inst.remove_stale_resources();
+    if cleaned > 0 {
+        eprintln!("[up] removed the resources of {cleaned} node(s) that did not exit cleanly");
+    }
+    inst.remove_domain_if_unused();
+    let _ = opts.finite;
+    Ok(UpReport {
+        plant_output,
+        plant_status,
+        controller_restarts: restarts,
+        stale_nodes_cleaned: stale,
+    })
+}

@@ -1,0 +1,361 @@
+//! Every message that crosses a process boundary, in one place. Plain `#[repr(C)]`
+//! structs of numbers and fixed arrays, so iceoryx2 can hand them over by shared
+//! memory with no serialization. Every message carries a sequence number and a
+//! timestamp (`CLOCK_MONOTONIC`, ns, comparable across processes on one machine).
+
+use cbfd_core::limits::*;
+use cbfd_core::qp::QpStatus;
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Nanoseconds of `CLOCK_MONOTONIC`.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Plant (or any client) -> controller: "what is u at this state?"
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("cbfd::StateMsg")]
+pub struct StateMsg {
+    /// Identifies the sender; echoed in the reply so each client keeps its own.
+    pub client: u64,
+    pub seq: u64,
+    pub episode: u64,
+    pub stamp_ns: u64,
+    pub n: u32,
+    pub _pad: u32,
+    pub x: [f64; MAX_STATES],
+}
+
+impl StateMsg {
+    pub fn new(client: u64, seq: u64, episode: u64, x: &[f64]) -> Self {
+        let mut m = StateMsg {
+            client,
+            seq,
+            episode,
+            stamp_ns: now_ns(),
+            n: x.len().min(MAX_STATES) as u32,
+            _pad: 0,
+            x: [0.0; MAX_STATES],
+        };
+        let n = m.n as usize;
+        m.x[..n].copy_from_slice(&x[..n]);
+        m
+    }
+}
+
+/// Why the controller refused a request (0 = it did not).
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ReplyError {
+    None = 0,
+    /// Wrong dimension.
+    BadDimension = 1,
+    /// NaN or infinite entries.
+    NotFinite = 2,
+    /// Finite but outside the controller's accepted range.
+    OutOfRange = 3,
+    /// The episode is not the plant's current one.
+    UnknownEpisode = 4,
+    /// A sequence number at or below one already answered.
+    StaleSequence = 5,
+    /// The policy produced a non-finite control.
+    PolicyFailed = 6,
+}
+
+impl ReplyError {
+    pub fn from_code(c: u32) -> ReplyError {
+        match c {
+            0 => ReplyError::None,
+            1 => ReplyError::BadDimension,
+            2 => ReplyError::NotFinite,
+            3 => ReplyError::OutOfRange,
+            4 => ReplyError::UnknownEpisode,
+            5 => ReplyError::StaleSequence,
+            _ => ReplyError::PolicyFailed,
+        }
+    }
+}
+
+/// The policy that produced a control, on the wire.
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PolicyCode {
+    Qp = 1,
+    Exact = 2,
+    NominalQp = 3,
+    Nn = 4,
+    Shielded = 5,
+    Mix = 6,
+    /// The plant's fallback (no reply in time).
+    Fallback = 7,
+}
+
+impl PolicyCode {
+    pub fn parse(s: &str) -> Option<PolicyCode> {
+        Some(match s {
+            "qp" => PolicyCode::Qp,
+            "exact" => PolicyCode::Exact,
+            "nominal-qp" => PolicyCode::NominalQp,
+            "nn" => PolicyCode::Nn,
+            "shielded" => PolicyCode::Shielded,
+            "mix" => PolicyCode::Mix,
+            _ => return None,
+        })
+    }
+    pub fn from_code(c: u32) -> Option<PolicyCode> {
+        Some(match c {
+            1 => PolicyCode::Qp,
+            2 => PolicyCode::Exact,
+            3 => PolicyCode::NominalQp,
+            4 => PolicyCode::Nn,
+            5 => PolicyCode::Shielded,
+            6 => PolicyCode::Mix,
+            7 => PolicyCode::Fallback,
+            _ => return None,
+        })
+    }
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            PolicyCode::Qp => "qp",
+            PolicyCode::Exact => "exact",
+            PolicyCode::NominalQp => "nominal-qp",
+            PolicyCode::Nn => "nn",
+            PolicyCode::Shielded => "shielded",
+            PolicyCode::Mix => "mix",
+            PolicyCode::Fallback => "fallback",
+        }
+    }
+}
+
+pub fn status_code(s: QpStatus) -> u32 {
+    match s {
+        QpStatus::Solved => 0,
+        QpStatus::Relaxed => 1,
+        QpStatus::Infeasible => 2,
+    }
+}
+
+pub fn status_from_code(c: u32) -> QpStatus {
+    match c {
+        0 => QpStatus::Solved,
+        1 => QpStatus::Relaxed,
+        _ => QpStatus::Infeasible,
+    }
+}
+
+/// Controller -> client: the control for one `StateMsg`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("cbfd::ControlMsg")]
+pub struct ControlMsg {
+    pub client: u64,
+    pub seq: u64,
+    pub episode: u64,
+    /// The request's stamp, echoed: the client's round trip is `now - state_stamp_ns`.
+    pub state_stamp_ns: u64,
+    pub stamp_ns: u64,
+    pub compute_ns: u64,
+    /// A [`ReplyError`] code; `u` is meaningless unless 0.
+    pub error: u32,
+    /// A [`PolicyCode`].
+    pub policy: u32,
+    /// The QP status code (0 solved, 1 relaxed, 2 infeasible).
+    pub status: u32,
+    pub intervened: u32,
+    pub has_expert: u32,
+    pub m: u32,
+    pub u: [f64; MAX_INPUTS],
+    /// The expert's control at the same state, when the policy computed it (mix).
+    pub expert_u: [f64; MAX_INPUTS],
+}
+
+/// Why a step's flags are set.
+pub mod flags {
+    pub const DEADLINE_MISS: u32 = 1;
+    pub const RELAXED: u32 = 2;
+    pub const INFEASIBLE: u32 = 4;
+    pub const INTERVENED: u32 = 8;
+    pub const REFUSED: u32 = 16;
+}
+
+/// How an episode ended, on the wire (0 = still running).
+pub fn end_code(e: Option<cbfd_core::simulate::EpisodeEnd>) -> u32 {
+    use cbfd_core::simulate::EpisodeEnd::*;
+    match e {
+        None => 0,
+        Some(Goal) => 1,
+        Some(Collision) => 2,
+        Some(Horizon) => 3,
+    }
+}
+
+pub fn end_from_code(c: u32) -> Option<cbfd_core::simulate::EpisodeEnd> {
+    use cbfd_core::simulate::EpisodeEnd::*;
+    match c {
+        1 => Some(Goal),
+        2 => Some(Collision),
+        3 => Some(Horizon),
+        _ => None,
+    }
+}
+
+/// Plant -> anyone: one step as it happened. Never waited on by the plant.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("cbfd::TelemetryMsg")]
+pub struct TelemetryMsg {
+    pub seq: u64,
+    pub episode: u64,
+    pub step: u64,
+    pub stamp_ns: u64,
+    pub compute_ns: u64,
+    pub round_trip_ns: u64,
+    pub lateness_ns: i64,
+    pub t: f64,
+    pub h_min: f64,
+    pub n: u32,
+    pub m: u32,
+    pub l: u32,
+    pub nb: u32,
+    pub policy: u32,
+    pub flags: u32,
+    pub has_expert: u32,
+    /// [`end_code`] after this step.
+    pub end: u32,
+    /// The state before the step.
+    pub x: [f64; MAX_STATES],
+    pub u: [f64; MAX_INPUTS],
+    pub expert_u: [f64; MAX_INPUTS],
+    pub w: [f64; MAX_DISTURBANCES],
+    pub h: [f64; MAX_BARRIERS],
+}
+
+/// What a plant command asks.
+pub mod plant_command {
+    /// Start episode `episode` from `x0` (or a sampled state when `has_x0 == 0`).
+    pub const RESET: u32 = 1;
+    /// Stop the plant process.
+    pub const SHUTDOWN: u32 = 2;
+}
+
+/// Disturbance selection on the wire.
+pub mod disturbance_code {
+    pub const NONE: u32 = 0;
+    pub const CONSTANT: u32 = 1;
+    pub const RANDOM: u32 = 2;
+    pub const WORST: u32 = 3;
+    /// The plant's command-line default.
+    pub const DEFAULT: u32 = 99;
+}
+
+/// Client -> plant.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("cbfd::PlantCommand")]
+pub struct PlantCommand {
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub kind: u32,
+    pub has_x0: u32,
+    pub episode: u64,
+    pub seed: u64,
+    pub disturbance: u32,
+    pub _pad: u32,
+    pub constant_w: [f64; MAX_DISTURBANCES],
+    pub x0: [f64; MAX_STATES],
+}
+
+/// Plant -> anyone: an episode started (so the controller knows it) or ended.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("cbfd::EpisodeMsg")]
+pub struct EpisodeMsg {
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub episode: u64,
+    /// 0 = started, else [`end_code`].
+    pub end: u32,
+    pub _pad: u32,
+    pub steps: u64,
+    pub deadline_misses: u64,
+    pub relaxed_steps: u64,
+    pub infeasible_steps: u64,
+    pub refused_steps: u64,
+    pub time: f64,
+    pub min_h: f64,
+}
+
+/// What a controller command asks.
+pub mod controller_command {
+    /// Switch policy (and, for nn/shielded/mix, load weights from `path`).
+    pub const SET_POLICY: u32 = 1;
+    pub const SHUTDOWN: u32 = 2;
+}
+
+/// Longest weights path on the wire.
+pub const MAX_PATH: usize = 512;
+
+/// Client -> controller: change the policy or weights while running.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("cbfd::ControllerCommand")]
+pub struct ControllerCommand {
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub kind: u32,
+    pub policy: u32,
+    /// DAgger's beta for `mix`.
+    pub beta: f64,
+    pub path_len: u32,
+    pub _pad: u32,
+    pub path: [u8; MAX_PATH],
+}
+
+impl ControllerCommand {
+    pub fn set_policy(seq: u64, policy: PolicyCode, beta: f64, path: Option<&str>) -> Self {
+        let mut c = ControllerCommand {
+            seq,
+            stamp_ns: now_ns(),
+            kind: controller_command::SET_POLICY,
+            policy: policy as u32,
+            beta,
+            path_len: 0,
+            _pad: 0,
+            path: [0; MAX_PATH],
+        };
+        if let Some(p) = path {
+            let b = p.as_bytes();
+            let k = b.len().min(MAX_PATH);
+            c.path[..k].copy_from_slice(&b[..k]);
+            c.path_len = k as u32;
+        }
+        c
+    }
+    pub fn path(&self) -> Option<String> {
+        let k = (self.path_len as usize).min(MAX_PATH);
+        (k > 0).then(|| String::from_utf8_lossy(&self.path[..k]).into_owned())
+    }
+}
+
+/// Controller -> anyone: the outcome of a command (so a client knows a swap took).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("cbfd::ControllerStatus")]
+pub struct ControllerStatus {
+    pub seq: u64,
+    pub stamp_ns: u64,
+    /// The command's seq this answers.
+    pub command_seq: u64,
+    pub ok: u32,
+    pub policy: u32,
+    pub message_len: u32,
+    pub _pad: u32,
+    pub message: [u8; 256],
+}
