@@ -54,6 +54,9 @@ enum Command {
         /// Plant rate override in Hz.
         #[arg(long)]
         rate: Option<f64>,
+        /// SCHED_FIFO (priority 50) and mlockall in plant and controller; fails soft.
+        #[arg(long)]
+        rt: bool,
         #[arg(long)]
         json: bool,
         /// Extra plant options, e.g. --plant-arg=--trace --plant-arg=FILE.
@@ -236,6 +239,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             disturbance,
             spin,
             rate,
+            rt,
             json,
             plant_args,
         } => {
@@ -264,6 +268,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if spin {
                 controller_args.push("--spin".into());
                 plant.push("--spin".into());
+            }
+            if rt {
+                for args in [&mut controller_args, &mut plant] {
+                    args.extend(["--fifo".to_string(), "50".into(), "--mlock".into()]);
+                }
             }
             plant.extend(plant_args);
             let report = cbfd_daemon::supervisor::run(

@@ -127,6 +127,8 @@ pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<(
         while let Ok(Some(ep)) = episodes.receive() {
             if ep.end == 0 {
                 current_episode = Some(ep.episode);
+            } else if current_episode == Some(ep.episode) {
+                current_episode = None;
             }
         }
         let mut answered = false;

@@ -18,6 +18,7 @@ use cbfd_core::simulate::{
 };
 use cbfd_core::Scenario;
 use hdrhistogram::Histogram;
+use iceoryx2::port::update_connections::UpdateConnections;
 use std::io::Write;
 use std::sync::Arc;
 use std::time::Duration;
@@ -74,6 +75,8 @@ struct Ports {
 /// What the plant measured over its life.
 pub struct PlantStats {
     pub lateness: Histogram<u64>,
+    /// State sent -> control received, as the plant sees it.
+    pub round_trip: Histogram<u64>,
     pub deadline_misses: u64,
     pub refused: u64,
     pub steps: u64,
@@ -99,8 +102,22 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
         episodes: services::publisher(inst, &node, topic::EPISODES)?,
         commands: services::subscriber(inst, &node, topic::PLANT_COMMAND)?,
     };
-    let sc = &*opts.scenario;
-    let dt = opts.rate_hz.map_or(sc.dt, |r| 1.0 / r);
+    // A rate override changes the integration step too (same horizon in seconds).
+    let scenario = match opts.rate_hz {
+        Some(r) => {
+            let mut s = (*opts.scenario).clone();
+            let horizon_s = s.horizon as f64 * s.dt;
+            s.dt = 1.0 / r;
+            s.horizon = (horizon_s / s.dt).round().max(1.0) as usize;
+            Arc::new(s)
+        }
+        None => opts.scenario.clone(),
+    };
+    let sc = &*scenario;
+    let dt = sc.dt;
+    // Sleep precisely: the default 50 us timer slack is a 50 us late wake-up.
+    // SAFETY: prctl on this thread with a plain integer argument.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
     let mut trace = match &opts.trace {
         Some(p) => {
             let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
@@ -114,7 +131,8 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
         None => None,
     };
     let mut stats = PlantStats {
-        lateness: Histogram::new(3)?,
+        lateness: Histogram::new_with_bounds(1, 60_000_000_000, 3)?,
+        round_trip: Histogram::new_with_bounds(1, 60_000_000_000, 3)?,
         deadline_misses: 0,
         refused: 0,
         steps: 0,
@@ -134,6 +152,7 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
     );
     let mut ctx = Ctx {
         opts: &opts,
+        scenario: &scenario,
         ports: &ports,
         dt,
         seq: &mut seq,
@@ -226,6 +245,15 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
         v["deadline_misses"] = extras.iter().map(|e| e.misses).sum::<u64>().into();
         v["refused_steps"] = extras.iter().map(|e| e.refused).sum::<u64>().into();
         v["clock"] = format!("{:?}", opts.clock).to_lowercase().into();
+        let rt = &stats.round_trip;
+        if !rt.is_empty() {
+            v["round_trip_us"] = serde_json::json!({
+                "p50": rt.value_at_quantile(0.5) as f64 / 1e3,
+                "p99": rt.value_at_quantile(0.99) as f64 / 1e3,
+                "max": rt.max() as f64 / 1e3,
+                "n": rt.len(),
+            });
+        }
         if opts.clock == Clock::Realtime && !lat.is_empty() {
             v["lateness_us"] = serde_json::json!({
                 "p50": lat.value_at_quantile(0.5) as f64 / 1e3,
@@ -239,6 +267,7 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
 
 struct Ctx<'a> {
     opts: &'a PlantOptions,
+    scenario: &'a Scenario,
     ports: &'a Ports,
     dt: f64,
     seq: &'a mut u64,
@@ -253,7 +282,7 @@ impl Ctx<'_> {
         x0: &[f64],
         disturbance: Disturbance,
     ) -> anyhow::Result<(EpisodeSummary, EpisodeExtra)> {
-        let sc = &*self.opts.scenario;
+        let sc = self.scenario;
         let (n, m, l) = (sc.system.n(), sc.system.m(), sc.system.l());
         let mut stepper = Stepper::new(sc, disturbance, x0);
         *self.seq += 1;
@@ -300,6 +329,11 @@ impl Ctx<'_> {
                 now_ns() + self.opts.lockstep_timeout.as_nanos() as u64
             };
             tick += 1;
+            if tick % 16 == 1 {
+                // Hands the episode history to subscribers that joined since (a
+                // restarted controller learns the running episode from it).
+                let _ = self.ports.episodes.update_connections();
+            }
             *self.seq += 1;
             let seq = *self.seq;
             let x: Vec<f64> = stepper.state().to_vec();
@@ -324,6 +358,7 @@ impl Ctx<'_> {
                     control.intervened = r.intervened != 0;
                     compute_ns = r.compute_ns;
                     round_trip_ns = now_ns().saturating_sub(r.state_stamp_ns);
+                    self.stats.round_trip.saturating_record(round_trip_ns);
                     if r.has_expert != 0 {
                         expert = Some(r.expert_u);
                     }
@@ -427,8 +462,11 @@ impl Ctx<'_> {
         Ok((summary, EpisodeExtra { misses, refused }))
     }
 
-    /// The reply to `seq`, or `None` once the deadline has passed.
+    /// The reply to `seq`, or `None` once the deadline has passed. Event-driven, it
+    /// polls for a short while first: a reply within that window costs no wake-up.
     fn await_reply(&self, seq: u64, deadline_ns: u64) -> Option<ControlMsg> {
+        const POLL_FIRST_NS: u64 = 30_000;
+        let poll_until = now_ns() + POLL_FIRST_NS;
         loop {
             while let Ok(Some(sample)) = self.ports.control.receive() {
                 let r = *sample;
@@ -440,7 +478,7 @@ impl Ctx<'_> {
             if now >= deadline_ns || signals::stop_requested() {
                 return None;
             }
-            if self.opts.spin {
+            if self.opts.spin || now < poll_until {
                 std::hint::spin_loop();
             } else {
                 let left = Duration::from_nanos(deadline_ns - now);
@@ -479,7 +517,7 @@ fn episode_msg(
 
 /// Sleeps until `due` (monotonic ns): the kernel for all but the last 50 us, then a spin.
 fn sleep_until(due: u64) {
-    const SPIN_NS: u64 = 50_000;
+    const SPIN_NS: u64 = 100_000;
     let now = now_ns();
     if due > now + SPIN_NS {
         std::thread::sleep(Duration::from_nanos(due - now - SPIN_NS));

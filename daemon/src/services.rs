@@ -147,7 +147,7 @@ fn pubsub<T: Debug + ZeroCopySend + 'static>(
         // A slow or absent subscriber loses its oldest samples; it never blocks a publisher.
         .enable_safe_overflow(true)
         .subscriber_max_buffer_size(buffer)
-        .history_size(0)
+        .history_size(history_of(topic))
         .max_publishers(8)
         .max_subscribers(16)
         .max_nodes(32)
@@ -197,8 +197,18 @@ pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
     pubsub::<T>(inst, node, topic, buffer)?
         .subscriber_builder()
         .buffer_size(buffer)
+        .history_request(history_of(topic))
         .create()
         .map_err(|e| anyhow!("subscriber on `{topic}`: {e:?}"))
+}
+
+/// Late joiners (a restarted controller) replay the last episode announcements.
+fn history_of(topic: &str) -> usize {
+    if topic == topic::EPISODES {
+        4
+    } else {
+        0
+    }
 }
 
 fn buffer_of(topic: &str) -> usize {

@@ -1,0 +1,355 @@
+//! The daemon as real processes over real iceoryx2 services.
+
+mod common;
+
+use cbfd_daemon::services::{self, topic, ControllerPorts};
+use cbfd_daemon::wire::*;
+use common::*;
+use serde_json::Value;
+use std::time::{Duration, Instant};
+
+fn up_args<'a>(d: &'a Domain, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = vec![
+        "up",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+    ];
+    v.extend_from_slice(extra);
+    v
+}
+
+#[test]
+fn lockstep_episode_through_two_processes_equals_simulate() {
+    let d = Domain::new("lock");
+    let dir = std::env::temp_dir().join(format!("cbfd-{}", d.prefix));
+    std::fs::create_dir_all(&dir).unwrap();
+    let plant_trace = dir.join("plant.csv");
+    let sim_trace = dir.join("sim.csv");
+    let pt = format!("--plant-arg={}", plant_trace.display());
+    let args = up_args(
+        &d,
+        &[
+            "--policy",
+            "exact",
+            "--clock",
+            "lockstep",
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--disturbance",
+            "random",
+            "--json",
+            "--plant-arg=--trace",
+            &pt,
+        ],
+    );
+    let (code, out, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["episodes"], 2);
+    assert_eq!(v["deadline_misses"], 0, "{err}");
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "simulate",
+        "--config",
+        "config/water_vehicle.toml",
+        "--policy",
+        "exact",
+        "--disturbance",
+        "random",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--trace",
+        sim_trace.to_str().unwrap(),
+    ]))
+    .finish(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{err}");
+    let a = std::fs::read_to_string(&plant_trace).unwrap();
+    let b = std::fs::read_to_string(&sim_trace).unwrap();
+    assert!(a.lines().count() > 500);
+    for (i, (la, lb)) in a.lines().zip(b.lines()).enumerate() {
+        assert_eq!(la, lb, "step {i} differs");
+    }
+    assert_eq!(a.lines().count(), b.lines().count());
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
+fn killed_controller_is_restarted_and_the_plant_keeps_stepping() {
+    let d = Domain::new("kill");
+    // Lockstep runs ~1000 steps per episode as fast as the round trip allows: enough
+    // episodes that the kill lands mid-run.
+    let args = up_args(
+        &d,
+        &[
+            "--policy",
+            "exact",
+            "--clock",
+            "lockstep",
+            "--episodes",
+            "60",
+            "--seed",
+            "3",
+            "--json",
+        ],
+    );
+    let mut up = Proc::spawn(d.command(&args));
+    let line = up
+        .wait_for_line("controller started", Duration::from_secs(20))
+        .expect("controller start line");
+    let controller = pid_in(&line);
+    up.wait_for_line("plant started", Duration::from_secs(20))
+        .expect("plant start");
+    std::thread::sleep(Duration::from_millis(200));
+    // SAFETY: kill(2) on the controller of the supervisor this test started.
+    unsafe { libc::kill(controller, libc::SIGKILL) };
+    let restarted = up
+        .wait_for_line("restarting", Duration::from_secs(10))
+        .expect("a restart");
+    assert!(restarted.contains("#1"));
+    let (code, out, err) = up.finish(Duration::from_secs(180));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).expect(&err);
+    assert_eq!(v["controller_restarts"], 1, "{v}");
+    let misses = v["deadline_misses"].as_u64().unwrap();
+    assert!(misses >= 1, "the gap was not noticed: {v}");
+    // Control resumed: the misses are the gap, not the rest of the run.
+    assert!(misses < 200, "{v}");
+    assert_eq!(v["episodes"], 60);
+    assert_eq!(v["collisions"], 0, "{v}");
+    assert!(!alive(controller));
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
+fn ctrl_c_stops_every_process_within_a_second_and_leaves_nothing() {
+    let d = Domain::new("sigint");
+    let mut up = Proc::spawn(d.command(&up_args(&d, &["--policy", "exact"])));
+    let c = pid_in(
+        &up.wait_for_line("controller started", Duration::from_secs(20))
+            .unwrap(),
+    );
+    let p = pid_in(
+        &up.wait_for_line("plant started", Duration::from_secs(20))
+            .unwrap(),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        !d.leftovers().is_empty(),
+        "a running instance should have files"
+    );
+    let t0 = Instant::now();
+    up.signal(libc::SIGINT);
+    let (code, _, err) = up.finish(Duration::from_secs(5));
+    let took = t0.elapsed();
+    assert_eq!(code, Some(0), "{err}");
+    assert!(took < Duration::from_secs(1), "took {took:?}");
+    assert!(!alive(c) && !alive(p));
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
+fn two_instances_side_by_side_do_not_see_each_other() {
+    // Same iceoryx2 domain, two instance names, different policies and seeds.
+    let d = Domain::new("pair");
+    let other = format!("{}b", d.instance);
+    let run = |instance: &str, policy: &str, seed: &str| {
+        Proc::spawn(d.command(&[
+            "up",
+            "--config",
+            "config/water_vehicle.toml",
+            "--instance",
+            instance,
+            "--policy",
+            policy,
+            "--clock",
+            "lockstep",
+            "--episodes",
+            "2",
+            "--seed",
+            seed,
+            "--json",
+        ]))
+    };
+    let a = run(&d.instance, "exact", "21");
+    let b = run(&other, "nominal-qp", "22");
+    let (ca, oa, ea) = a.finish(Duration::from_secs(180));
+    let (cb, ob, eb) = b.finish(Duration::from_secs(180));
+    assert_eq!(ca, Some(0), "{ea}");
+    assert_eq!(cb, Some(0), "{eb}");
+    let va: Value = serde_json::from_str(&oa).unwrap();
+    let vb: Value = serde_json::from_str(&ob).unwrap();
+    for (v, policy, seed) in [(&va, "exact", "21"), (&vb, "nominal-qp", "22")] {
+        assert_eq!(v["deadline_misses"], 0, "{v}");
+        assert_eq!(v["refused_steps"], 0, "{v}");
+        // Each equals the in-process run of its own policy and seed: no cross-talk.
+        let (code, out, err) = Proc::spawn(d.command(&[
+            "simulate",
+            "--config",
+            "config/water_vehicle.toml",
+            "--policy",
+            policy,
+            "--disturbance",
+            "random",
+            "--episodes",
+            "2",
+            "--seed",
+            seed,
+            "--json",
+        ]))
+        .finish(Duration::from_secs(60));
+        assert_eq!(code, Some(0), "{err}");
+        let s: Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(v["steps"], s["steps"], "{policy}");
+        assert_eq!(v["min_h"], s["min_h"], "{policy}");
+    }
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
+fn bad_requests_get_error_replies_and_the_controller_keeps_serving() {
+    let d = Domain::new("bad");
+    let mut ctl = Proc::spawn(d.command(&[
+        "controller",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+        "--policy",
+        "exact",
+    ]));
+    ctl.wait_for_line("event-driven", Duration::from_secs(20))
+        .expect("controller up");
+    let inst = d.instance();
+    let node = inst.node("test-client").unwrap();
+    let ports = ControllerPorts::open(&inst, &node).unwrap();
+    let client = 77;
+    let mut seq = 10;
+    let ask = |x: &[f64], episode: u64, seq: u64| -> ControlMsg {
+        let mut m = StateMsg::new(client, seq, episode, x);
+        if x.len() == 99 {
+            m.n = 9; // a dimension no scenario here has
+        }
+        services::send(&ports.state, m).unwrap();
+        ports.state_event.notify().unwrap();
+        let end = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < end {
+            while let Ok(Some(r)) = ports.control.receive() {
+                if r.client == client && r.seq == seq {
+                    return *r;
+                }
+            }
+            let _ = ports
+                .control_event
+                .timed_wait(|_| {}, Duration::from_millis(10));
+        }
+        panic!("no reply to seq {seq}");
+    };
+    let good = [8.5, 8.0, 0.3];
+    let cases: Vec<(Vec<f64>, u64, ReplyError)> = vec![
+        (vec![8.5, f64::NAN, 0.3], 0, ReplyError::NotFinite),
+        (vec![8.5, f64::INFINITY, 0.3], 0, ReplyError::NotFinite),
+        (vec![8.5, 8.0], 0, ReplyError::BadDimension),
+        (vec![0.0; 99], 0, ReplyError::BadDimension),
+        (vec![8.5, 1e9, 0.3], 0, ReplyError::OutOfRange),
+        (good.to_vec(), 12345, ReplyError::UnknownEpisode),
+    ];
+    for (x, ep, want) in cases {
+        seq += 1;
+        let r = ask(&x, ep, seq);
+        assert_eq!(ReplyError::from_code(r.error), want, "{x:?}");
+    }
+    seq += 1;
+    let r = ask(&good, 0, seq);
+    assert_eq!(r.error, 0);
+    assert!(r.u[0].is_finite());
+    // A replayed (stale) sequence number is refused.
+    let r = ask(&good, 0, seq);
+    assert_eq!(ReplyError::from_code(r.error), ReplyError::StaleSequence);
+    // And it still serves.
+    let r = ask(&good, 0, seq + 1);
+    assert_eq!(r.error, 0);
+    // The expert's answer equals the in-process expert's.
+    let sc = std::sync::Arc::new(
+        cbfd_core::Scenario::from_file(std::path::Path::new(&config("water_vehicle.toml")))
+            .unwrap(),
+    );
+    let mut p = cbfd_core::policy::expert("exact", sc).unwrap();
+    let mut u = [0.0];
+    cbfd_core::policy::Policy::control(&mut p, &good, &mut u);
+    assert_eq!(r.u[0], u[0]);
+    drop(ports);
+    drop(node);
+    ctl.signal(libc::SIGTERM);
+    let (code, _, err) = ctl.finish(Duration::from_secs(5));
+    assert_eq!(code, Some(0), "{err}");
+    inst.remove_domain_if_unused();
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+    let _ = topic::STATE;
+}
+
+#[test]
+fn a_controller_policy_swap_takes_effect_and_a_bad_one_is_refused() {
+    let d = Domain::new("swap");
+    let mut ctl = Proc::spawn(d.command(&[
+        "controller",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+        "--policy",
+        "exact",
+    ]));
+    ctl.wait_for_line("event-driven", Duration::from_secs(20))
+        .expect("controller up");
+    let inst = d.instance();
+    let node = inst.node("test-swap").unwrap();
+    let cmd: services::Pub<ControllerCommand> =
+        services::publisher(&inst, &node, topic::CONTROLLER_COMMAND).unwrap();
+    let status: services::Sub<ControllerStatus> =
+        services::subscriber(&inst, &node, topic::CONTROLLER_STATUS).unwrap();
+    let ports = ControllerPorts::open(&inst, &node).unwrap();
+    let await_status = |seq: u64| -> ControllerStatus {
+        let end = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < end {
+            // The controller wakes on the state event; poke it.
+            let _ = ports.state_event.notify();
+            if let Ok(Some(s)) = status.receive() {
+                if s.command_seq == seq {
+                    return *s;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        panic!("no status for command {seq}");
+    };
+    services::send(
+        &cmd,
+        ControllerCommand::set_policy(1, PolicyCode::NominalQp, 1.0, None),
+    )
+    .unwrap();
+    let s = await_status(1);
+    assert_eq!(s.ok, 1);
+    assert_eq!(s.policy, PolicyCode::NominalQp as u32);
+    // NN without weights: refused, the previous policy stays.
+    services::send(
+        &cmd,
+        ControllerCommand::set_policy(2, PolicyCode::Nn, 1.0, None),
+    )
+    .unwrap();
+    let s = await_status(2);
+    assert_eq!(s.ok, 0);
+    assert_eq!(s.policy, PolicyCode::NominalQp as u32);
+    drop((cmd, status, ports));
+    drop(node);
+    ctl.signal(libc::SIGTERM);
+    let (code, _, err) = ctl.finish(Duration::from_secs(5));
+    assert_eq!(code, Some(0), "{err}");
+    inst.remove_domain_if_unused();
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
