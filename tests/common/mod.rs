@@ -200,7 +200,7 @@ pub fn pid_in(line: &str) -> i32 {
 pub fn alive(pid: i32) -> bool {
     // A zombie counts as gone: it runs no code and holds no files.
     match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(s) => !s.split_whitespace().nth(2).is_some_and(|st| st == "Z"),
+        Ok(s) => s.split_whitespace().nth(2).is_none_or(|st| st != "Z"),
         Err(_) => false,
     }
 }
