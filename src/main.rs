@@ -113,6 +113,47 @@ enum Command {
         #[command(flatten)]
         rt: RtArgs,
     },
+    /// Algorithm 1 of the paper: trains the NN to imitate the expert with DAgger.
+    Dagger {
+        #[arg(long)]
+        config: PathBuf,
+        /// The run folder (weights per iteration, dataset, table, best.safetensors).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Continue the stopped run in this folder.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Parallel in-process rollouts instead of the daemon.
+        #[arg(long)]
+        inproc: bool,
+        #[arg(long, default_value = "cbfd")]
+        instance: String,
+        /// Override the scenario's iteration count N.
+        #[arg(long)]
+        iterations: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Latency bench: compute cost per policy and round trips over iceoryx2.
+    Bench {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Comma-separated policies.
+        #[arg(long, default_value = "qp,exact,nn,shielded", value_delimiter = ',')]
+        policies: Vec<String>,
+        #[arg(long, default_value_t = 20000)]
+        samples: usize,
+        /// Compute only, no controller processes.
+        #[arg(long)]
+        no_round_trip: bool,
+        /// Folder for bench.json, bench.md and bench.png.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// The robust HOCBF constraint terms at one state, as JSON.
     Eval {
         #[arg(long)]
@@ -128,9 +169,12 @@ enum Command {
     Simulate {
         #[arg(long)]
         config: PathBuf,
-        /// qp, exact or nominal-qp; repeat for several.
+        /// qp, exact, nominal-qp, nn or shielded; repeat for several.
         #[arg(long, required = true)]
         policy: Vec<String>,
+        /// The trained network (for nn and shielded).
+        #[arg(long)]
+        weights: Option<PathBuf>,
         /// none, constant:<w>, random or worst; repeat for several.
         #[arg(long, default_value = "none", allow_hyphen_values = true)]
         disturbance: Vec<String>,
@@ -389,6 +433,66 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 &cbfd_daemon::policies::build,
             )?;
         }
+        Command::Dagger {
+            config,
+            out,
+            resume,
+            inproc,
+            instance,
+            iterations,
+            json,
+        } => {
+            let (dir, resuming) = match (out, resume) {
+                (_, Some(r)) => (r, true),
+                (Some(o), None) => (o, false),
+                (None, None) => {
+                    anyhow::bail!("argument `--out DIR` (or `--resume DIR`) is required")
+                }
+            };
+            let t0 = std::time::Instant::now();
+            let reports = cbfd_clients::dagger::run(&cbfd_clients::dagger::DaggerOptions {
+                config,
+                out: dir.clone(),
+                inproc,
+                resume: resuming,
+                instance,
+                iterations,
+                quiet: json,
+            })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&reports)?);
+            } else {
+                print!("{}", cbfd_clients::dagger::table(&reports));
+                println!(
+                    "best network: {} ({:.1} s)",
+                    dir.join("best.safetensors").display(),
+                    t0.elapsed().as_secs_f64()
+                );
+            }
+        }
+        Command::Bench {
+            config,
+            weights,
+            policies,
+            samples,
+            no_round_trip,
+            out,
+            json,
+        } => {
+            let (report, text) = cbfd_clients::bench::run(&cbfd_clients::bench::BenchOptions {
+                config,
+                weights,
+                policies,
+                samples,
+                round_trip: !no_round_trip,
+                out,
+            })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{text}");
+            }
+        }
         Command::Eval { config, state, w } => {
             let sc = load(&config)?;
             let v = cbfd_clients::eval::eval(&sc, &state.0, w.as_ref().map(|w| w.0.as_slice()))?;
@@ -402,8 +506,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             json,
             trace,
+            weights,
         } => {
             let sc = load(&config)?;
+            let weights = match &weights {
+                Some(w) => Some(cbfd_clients::weights::load(w, &sc)?),
+                None => None,
+            };
             if episodes == 0 {
                 anyhow::bail!("argument `--episodes`: must be >= 1");
             }
@@ -429,7 +538,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let mut out = Vec::new();
             for p in &policy {
                 for d in &specs {
-                    out.push(cbfd_clients::simulate::run(&sc, p, d, episodes, seed)?);
+                    out.push(cbfd_clients::simulate::run(
+                        &sc,
+                        p,
+                        weights.as_ref(),
+                        d,
+                        episodes,
+                        seed,
+                    )?);
                 }
             }
             if json {

@@ -40,7 +40,14 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         for policy in ["exact", "nominal-qp"] {
             for d in ["none", "constant:0.1", "constant:-0.1", "random", "worst"] {
                 let spec: DisturbanceSpec = d.parse()?;
-                rows.push(simulate::run(&sc, policy, &spec, opts.episodes, sc.seed)?);
+                rows.push(simulate::run(
+                    &sc,
+                    policy,
+                    None,
+                    &spec,
+                    opts.episodes,
+                    sc.seed,
+                )?);
             }
         }
         report += &format!("## {label}\n\n{}\n", simulate::table(&rows));

@@ -1,8 +1,12 @@
 //! The clients of cbfd: in-process tools over the math library (`eval`,
 //! `simulate`) and the clients of the running daemon.
 
+pub mod bench;
+pub mod dagger;
 pub mod demo;
 pub mod eval;
 pub mod files;
+pub mod plots;
 pub mod simulate;
 pub mod table;
+pub mod weights;

@@ -2,23 +2,24 @@
 
 use crate::table::markdown;
 use cbfd_core::disturbance::DisturbanceSpec;
-use cbfd_core::policy::{ExpertKind, ExpertPolicy};
+use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::policy::ExpertPolicy;
 use cbfd_core::simulate::{simulate, Summary};
 use cbfd_core::Scenario;
 use std::sync::Arc;
 
-/// Runs the Monte-Carlo for a named policy.
+/// Runs the Monte-Carlo for a named policy (`nn`, `shielded` need `weights`).
 pub fn run(
     scenario: &Arc<Scenario>,
     policy: &str,
+    weights: Option<&Arc<Mlp>>,
     disturbance: &DisturbanceSpec,
     episodes: usize,
     seed: u64,
 ) -> anyhow::Result<Summary> {
-    let kind: ExpertKind = policy.parse()?;
     Ok(simulate(
         scenario,
-        || ExpertPolicy::new(scenario.clone(), kind),
+        || build_policy(policy, scenario.clone(), weights.cloned(), 1.0),
         policy,
         disturbance,
         episodes,
@@ -39,7 +40,7 @@ pub fn trace(
     use cbfd_core::simulate::{episode_seed, run_episode, trace_header, trace_line};
     let sys = &scenario.system;
     let (n, m, l) = (sys.n(), sys.m(), sys.l());
-    let mut p = ExpertPolicy::new(scenario.clone(), policy.parse()?)?;
+    let mut p: ExpertPolicy = cbfd_core::policy::expert(policy, scenario.clone())?;
     let mut out = trace_header(n, m, l);
     out.push('\n');
     for (i, x0) in scenario
@@ -75,6 +76,7 @@ pub fn table(summaries: &[Summary]) -> String {
                 format!("{:.4}", s.min_h),
                 s.relaxed_steps.to_string(),
                 s.infeasible_steps.to_string(),
+                s.interventions.to_string(),
                 fmt_opt(s.mean_time_to_goal),
             ]
         })
@@ -90,6 +92,7 @@ pub fn table(summaries: &[Summary]) -> String {
             "min h",
             "relaxed steps",
             "infeasible steps",
+            "interventions",
             "mean time to goal [s]",
         ],
         &rows,

@@ -26,6 +26,7 @@
 
 use crate::error::{Error, Result};
 use crate::limits::*;
+use crate::qp::Constraint;
 use crate::system::{BoxSet, System, SystemAt};
 use num_dual::DualNum;
 
@@ -149,6 +150,108 @@ impl Barrier {
     /// The robust row at `x` with every derivative from automatic differentiation.
     pub fn row_autodiff(&self, sys: &System, x: &[f64]) -> RobustRow {
         RobustRow::new(self, sys, &sys.at_autodiff(x), &self.at_autodiff(x))
+    }
+
+    /// The row as a constraint `a . u >= b` on `u`: robust (`b = -Psi - P(x, w_opt)`)
+    /// or nominal (`b = -Psi`). The real-time path: for circles the derivatives are
+    /// closed form over the circle's own states, with nothing built that is not
+    /// needed; other shapes go through [`RobustRow`]. Tests hold both equal.
+    pub fn constraint(&self, sys: &System, at: &SystemAt, x: &[f64], robust: bool) -> Constraint {
+        let Shape::Circle {
+            states,
+            center,
+            radius_sq,
+        } = &self.shape
+        else {
+            let row = self.row(sys, at, x);
+            let p = if robust {
+                row.worst_case(&sys.w_box).1
+            } else {
+                0.0
+            };
+            return Constraint {
+                a: row.lg_lf_h,
+                b: -row.psi_x - p,
+            };
+        };
+        let (n, m, l) = (sys.n(), sys.m(), sys.l());
+        let mm = &sys.disturbance_matrix;
+        // h = sum_s d_s^2 - r, grad h = 2 d on the circle's states, hess h = 2 there.
+        let mut h = -radius_sq;
+        let mut lf_h = 0.0;
+        let mut lm_h = [0.0; MAX_DISTURBANCES];
+        let mut lg_h = [0.0; MAX_INPUTS];
+        let mut d = [0.0; MAX_STATES];
+        for (s, c) in states.iter().zip(center) {
+            let ds = x[*s] - c;
+            d[*s] = ds;
+            h += ds * ds;
+            lf_h += 2.0 * ds * at.f[*s];
+            for k in 0..l {
+                lm_h[k] += 2.0 * ds * mm[*s][k];
+            }
+            for j in 0..m {
+                lg_h[j] += 2.0 * ds * at.g[*s][j];
+            }
+        }
+        let k1 = self.gains[0];
+        let mut c = Constraint::default();
+        let mut p_lin = [0.0; MAX_DISTURBANCES];
+        let mut p_quad = [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES];
+        let psi_x;
+        if self.relative_degree == 1 {
+            c.a = lg_h;
+            psi_x = lf_h + k1 * h;
+            p_lin = lm_h;
+        } else {
+            let k2 = self.gains[1];
+            // grad(Lf h)_i = (H f)_i + sum_s Jf[s][i] grad_s
+            let mut g_lf = [0.0; MAX_STATES];
+            for i in 0..n {
+                let mut v = 0.0;
+                for s in states {
+                    v += 2.0 * d[*s] * at.jf[*s][i];
+                }
+                g_lf[i] = v;
+            }
+            for s in states {
+                g_lf[*s] += 2.0 * at.f[*s];
+            }
+            for j in 0..m {
+                c.a[j] = (0..n).map(|i| g_lf[i] * at.g[i][j]).sum::<f64>() + k1 * lg_h[j];
+            }
+            let lf2_h: f64 = (0..n).map(|i| g_lf[i] * at.f[i]).sum();
+            psi_x = lf2_h + (k1 + k2) * lf_h + k1 * k2 * h;
+            for k in 0..l {
+                let mut v = (k1 + k2) * lm_h[k];
+                for i in 0..n {
+                    v += g_lf[i] * mm[i][k];
+                }
+                for s in states {
+                    v += 2.0 * at.f[*s] * mm[*s][k];
+                    for q in 0..l {
+                        p_quad[k][q] += 2.0 * mm[*s][k] * mm[*s][q];
+                    }
+                }
+                p_lin[k] = v;
+            }
+        }
+        let p = if !robust || l == 0 {
+            0.0
+        } else if l == 1 {
+            let (lo, hi) = (sys.w_box.lower[0], sys.w_box.upper[0]);
+            let (b1, q) = (p_lin[0], p_quad[0][0]);
+            let at_w = |w: f64| b1 * w + q * w * w;
+            if q > 0.0 {
+                at_w((-b1 / (2.0 * q)).clamp(lo, hi))
+            } else {
+                at_w(lo).min(at_w(hi))
+            }
+        } else {
+            minimize_box_quadratic(&p_lin, &p_quad, &sys.w_box).1
+        };
+        c.b = -psi_x - p;
+        c
     }
 
     /// Refuses a barrier whose relative degree is not the configured one, or whose

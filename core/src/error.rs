@@ -12,6 +12,9 @@ pub enum Error {
     /// A barrier is not usable as configured (relative degree, u-w coupling).
     #[error("barrier `{name}`: {message}")]
     Barrier { name: String, message: String },
+    /// Training the network failed.
+    #[error("training: {0}")]
+    Training(String),
     /// An argument (state, w, policy, disturbance) is malformed.
     #[error("argument `{arg}`: {message}")]
     Argument { arg: String, message: String },

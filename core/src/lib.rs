@@ -10,15 +10,18 @@
 //! - [`simulate`]: the one stepper used by `cbfd simulate` and the plant.
 
 pub mod barrier;
+pub mod dagger;
 pub mod disturbance;
 pub mod error;
 pub mod limits;
+pub mod nn;
 pub mod policy;
 pub mod qp;
 pub mod reference;
 pub mod scenario;
 pub mod simulate;
 pub mod system;
+pub mod train;
 
 pub use error::{Error, Result};
 pub use scenario::Scenario;

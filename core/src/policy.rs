@@ -27,6 +27,15 @@ pub trait Policy: Send {
     }
 }
 
+impl<P: Policy + ?Sized> Policy for Box<P> {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        (**self).control(x, u)
+    }
+    fn expert_label(&self) -> Option<[f64; crate::limits::MAX_INPUTS]> {
+        (**self).expert_label()
+    }
+}
+
 /// Builds an expert policy by its command-line name.
 pub fn expert(name: &str, scenario: Arc<Scenario>) -> Result<ExpertPolicy> {
     ExpertPolicy::new(scenario, name.parse()?)

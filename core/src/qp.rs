@@ -71,14 +71,7 @@ impl RowSet {
             rows: [Constraint::default(); MAX_BARRIERS],
         };
         for (c, barrier) in set.rows.iter_mut().zip(&scenario.barriers) {
-            let row = barrier.row(sys, &at, x);
-            let p = if robust {
-                row.worst_case(&sys.w_box).1
-            } else {
-                0.0
-            };
-            c.a = row.lg_lf_h;
-            c.b = -row.psi_x - p;
+            *c = barrier.constraint(sys, &at, x, robust);
         }
         set
     }

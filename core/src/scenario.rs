@@ -46,6 +46,8 @@ pub struct DaggerConfig {
     pub horizon_s: Option<f64>,
     /// Keep one visited state in this many (1 = all).
     pub subsample: usize,
+    /// The disturbance of the training rollouts (the paper trains on w = 0).
+    pub disturbance: String,
     pub seed: u64,
 }
 
@@ -58,6 +60,7 @@ impl Default for DaggerConfig {
             validation_states: 50,
             horizon_s: None,
             subsample: 2,
+            disturbance: "none".into(),
             seed: 11,
         }
     }
@@ -70,12 +73,17 @@ pub struct NnConfig {
     pub hidden: Vec<usize>,
     /// `relu` or `tanh`.
     pub activation: String,
+    /// `huber` (robust to the expert's rare huge controls) or `mse`.
+    pub loss: String,
     pub epochs: usize,
     pub batch_size: usize,
     pub learning_rate: f64,
     pub weight_decay: f64,
     /// Epochs without validation improvement before training stops.
     pub patience: usize,
+    /// Samples drawn per epoch (at most the training set): bounds the cost of an
+    /// epoch as DAgger's dataset grows.
+    pub samples_per_epoch: usize,
     pub seed: u64,
 }
 
@@ -84,11 +92,13 @@ impl Default for NnConfig {
         NnConfig {
             hidden: vec![32, 32],
             activation: "relu".into(),
+            loss: "huber".into(),
             epochs: 60,
             batch_size: 256,
             learning_rate: 3e-3,
             weight_decay: 1e-4,
             patience: 8,
+            samples_per_epoch: 32768,
             seed: 3,
         }
     }
@@ -588,6 +598,12 @@ impl Scenario {
         if dagger.subsample == 0 {
             return Err(Error::invalid("dagger.subsample", "must be >= 1"));
         }
+        if let Err(e) = dagger
+            .disturbance
+            .parse::<crate::disturbance::DisturbanceSpec>()
+        {
+            return Err(Error::invalid("dagger.disturbance", e.to_string()));
+        }
         if let Some(h) = dagger.horizon_s {
             positive("dagger.horizon_s", h)?;
         }
@@ -604,8 +620,14 @@ impl Scenario {
                 format!("unknown activation `{}` (relu, tanh)", nn.activation),
             ));
         }
+        if !["huber", "mse"].contains(&nn.loss.as_str()) {
+            return Err(Error::invalid(
+                "nn.loss",
+                format!("unknown loss `{}` (huber, mse)", nn.loss),
+            ));
+        }
         positive("nn.learning_rate", nn.learning_rate)?;
-        if nn.batch_size == 0 || nn.epochs == 0 {
+        if nn.batch_size == 0 || nn.epochs == 0 || nn.samples_per_epoch == 0 {
             return Err(Error::invalid(
                 "nn.batch_size",
                 "batch_size and epochs must be >= 1",

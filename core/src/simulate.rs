@@ -29,6 +29,8 @@ pub struct StepRecord {
     pub w: [f64; MAX_DISTURBANCES],
     pub h_min: f64,
     pub control: Control,
+    /// The expert's control at `x`, when the policy computed it (DAgger's label).
+    pub label: Option<[f64; MAX_INPUTS]>,
 }
 
 /// Steps one episode of the disturbed system: `w` from the generator, RK4 at `dt`,
@@ -153,6 +155,7 @@ pub fn run_episode(
         interventions += control.intervened as usize;
         let (h_min, _) = scenario.min_h(stepper.state());
         let (step, t) = (stepper.step_index(), stepper.time());
+        let label = policy.expert_label();
         let (w, _) = stepper.advance(&u[..m], None);
         on_step(&StepRecord {
             step,
@@ -162,6 +165,7 @@ pub fn run_episode(
             w,
             h_min,
             control,
+            label,
         });
     }
     EpisodeSummary {

@@ -176,6 +176,16 @@ impl System {
             jf: [[0.0; MAX_STATES]; MAX_STATES],
             g: [[0.0; MAX_INPUTS]; MAX_STATES],
         };
+        if let Dynamics::Unicycle { speed } = self.dynamics {
+            // One sin_cos for f and df/dx.
+            let (s, c) = x[2].sin_cos();
+            at.f[0] = speed * c;
+            at.f[1] = speed * s;
+            at.jf[0][2] = -speed * s;
+            at.jf[1][2] = speed * c;
+            at.g[2][0] = 1.0;
+            return at;
+        }
         self.dynamics.drift(x, &mut at.f[..n]);
         self.dynamics.drift_jacobian(x, &mut at.jf);
         let mut g = [0.0; MAX_STATES * MAX_INPUTS];

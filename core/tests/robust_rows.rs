@@ -252,3 +252,42 @@ fn u_w_coupling_is_detected() {
     let coupled = RobustRow::new(&sc.barriers[0], &sc.system, &sc.system.at(&x), &b);
     assert!(coupled.coupling > 0.5);
 }
+
+/// The real-time constraint path equals the rows assembled from autodiff derivatives.
+#[test]
+fn fast_constraints_equal_the_autodiff_rows() {
+    for name in ["water_vehicle.toml", "double_integrator.toml"] {
+        let sc = scenario(name);
+        let n = sc.system.n();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(8);
+        for _ in 0..500 {
+            let x: Vec<f64> = (0..n).map(|_| rng.random_range(-6.0..10.0)).collect();
+            let at = sc.system.at(&x);
+            let at_auto = sc.system.at_autodiff(&x);
+            for i in 0..n {
+                assert!(close(at.f[i], at_auto.f[i], 1e-14));
+                for k in 0..n {
+                    assert!(close(at.jf[i][k], at_auto.jf[i][k], 1e-14));
+                }
+            }
+            for b in &sc.barriers {
+                let row = b.row_autodiff(&sc.system, &x);
+                for robust in [true, false] {
+                    let c = b.constraint(&sc.system, &at, &x, robust);
+                    let p = if robust {
+                        row.worst_case(&sc.system.w_box).1
+                    } else {
+                        0.0
+                    };
+                    assert!(close(c.a[0], row.lg_lf_h[0], 1e-12), "{name}");
+                    assert!(
+                        close(c.b, -row.psi_x - p, 1e-12),
+                        "{name}: {} vs {}",
+                        c.b,
+                        -row.psi_x - p
+                    );
+                }
+            }
+        }
+    }
+}

@@ -431,6 +431,7 @@ impl Ctx<'_> {
                     w,
                     h_min,
                     control,
+                    label: expert,
                 };
                 rec.x[..n].copy_from_slice(&x);
                 writeln!(tr, "{}", trace_line(episode, &rec, n, m, l))?;

@@ -1,25 +1,29 @@
-//! Building a controller's policy by name: the experts now; the NN policies load
-//! their weights file here (the only I/O they need).
+//! Building a controller's policy by name. The NN policies read their weights file
+//! here (the only I/O they need); every check is `cbfd_core::nn`'s.
 
-use cbfd_core::policy::{self, Policy};
+use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::policy::Policy;
 use cbfd_core::Scenario;
 use std::sync::Arc;
 
-/// The factory the controller uses at start and on every swap command.
+/// The factory the controller uses at start and on every swap command. A file that
+/// is unreadable, corrupt, truncated or of another scenario is refused; the caller
+/// keeps its previous policy.
 pub fn build(
     name: &str,
     scenario: Arc<Scenario>,
     weights: Option<&str>,
-    _beta: f64,
+    beta: f64,
 ) -> anyhow::Result<Box<dyn Policy>> {
-    match name {
-        "qp" | "exact" | "nominal-qp" => Ok(Box::new(policy::expert(name, scenario)?)),
-        "nn" | "shielded" | "mix" => match weights {
-            None => anyhow::bail!("policy `{name}` needs trained weights (--weights FILE): no weights given"),
-            Some(w) => anyhow::bail!("policy `{name}`: cannot load `{w}`: NN policies are not available in this build"),
-        },
-        _ => anyhow::bail!(
-            "argument `--policy`: unknown policy `{name}` (qp, exact, nominal-qp, nn, shielded, mix)"
-        ),
-    }
+    let mlp = match weights {
+        Some(path) => {
+            let bytes =
+                std::fs::read(path).map_err(|e| anyhow::anyhow!("weights `{path}`: {e}"))?;
+            let mlp = Mlp::from_safetensors(&bytes)
+                .map_err(|e| anyhow::anyhow!("weights `{path}`: {e}"))?;
+            Some(Arc::new(mlp))
+        }
+        None => None,
+    };
+    Ok(build_policy(name, scenario, mlp, beta)?)
 }

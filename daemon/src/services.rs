@@ -15,6 +15,9 @@ use std::fmt::Debug;
 pub type Svc = ipc::Service;
 pub type Pub<T> = Publisher<Svc, T, ()>;
 pub type Sub<T> = Subscriber<Svc, T, ()>;
+pub type IpcNode = Node<Svc>;
+pub type IpcNotifier = Notifier<Svc>;
+pub type IpcListener = Listener<Svc>;
 
 /// Environment variable that sets iceoryx2's `global.prefix` (tests give each run its own).
 pub const PREFIX_ENV: &str = "CBFD_IOX_PREFIX";

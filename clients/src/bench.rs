@@ -1,0 +1,339 @@
+//! `cbfd bench`: what each policy costs, measured side by side in one run.
+//!
+//! - compute: the policy called in this process (constraint build included), one
+//!   timed call per state;
+//! - round trip: this process as the client of a real controller process over
+//!   iceoryx2, spinning and event-driven.
+//!
+//! States come from closed-loop expert trajectories and from X0. Percentiles come
+//! from HDR histograms; the timer's own cost is measured and reported.
+
+use crate::files::write_atomic;
+use crate::table::markdown;
+use anyhow::Context;
+use cbfd_core::disturbance::Disturbance;
+use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::policy::{ExpertKind, ExpertPolicy};
+use cbfd_core::simulate::{episode_seed, run_episode};
+use cbfd_core::Scenario;
+use cbfd_daemon::services::{self, ControllerPorts, Instance};
+use cbfd_daemon::wire::*;
+use hdrhistogram::Histogram;
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+pub struct BenchOptions {
+    pub config: PathBuf,
+    pub weights: Option<PathBuf>,
+    pub policies: Vec<String>,
+    pub samples: usize,
+    pub round_trip: bool,
+    pub out: Option<PathBuf>,
+}
+
+/// Percentiles of one distribution, in ns.
+pub fn percentiles(h: &Histogram<u64>) -> Value {
+    json!({
+        "p50": h.value_at_quantile(0.50),
+        "p90": h.value_at_quantile(0.90),
+        "p99": h.value_at_quantile(0.99),
+        "p999": h.value_at_quantile(0.999),
+        "max": h.max(),
+        "n": h.len(),
+    })
+}
+
+fn histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("static bounds")
+}
+
+/// States from closed-loop expert rollouts (under `random`) and uniform X0 draws.
+pub fn bench_states(sc: &Arc<Scenario>, count: usize, seed: u64) -> anyhow::Result<Vec<Vec<f64>>> {
+    let n = sc.system.n();
+    let mut states = sc.sample_initial_states(count / 2, seed);
+    let mut expert = ExpertPolicy::new(
+        sc.clone(),
+        if sc.system.m() == 1 {
+            ExpertKind::Exact
+        } else {
+            ExpertKind::Qp
+        },
+    )?;
+    let mut i = 0;
+    while states.len() < count {
+        let x0 = sc
+            .sample_initial_states(1, seed ^ (i as u64 + 77))
+            .remove(0);
+        let d = Disturbance::new(&"random".parse()?, &sc.system.w_box, episode_seed(seed, i))?;
+        let mut k = 0;
+        let want = count - states.len();
+        let mut traj = Vec::new();
+        run_episode(sc, &mut expert, d, &x0, |r| {
+            if k % 7 == 0 && traj.len() < want {
+                traj.push(r.x[..n].to_vec());
+            }
+            k += 1;
+        });
+        states.extend(traj);
+        i += 1;
+    }
+    Ok(states)
+}
+
+fn machine() -> Value {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_default();
+    json!({
+        "cpu": cpu,
+        "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+        "kernel": std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default().trim(),
+    })
+}
+
+/// The compute-only distribution of one policy over `states`, `passes` times each.
+pub fn compute(
+    sc: &Arc<Scenario>,
+    name: &str,
+    mlp: Option<&Arc<Mlp>>,
+    states: &[Vec<f64>],
+    passes: usize,
+) -> anyhow::Result<(Histogram<u64>, Vec<u64>)> {
+    let m = sc.system.m();
+    let mut p = build_policy(name, sc.clone(), mlp.cloned(), 1.0)?;
+    let mut u = [0.0; cbfd_core::limits::MAX_INPUTS];
+    // Warm-up: caches, branch predictors, lazy allocations.
+    for x in states.iter().take(200) {
+        p.control(x, &mut u[..m]);
+    }
+    let mut h = histogram();
+    let mut raw = Vec::with_capacity(states.len() * passes);
+    for _ in 0..passes {
+        for x in states {
+            let t0 = now_ns();
+            p.control(std::hint::black_box(x), &mut u[..m]);
+            let dt = now_ns() - t0;
+            std::hint::black_box(&u);
+            h.saturating_record(dt.max(1));
+            raw.push(dt);
+        }
+    }
+    Ok((h, raw))
+}
+
+/// The cost of the timer itself (two back-to-back reads).
+pub fn timer_overhead() -> u64 {
+    let mut h = histogram();
+    for _ in 0..20_000 {
+        let a = now_ns();
+        let b = now_ns();
+        h.saturating_record((b - a).max(1));
+    }
+    h.value_at_quantile(0.5)
+}
+
+/// Round trips through a controller process started here (and stopped by its pid).
+fn round_trip(
+    config: &Path,
+    policy: &str,
+    weights: Option<&Path>,
+    spin: bool,
+    states: &[Vec<f64>],
+) -> anyhow::Result<(Histogram<u64>, Vec<u64>)> {
+    let name = format!(
+        "bench{}{}",
+        std::process::id(),
+        if spin { "s" } else { "e" }
+    );
+    let inst = Instance::new(&name)?;
+    let mut cmd = Command::new(std::env::current_exe()?);
+    cmd.args(["controller", "--config"]).arg(config).args([
+        "--instance",
+        &name,
+        "--policy",
+        policy,
+    ]);
+    if let Some(w) = weights {
+        cmd.arg("--weights").arg(w);
+    }
+    if spin {
+        cmd.arg("--spin");
+    }
+    let mut child = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .context("starting a controller for the round-trip bench")?;
+    let result = (|| -> anyhow::Result<(Histogram<u64>, Vec<u64>)> {
+        let node = inst.node("bench")?;
+        let ports = ControllerPorts::open(&inst, &node)?;
+        let client = 3;
+        let mut seq = 0;
+        let mut ask = |x: &[f64], timeout: Duration| -> Option<u64> {
+            seq += 1;
+            let msg = StateMsg::new(client, seq, 0, x);
+            let sent = msg.stamp_ns;
+            services::send(&ports.state, msg).ok()?;
+            let _ = ports.state_event.notify();
+            let end = Instant::now() + timeout;
+            let poll_until = now_ns() + 30_000;
+            loop {
+                while let Ok(Some(r)) = ports.control.receive() {
+                    if r.client == client && r.seq == seq {
+                        return Some(now_ns() - sent);
+                    }
+                }
+                if Instant::now() > end {
+                    return None;
+                }
+                if spin || now_ns() < poll_until {
+                    std::hint::spin_loop();
+                } else {
+                    let _ = ports
+                        .control_event
+                        .timed_wait(|_| {}, Duration::from_millis(5));
+                }
+            }
+        };
+        // Ready when it answers.
+        let t0 = Instant::now();
+        while ask(&states[0], Duration::from_millis(50)).is_none() {
+            if t0.elapsed() > Duration::from_secs(15) {
+                anyhow::bail!("the bench controller did not answer");
+            }
+        }
+        for x in states.iter().take(200) {
+            ask(x, Duration::from_secs(1));
+        }
+        let mut h = histogram();
+        let mut raw = Vec::new();
+        for x in states {
+            if let Some(dt) = ask(x, Duration::from_secs(1)) {
+                h.saturating_record(dt.max(1));
+                raw.push(dt);
+            }
+        }
+        Ok((h, raw))
+    })();
+    // SAFETY: kill(2) on the controller this function started.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let _ = child.wait();
+    inst.remove_stale_resources();
+    result
+}
+
+/// Runs the bench; returns the JSON report and the text table.
+pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
+    let sc = Arc::new(Scenario::from_file(&opts.config)?);
+    let mlp = match &opts.weights {
+        Some(w) => Some(crate::weights::load(w, &sc)?),
+        None => None,
+    };
+    let states = bench_states(&sc, opts.samples.max(10), 42)?;
+    let passes = 1;
+    let overhead = timer_overhead();
+    let mut compute_json = serde_json::Map::new();
+    let mut rt_json = serde_json::Map::new();
+    let mut rows = Vec::new();
+    let mut cdf = Vec::new();
+    let mut p50 = std::collections::HashMap::new();
+    for p in &opts.policies {
+        if matches!(p.as_str(), "nn" | "shielded") && mlp.is_none() {
+            eprintln!("[bench] {p}: skipped (no --weights)");
+            continue;
+        }
+        let (h, raw) = compute(&sc, p, mlp.as_ref(), &states, passes)?;
+        p50.insert(p.clone(), h.value_at_quantile(0.5));
+        rows.push(row(&format!("{p} (compute)"), &h));
+        compute_json.insert(p.clone(), percentiles(&h));
+        cdf.push((format!("{p} compute"), raw));
+    }
+    if opts.round_trip {
+        let rt_states: Vec<Vec<f64>> = states
+            .iter()
+            .take(opts.samples.clamp(10, 20_000))
+            .cloned()
+            .collect();
+        for p in &opts.policies {
+            if matches!(p.as_str(), "nn" | "shielded") && mlp.is_none() {
+                continue;
+            }
+            for spin in [true, false] {
+                let mode = if spin { "spin" } else { "event" };
+                let (h, raw) =
+                    round_trip(&opts.config, p, opts.weights.as_deref(), spin, &rt_states)?;
+                rows.push(row(&format!("{p}/{mode} (round trip)"), &h));
+                rt_json.insert(format!("{p}/{mode}"), percentiles(&h));
+                cdf.push((format!("{p} round trip {mode}"), raw));
+            }
+        }
+    }
+    let ratio = |a: &str, b: &str| -> Value {
+        match (p50.get(a), p50.get(b)) {
+            (Some(x), Some(y)) if *y > 0 => json!(*x as f64 / *y as f64),
+            _ => Value::Null,
+        }
+    };
+    let nn_macs = mlp.as_ref().map(|m| m.macs());
+    let report = json!({
+        "machine": machine(),
+        "states": states.len(),
+        "timer_overhead_ns": overhead,
+        "compute_ns": compute_json,
+        "round_trip_ns": rt_json,
+        "ratios_p50": {
+            "qp_over_nn": ratio("qp", "nn"),
+            "nn_over_exact": ratio("nn", "exact"),
+            "qp_over_exact": ratio("qp", "exact"),
+        },
+        "nn_multiply_adds": nn_macs,
+    });
+    let mut text = markdown(
+        &["measurement", "p50 [ns]", "p90", "p99", "p99.9", "max", "n"],
+        &rows,
+    );
+    text += &format!(
+        "\ntimer overhead (included above) {overhead} ns; ratios of p50: qp/nn {}, nn/exact {}, qp/exact {}\n",
+        fmt_ratio(&report["ratios_p50"]["qp_over_nn"]),
+        fmt_ratio(&report["ratios_p50"]["nn_over_exact"]),
+        fmt_ratio(&report["ratios_p50"]["qp_over_exact"]),
+    );
+    if let Some(dir) = &opts.out {
+        write_atomic(
+            &dir.join("bench.json"),
+            serde_json::to_string_pretty(&report)?.as_bytes(),
+        )?;
+        write_atomic(&dir.join("bench.md"), text.as_bytes())?;
+        crate::plots::latency_cdf(
+            &dir.join("bench.png"),
+            "cbfd: policy cost, compute and round trip",
+            &cdf,
+        )?;
+    }
+    Ok((report, text))
+}
+
+fn fmt_ratio(v: &Value) -> String {
+    v.as_f64().map_or("-".into(), |r| format!("{r:.1}x"))
+}
+
+fn row(name: &str, h: &Histogram<u64>) -> Vec<String> {
+    vec![
+        name.to_string(),
+        h.value_at_quantile(0.5).to_string(),
+        h.value_at_quantile(0.9).to_string(),
+        h.value_at_quantile(0.99).to_string(),
+        h.value_at_quantile(0.999).to_string(),
+        h.max().to_string(),
+        h.len().to_string(),
+    ]
+}

@@ -1,0 +1,429 @@
+//! `cbfd dagger`: Algorithm 1 as a client. By default it drives the daemon (a
+//! lockstep `cbfd up` under the instance, started here when none runs): the
+//! controller runs the `mix` policy with beta and the weights pushed for each
+//! iteration, and the expert's labels come back in telemetry. `--inproc` runs the
+//! same algorithm on parallel in-process rollouts.
+
+use crate::files::write_atomic;
+use crate::table::markdown;
+use crate::weights;
+use anyhow::Context;
+use cbfd_core::dagger::{self, DaggerState, Env, InProcessEnv, IterationReport, Observer};
+use cbfd_core::disturbance::DisturbanceSpec;
+use cbfd_core::limits::*;
+use cbfd_core::nn::Mlp;
+use cbfd_core::train::Dataset;
+use cbfd_core::Scenario;
+use cbfd_daemon::services::{self, topic, Instance, Pub, Sub};
+use cbfd_daemon::wire::*;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+pub struct DaggerOptions {
+    pub config: PathBuf,
+    pub out: PathBuf,
+    pub inproc: bool,
+    pub resume: bool,
+    pub instance: String,
+    /// Override of the scenario's iteration count.
+    pub iterations: Option<usize>,
+    pub quiet: bool,
+}
+
+/// Files of a run folder.
+pub fn iteration_path(dir: &Path, network: usize) -> PathBuf {
+    dir.join(format!("pi_hat_{network:02}.safetensors"))
+}
+
+struct FileObserver {
+    dir: PathBuf,
+    bar: ProgressBar,
+    started: Instant,
+}
+
+impl Observer for FileObserver {
+    fn on_network(&mut self, state: &DaggerState, mlp: &Mlp) -> cbfd_core::Result<()> {
+        let io = |e: anyhow::Error| cbfd_core::Error::Training(format!("{e:#}"));
+        let r = state.reports.last().expect("a report per network");
+        weights::save(&iteration_path(&self.dir, r.network), mlp).map_err(io)?;
+        write_atomic(
+            &self.dir.join("dataset.safetensors"),
+            &state.dataset.to_safetensors()?,
+        )
+        .map_err(io)?;
+        write_atomic(
+            &self.dir.join("iterations.json"),
+            serde_json::to_string_pretty(&state.reports)
+                .unwrap_or_default()
+                .as_bytes(),
+        )
+        .map_err(io)?;
+        write_atomic(
+            &self.dir.join("iterations.md"),
+            table(&state.reports).as_bytes(),
+        )
+        .map_err(io)?;
+        if let Some(b) = dagger::best(&state.reports) {
+            let best = &state.reports[b];
+            let src = iteration_path(&self.dir, best.network);
+            let bytes = std::fs::read(&src).map_err(|e| io(e.into()))?;
+            write_atomic(&self.dir.join("best.safetensors"), &bytes).map_err(io)?;
+        }
+        self.bar.inc(1);
+        self.bar.println(format!(
+            "pi^_{:<2} beta {:.4}  D {:>7}  val loss {:.2e}  reached {}/{}  collisions {}  rmse {:.4}  ({:.1} s)",
+            r.network,
+            r.beta,
+            r.dataset_size,
+            r.val_loss,
+            r.validation.reached,
+            r.validation.episodes,
+            r.validation.collisions,
+            r.validation.imitation_rmse,
+            self.started.elapsed().as_secs_f64()
+        ));
+        Ok(())
+    }
+    fn on_stage(&mut self, message: &str) {
+        self.bar.set_message(message.to_string());
+    }
+    fn on_epoch(&mut self, epoch: usize, train: f64, val: f64) {
+        self.bar
+            .set_message(format!("epoch {epoch}: train {train:.3e} val {val:.3e}"));
+    }
+}
+
+/// The per-iteration table.
+pub fn table(reports: &[IterationReport]) -> String {
+    let best = dagger::best(reports);
+    let rows: Vec<Vec<String>> = reports
+        .iter()
+        .enumerate()
+        .map(|(k, r)| {
+            vec![
+                format!(
+                    "{}{}",
+                    r.network,
+                    if Some(k) == best { " (best)" } else { "" }
+                ),
+                format!("{:.4}", r.beta),
+                r.dataset_size.to_string(),
+                r.epochs.to_string(),
+                format!("{:.3e}", r.val_loss),
+                format!("{}/{}", r.validation.reached, r.validation.episodes),
+                r.validation.collisions.to_string(),
+                format!("{:.4}", r.validation.min_h),
+                format!("{:.4}", r.validation.imitation_rmse),
+                format!("{:.1}", r.wall_s),
+            ]
+        })
+        .collect();
+    markdown(
+        &[
+            "pi^_i",
+            "beta of its data",
+            "|D|",
+            "epochs",
+            "val loss",
+            "reached",
+            "collisions",
+            "min h",
+            "imitation RMSE",
+            "wall [s]",
+        ],
+        &rows,
+    )
+}
+
+/// Runs (or resumes) DAgger; returns the final reports.
+pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
+    let mut sc = Scenario::from_file(&opts.config)?;
+    if let Some(n) = opts.iterations {
+        if n == 0 {
+            anyhow::bail!("argument `--iterations`: must be >= 1");
+        }
+        sc.dagger.iterations = n;
+    }
+    let sc = Arc::new(sc);
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("creating {}", opts.out.display()))?;
+    let resume = if opts.resume {
+        Some(load_state(&opts.out, &sc)?)
+    } else {
+        None
+    };
+    let done = resume.as_ref().map_or(0, |s| s.reports.len());
+    let total = sc.dagger.iterations as u64 + 1;
+    let bar = if opts.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} networks  {elapsed}  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_position(done as u64);
+    let mut obs = FileObserver {
+        dir: opts.out.clone(),
+        bar: bar.clone(),
+        started: Instant::now(),
+    };
+    let state = if opts.inproc {
+        let mut env = InProcessEnv::new(sc.clone())?;
+        dagger::run(&sc, &mut env, resume, &mut obs)?
+    } else {
+        let mut env = DaemonEnv::connect(sc.clone(), &opts.config, &opts.instance, &opts.out)?;
+        let r = dagger::run(&sc, &mut env, resume, &mut obs);
+        env.shutdown();
+        r?
+    };
+    bar.finish_and_clear();
+    Ok(state.reports)
+}
+
+/// Rebuilds the state of a stopped run from its folder.
+pub fn load_state(dir: &Path, sc: &Arc<Scenario>) -> anyhow::Result<DaggerState> {
+    let reports: Vec<IterationReport> = serde_json::from_slice(
+        &std::fs::read(dir.join("iterations.json"))
+            .with_context(|| format!("--resume: no iterations.json in {}", dir.display()))?,
+    )
+    .context("--resume: iterations.json")?;
+    let dataset = Dataset::from_safetensors(&std::fs::read(dir.join("dataset.safetensors"))?)
+        .context("--resume: dataset.safetensors")?;
+    let latest = match reports.last() {
+        Some(r) => Some(weights::load(&iteration_path(dir, r.network), sc)?),
+        None => None,
+    };
+    if reports.len() > sc.dagger.iterations + 1 {
+        anyhow::bail!("--resume: the run already has {} networks", reports.len());
+    }
+    Ok(DaggerState {
+        x0s: sc.sample_initial_states(sc.dagger.initial_states, sc.dagger.seed),
+        dataset,
+        latest,
+        reports,
+    })
+}
+
+/// Rollouts through the running daemon.
+struct DaemonEnv {
+    sc: Arc<Scenario>,
+    inst: Instance,
+    node: services::IpcNode,
+    plant_cmd: Pub<PlantCommand>,
+    ctrl_cmd: Pub<ControllerCommand>,
+    ctrl_status: Sub<ControllerStatus>,
+    telemetry: Sub<TelemetryMsg>,
+    episodes: Sub<EpisodeMsg>,
+    state_event: services::IpcNotifier,
+    started: Option<Child>,
+    dir: PathBuf,
+    seq: u64,
+    episode: u64,
+    disturbance: DisturbanceSpec,
+    subsample: usize,
+}
+
+impl DaemonEnv {
+    fn connect(
+        sc: Arc<Scenario>,
+        config: &Path,
+        instance: &str,
+        dir: &Path,
+    ) -> anyhow::Result<Self> {
+        let inst = Instance::new(instance)?;
+        let mut started = None;
+        if inst.alive_nodes() == 0 {
+            let exe = std::env::current_exe()?;
+            let child = Command::new(exe)
+                .args(["up", "--config"])
+                .arg(config)
+                .args([
+                    "--instance",
+                    instance,
+                    "--clock",
+                    "lockstep",
+                    "--policy",
+                    "mix",
+                ])
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .context("starting `cbfd up` for DAgger")?;
+            started = Some(child);
+            let t0 = Instant::now();
+            while inst.alive_nodes() < 3 {
+                if t0.elapsed() > Duration::from_secs(20) {
+                    anyhow::bail!("the daemon did not come up under instance `{instance}`");
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        let node = inst.node("dagger")?;
+        let env = DaemonEnv {
+            plant_cmd: services::publisher(&inst, &node, topic::PLANT_COMMAND)?,
+            ctrl_cmd: services::publisher(&inst, &node, topic::CONTROLLER_COMMAND)?,
+            ctrl_status: services::subscriber(&inst, &node, topic::CONTROLLER_STATUS)?,
+            telemetry: services::subscriber(&inst, &node, topic::TELEMETRY)?,
+            episodes: services::subscriber(&inst, &node, topic::EPISODES)?,
+            state_event: services::notifier(&inst, &node, topic::STATE_EVENT)?,
+            disturbance: sc.dagger.disturbance.parse()?,
+            subsample: sc.dagger.subsample,
+            sc,
+            inst,
+            node,
+            started,
+            dir: dir.to_path_buf(),
+            seq: 0,
+            episode: 1_000_000 + std::process::id() as u64 * 1000,
+        };
+        Ok(env)
+    }
+
+    fn set_policy(&mut self, beta: f64, nn: Option<Arc<Mlp>>) -> anyhow::Result<()> {
+        let path = match &nn {
+            Some(m) => {
+                let p = self.dir.join("pushed.safetensors");
+                weights::save(&p, m)?;
+                Some(p.canonicalize()?.display().to_string())
+            }
+            None => None,
+        };
+        self.seq += 1;
+        let seq = self.seq;
+        services::send(
+            &self.ctrl_cmd,
+            ControllerCommand::set_policy(seq, PolicyCode::Mix, beta, path.as_deref()),
+        )?;
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(10) {
+            let _ = self.state_event.notify();
+            while let Ok(Some(s)) = self.ctrl_status.receive() {
+                if s.command_seq == seq {
+                    let msg =
+                        String::from_utf8_lossy(&s.message[..s.message_len as usize]).into_owned();
+                    if s.ok == 1 {
+                        return Ok(());
+                    }
+                    anyhow::bail!("the controller refused the policy: {msg}");
+                }
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        anyhow::bail!("the controller did not confirm the policy swap")
+    }
+
+    fn shutdown(&mut self) {
+        if let Some(mut c) = self.started.take() {
+            // SAFETY: kill(2) on the id of the `cbfd up` this client started.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+            let _ = c.wait();
+        }
+        let _ = &self.node;
+        self.inst.remove_stale_resources();
+    }
+}
+
+impl Env for DaemonEnv {
+    fn rollouts(
+        &mut self,
+        x0s: &[Vec<f64>],
+        beta: f64,
+        nn: Option<Arc<Mlp>>,
+    ) -> cbfd_core::Result<Dataset> {
+        let err = |e: anyhow::Error| cbfd_core::Error::Training(format!("daemon: {e:#}"));
+        self.set_policy(beta, nn).map_err(err)?;
+        let (n, m, l) = (self.sc.system.n(), self.sc.system.m(), self.sc.system.l());
+        let mut data = Dataset::new(n, m);
+        let (code, constant) = match &self.disturbance {
+            DisturbanceSpec::None => (disturbance_code::NONE, vec![]),
+            DisturbanceSpec::Random => (disturbance_code::RANDOM, vec![]),
+            DisturbanceSpec::Worst => (disturbance_code::WORST, vec![]),
+            DisturbanceSpec::Constant(v) => (disturbance_code::CONSTANT, v.clone()),
+        };
+        while self.telemetry.receive().ok().flatten().is_some() {}
+        while self.episodes.receive().ok().flatten().is_some() {}
+        for (i, x0) in x0s.iter().enumerate() {
+            self.episode += 1;
+            self.seq += 1;
+            let mut cmd = PlantCommand {
+                seq: self.seq,
+                stamp_ns: now_ns(),
+                kind: plant_command::RESET,
+                has_x0: 1,
+                episode: self.episode,
+                seed: cbfd_core::simulate::episode_seed(self.sc.dagger.seed, i),
+                disturbance: code,
+                _pad: 0,
+                constant_w: [0.0; MAX_DISTURBANCES],
+                x0: [0.0; MAX_STATES],
+            };
+            cmd.x0[..n].copy_from_slice(x0);
+            for (k, w) in constant.iter().enumerate().take(l) {
+                cmd.constant_w[k] = if constant.len() == 1 { constant[0] } else { *w };
+            }
+            services::send(&self.plant_cmd, cmd).map_err(err)?;
+            let (mut k, mut received, mut ended_steps) = (0usize, 0u64, None);
+            let t0 = Instant::now();
+            loop {
+                let mut got = false;
+                while let Ok(Some(t)) = self.telemetry.receive() {
+                    got = true;
+                    if t.episode != self.episode {
+                        continue;
+                    }
+                    received += 1;
+                    if t.has_expert == 1 {
+                        if k.is_multiple_of(self.subsample) {
+                            data.push(&t.x[..n], &t.expert_u[..m]);
+                        }
+                        k += 1;
+                    }
+                }
+                while let Ok(Some(e)) = self.episodes.receive() {
+                    if e.episode == self.episode && e.end != 0 {
+                        ended_steps = Some(e.steps);
+                    }
+                }
+                if let Some(steps) = ended_steps {
+                    if received >= steps {
+                        break;
+                    }
+                    // Let the last samples land, then count what was lost.
+                    if t0.elapsed() > Duration::from_secs(600) || !got {
+                        std::thread::sleep(Duration::from_millis(5));
+                        while let Ok(Some(t)) = self.telemetry.receive() {
+                            if t.episode == self.episode && t.has_expert == 1 {
+                                if k.is_multiple_of(self.subsample) {
+                                    data.push(&t.x[..n], &t.expert_u[..m]);
+                                }
+                                k += 1;
+                                received += 1;
+                            }
+                        }
+                        if received < steps {
+                            eprintln!(
+                                "[dagger] episode {}: {} of {steps} steps of telemetry lost",
+                                self.episode,
+                                steps - received
+                            );
+                        }
+                        break;
+                    }
+                }
+                if t0.elapsed() > Duration::from_secs(600) {
+                    return Err(err(anyhow::anyhow!("episode {} did not end", self.episode)));
+                }
+                if !got {
+                    std::thread::sleep(Duration::from_micros(50));
+                }
+            }
+        }
+        Ok(data)
+    }
+}

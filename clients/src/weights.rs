@@ -1,0 +1,23 @@
+//! Reading and writing weights files (the I/O around `cbfd_core::nn`).
+
+use crate::files::write_atomic;
+use anyhow::Context;
+use cbfd_core::nn::Mlp;
+use cbfd_core::Scenario;
+use std::path::Path;
+use std::sync::Arc;
+
+/// Loads a weights file and checks it against the scenario.
+pub fn load(path: &Path, sc: &Scenario) -> anyhow::Result<Arc<Mlp>> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("reading weights {}", path.display()))?;
+    let mlp =
+        Mlp::from_safetensors(&bytes).with_context(|| format!("weights {}", path.display()))?;
+    mlp.check_against(sc)
+        .with_context(|| format!("weights {}", path.display()))?;
+    Ok(Arc::new(mlp))
+}
+
+pub fn save(path: &Path, mlp: &Mlp) -> anyhow::Result<()> {
+    write_atomic(path, &mlp.to_safetensors()?)
+}

@@ -1,0 +1,640 @@
+//! The neural-network controller: the paper's feature map, an MLP whose real-time
+//! forward pass is hand-written f32 with no allocation, its safetensors file format,
+//! and the policies built on it (`nn`, `shielded`, DAgger's `mix`).
+
+use crate::error::{Error, Result};
+use crate::limits::*;
+use crate::policy::{Control, ExpertKind, ExpertPolicy, Policy};
+use crate::qp::{solve_exact, ClarabelQp, RowSet};
+use crate::scenario::Scenario;
+use crate::system::Dynamics;
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// Widest hidden layer the stack-allocated forward pass supports.
+pub const MAX_WIDTH: usize = 128;
+/// Most features any feature map produces.
+pub const MAX_FEATURES: usize = MAX_STATES + 2;
+/// The file format tag in the safetensors metadata.
+pub const FORMAT: &str = "cbfd-mlp-1";
+
+/// How a state becomes the network's input. It belongs to the system.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FeatureMap {
+    /// The paper's `(x1, x2, sin theta, cos theta)`: removes the jump at +-pi.
+    Unicycle,
+    /// The state as it is.
+    Identity { n: usize },
+}
+
+impl FeatureMap {
+    pub fn for_scenario(sc: &Scenario) -> FeatureMap {
+        match sc.system.dynamics {
+            Dynamics::Unicycle { .. } => FeatureMap::Unicycle,
+            _ => FeatureMap::Identity { n: sc.system.n() },
+        }
+    }
+    pub fn dim(&self) -> usize {
+        match self {
+            FeatureMap::Unicycle => 4,
+            FeatureMap::Identity { n } => *n,
+        }
+    }
+    pub fn name(&self) -> String {
+        match self {
+            FeatureMap::Unicycle => "unicycle".into(),
+            FeatureMap::Identity { n } => format!("identity{n}"),
+        }
+    }
+    pub fn apply(&self, x: &[f64], out: &mut [f32]) {
+        match self {
+            FeatureMap::Unicycle => {
+                let (s, c) = x[2].sin_cos();
+                out[0] = x[0] as f32;
+                out[1] = x[1] as f32;
+                out[2] = s as f32;
+                out[3] = c as f32;
+            }
+            FeatureMap::Identity { n } => {
+                for i in 0..*n {
+                    out[i] = x[i] as f32;
+                }
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    Relu,
+    Tanh,
+}
+
+impl Activation {
+    pub fn parse(s: &str) -> Result<Activation> {
+        match s {
+            "relu" => Ok(Activation::Relu),
+            "tanh" => Ok(Activation::Tanh),
+            _ => Err(Error::argument(
+                "activation",
+                format!("unknown `{s}` (relu, tanh)"),
+            )),
+        }
+    }
+    pub fn name(&self) -> &'static str {
+        match self {
+            Activation::Relu => "relu",
+            Activation::Tanh => "tanh",
+        }
+    }
+}
+
+/// One dense layer, `y = W x + b`, `W` row-major `out x inp` (as in the file).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Layer {
+    pub inp: usize,
+    pub out: usize,
+    pub w: Vec<f32>,
+    pub b: Vec<f32>,
+    /// `W` transposed (`inp x out`): the inference kernel walks it column by column,
+    /// so the inner loop runs over outputs with no reduction and vectorizes.
+    wt: Vec<f32>,
+}
+
+impl Layer {
+    pub fn new(inp: usize, out: usize, w: Vec<f32>, b: Vec<f32>) -> Layer {
+        let mut wt = vec![0.0; w.len()];
+        if w.len() == inp * out {
+            for o in 0..out {
+                for i in 0..inp {
+                    wt[i * out + o] = w[o * inp + i];
+                }
+            }
+        }
+        Layer { inp, out, w, b, wt }
+    }
+}
+
+/// A trained network and everything needed to run it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Mlp {
+    pub features: FeatureMap,
+    pub activation: Activation,
+    /// Input standardization: `(phi(x) - mean) / std`.
+    pub in_mean: Vec<f32>,
+    pub in_std: Vec<f32>,
+    /// Output de-standardization: `u = y * std + mean`.
+    pub out_mean: Vec<f32>,
+    pub out_std: Vec<f32>,
+    pub layers: Vec<Layer>,
+    /// Saturation when the scenario bounds `u`.
+    pub u_lower: Option<Vec<f32>>,
+    pub u_upper: Option<Vec<f32>>,
+    /// Provenance: scenario, DAgger iteration, validation metrics (JSON).
+    pub scenario_name: String,
+    pub scenario_hash: u64,
+    pub iteration: usize,
+    pub metrics: String,
+}
+
+impl Mlp {
+    pub fn outputs(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.out)
+    }
+    pub fn hidden(&self) -> Vec<usize> {
+        self.layers[..self.layers.len() - 1]
+            .iter()
+            .map(|l| l.out)
+            .collect()
+    }
+    /// Multiply-adds per forward pass.
+    pub fn macs(&self) -> usize {
+        self.layers.iter().map(|l| l.inp * l.out).sum()
+    }
+
+    /// The real-time forward pass: f32, stack buffers, no allocation; AVX2+FMA when
+    /// the CPU has them (checked once), portable code otherwise.
+    #[inline]
+    pub fn forward(&self, x: &[f64], u: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if has_avx2_fma() {
+                // SAFETY: the CPU supports AVX2 and FMA (checked above).
+                unsafe { self.forward_avx2(x, u) };
+                return;
+            }
+        }
+        self.forward_impl::<false>(x, u)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn forward_avx2(&self, x: &[f64], u: &mut [f64]) {
+        self.forward_impl::<true>(x, u)
+    }
+
+    #[inline(always)]
+    fn forward_impl<const FMA: bool>(&self, x: &[f64], u: &mut [f64]) {
+        let mut a = [0.0f32; MAX_WIDTH];
+        let mut b = [0.0f32; MAX_WIDTH];
+        let d = self.features.dim();
+        self.features.apply(x, &mut a[..d]);
+        for i in 0..d {
+            a[i] = (a[i] - self.in_mean[i]) / self.in_std[i];
+        }
+        let last = self.layers.len() - 1;
+        for (k, layer) in self.layers.iter().enumerate() {
+            let (src, dst) = if k.is_multiple_of(2) {
+                (&a, &mut b)
+            } else {
+                (&b, &mut a)
+            };
+            dense::<FMA>(layer, &src[..layer.inp], &mut dst[..layer.out]);
+            if k != last {
+                activate(self.activation, &mut dst[..layer.out]);
+            }
+        }
+        let out = if last.is_multiple_of(2) { &b } else { &a };
+        for j in 0..self.outputs() {
+            let mut v = out[j] * self.out_std[j] + self.out_mean[j];
+            if let (Some(lo), Some(hi)) = (&self.u_lower, &self.u_upper) {
+                v = v.clamp(lo[j], hi[j]);
+            }
+            u[j] = v as f64;
+        }
+    }
+
+    /// Checks shapes and values (used after loading and after training).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Error::argument("weights", m);
+        if self.layers.is_empty() {
+            return Err(bad("no layers".into()));
+        }
+        let d = self.features.dim();
+        if self.in_mean.len() != d || self.in_std.len() != d {
+            return Err(bad(format!("input normalization must have {d} entries")));
+        }
+        let mut inp = d;
+        for (i, l) in self.layers.iter().enumerate() {
+            if l.inp != inp || l.w.len() != l.inp * l.out || l.b.len() != l.out {
+                return Err(bad(format!("layer {i} has inconsistent shapes")));
+            }
+            if l.out > MAX_WIDTH || l.out == 0 {
+                return Err(bad(format!(
+                    "layer {i} width {} outside 1..={MAX_WIDTH}",
+                    l.out
+                )));
+            }
+            inp = l.out;
+        }
+        let m = self.outputs();
+        if self.out_mean.len() != m || self.out_std.len() != m {
+            return Err(bad(format!("output normalization must have {m} entries")));
+        }
+        let all = self
+            .layers
+            .iter()
+            .flat_map(|l| l.w.iter().chain(&l.b))
+            .chain(&self.in_mean)
+            .chain(&self.in_std)
+            .chain(&self.out_mean)
+            .chain(&self.out_std);
+        if all.clone().any(|v| !v.is_finite()) {
+            return Err(bad("non-finite parameters".into()));
+        }
+        if self.in_std.iter().chain(&self.out_std).any(|s| *s <= 0.0) {
+            return Err(bad("normalization scales must be > 0".into()));
+        }
+        Ok(())
+    }
+
+    /// Refuses a network trained for another scenario or of another shape.
+    pub fn check_against(&self, sc: &Scenario) -> Result<()> {
+        if self.scenario_hash != sc.hash {
+            return Err(Error::argument(
+                "weights",
+                format!(
+                    "trained for scenario `{}` ({:016x}), not this `{}` ({:016x})",
+                    self.scenario_name, self.scenario_hash, sc.name, sc.hash
+                ),
+            ));
+        }
+        if self.features != FeatureMap::for_scenario(sc) || self.outputs() != sc.system.m() {
+            return Err(Error::argument(
+                "weights",
+                "architecture does not fit this system",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The safetensors bytes, metadata included.
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        use safetensors::tensor::{Dtype, TensorView};
+        let mut named: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        let bytes = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        for (i, l) in self.layers.iter().enumerate() {
+            named.push((format!("layer{i}.weight"), vec![l.out, l.inp], bytes(&l.w)));
+            named.push((format!("layer{i}.bias"), vec![l.out], bytes(&l.b)));
+        }
+        named.push((
+            "input.mean".into(),
+            vec![self.in_mean.len()],
+            bytes(&self.in_mean),
+        ));
+        named.push((
+            "input.std".into(),
+            vec![self.in_std.len()],
+            bytes(&self.in_std),
+        ));
+        named.push((
+            "output.mean".into(),
+            vec![self.out_mean.len()],
+            bytes(&self.out_mean),
+        ));
+        named.push((
+            "output.std".into(),
+            vec![self.out_std.len()],
+            bytes(&self.out_std),
+        ));
+        if let (Some(lo), Some(hi)) = (&self.u_lower, &self.u_upper) {
+            named.push(("output.lower".into(), vec![lo.len()], bytes(lo)));
+            named.push(("output.upper".into(), vec![hi.len()], bytes(hi)));
+        }
+        let views: Vec<(String, TensorView)> = named
+            .iter()
+            .map(|(n, s, b)| {
+                TensorView::new(Dtype::F32, s.clone(), b)
+                    .map(|v| (n.clone(), v))
+                    .map_err(|e| Error::argument("weights", e.to_string()))
+            })
+            .collect::<Result<_>>()?;
+        let mut meta = HashMap::new();
+        meta.insert("format".into(), FORMAT.into());
+        meta.insert("features".into(), self.features.name());
+        meta.insert("activation".into(), self.activation.name().into());
+        meta.insert(
+            "hidden".into(),
+            self.hidden()
+                .iter()
+                .map(|h| h.to_string())
+                .collect::<Vec<_>>()
+                .join(","),
+        );
+        meta.insert("outputs".into(), self.outputs().to_string());
+        meta.insert("scenario".into(), self.scenario_name.clone());
+        meta.insert(
+            "scenario_hash".into(),
+            format!("{:016x}", self.scenario_hash),
+        );
+        meta.insert("dagger_iteration".into(), self.iteration.to_string());
+        meta.insert("metrics".into(), self.metrics.clone());
+        safetensors::serialize(views, Some(meta))
+            .map_err(|e| Error::argument("weights", e.to_string()))
+    }
+
+    /// Parses and validates safetensors bytes written by [`Mlp::to_safetensors`].
+    pub fn from_safetensors(bytes: &[u8]) -> Result<Mlp> {
+        use safetensors::SafeTensors;
+        let bad = |m: String| Error::argument("weights", m);
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| bad(format!("corrupt or truncated ({e})")))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        let get = |k: &str| {
+            meta.get(k)
+                .cloned()
+                .ok_or_else(|| bad(format!("metadata `{k}` missing")))
+        };
+        if get("format")? != FORMAT {
+            return Err(bad(format!("format `{}` is not {FORMAT}", get("format")?)));
+        }
+        let features = match get("features")?.as_str() {
+            "unicycle" => FeatureMap::Unicycle,
+            s => match s.strip_prefix("identity").and_then(|n| n.parse().ok()) {
+                Some(n) if n <= MAX_STATES => FeatureMap::Identity { n },
+                _ => return Err(bad(format!("unknown feature map `{s}`"))),
+            },
+        };
+        let tensor = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
+            let t = st
+                .tensor(name)
+                .map_err(|_| bad(format!("tensor `{name}` missing")))?;
+            if t.dtype() != safetensors::Dtype::F32 || t.shape() != shape {
+                return Err(bad(format!(
+                    "tensor `{name}` has shape {:?}, expected {shape:?}",
+                    t.shape()
+                )));
+            }
+            Ok(t.data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect())
+        };
+        let hidden: Vec<usize> = get("hidden")?
+            .split(',')
+            .map(|h| {
+                h.trim()
+                    .parse()
+                    .map_err(|_| bad(format!("bad hidden `{h}`")))
+            })
+            .collect::<Result<_>>()?;
+        let outputs: usize = get("outputs")?
+            .parse()
+            .map_err(|_| bad("bad outputs".into()))?;
+        let mut widths = vec![features.dim()];
+        widths.extend(&hidden);
+        widths.push(outputs);
+        if widths.iter().any(|w| *w == 0 || *w > MAX_WIDTH) {
+            return Err(bad(format!(
+                "layer widths {widths:?} outside 1..={MAX_WIDTH}"
+            )));
+        }
+        let mut layers = Vec::new();
+        for i in 0..widths.len() - 1 {
+            let (inp, out) = (widths[i], widths[i + 1]);
+            layers.push(Layer::new(
+                inp,
+                out,
+                tensor(&format!("layer{i}.weight"), &[out, inp])?,
+                tensor(&format!("layer{i}.bias"), &[out])?,
+            ));
+        }
+        let d = features.dim();
+        let (u_lower, u_upper) = match (st.tensor("output.lower"), st.tensor("output.upper")) {
+            (Ok(_), Ok(_)) => (
+                Some(tensor("output.lower", &[outputs])?),
+                Some(tensor("output.upper", &[outputs])?),
+            ),
+            _ => (None, None),
+        };
+        let mlp = Mlp {
+            features,
+            activation: Activation::parse(&get("activation")?)?,
+            in_mean: tensor("input.mean", &[d])?,
+            in_std: tensor("input.std", &[d])?,
+            out_mean: tensor("output.mean", &[outputs])?,
+            out_std: tensor("output.std", &[outputs])?,
+            layers,
+            u_lower,
+            u_upper,
+            scenario_name: get("scenario")?,
+            scenario_hash: u64::from_str_radix(&get("scenario_hash")?, 16)
+                .map_err(|_| bad("bad scenario_hash".into()))?,
+            iteration: get("dagger_iteration")?.parse().unwrap_or(0),
+            metrics: meta.get("metrics").cloned().unwrap_or_default(),
+        };
+        mlp.validate()?;
+        Ok(mlp)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+}
+
+/// `y = b + sum_i x_i W[:, i]` over the transposed weights. Outputs go in blocks
+/// whose accumulators stay in registers for the whole input loop: 32 at a time (four
+/// independent FMA chains hide the FMA latency), then 8, then one by one.
+#[inline(always)]
+fn dense<const FMA: bool>(l: &Layer, x: &[f32], y: &mut [f32]) {
+    let mut c = 0;
+    c = dense_block::<FMA, 32>(l, x, y, c);
+    c = dense_block::<FMA, 8>(l, x, y, c);
+    dense_block::<FMA, 1>(l, x, y, c);
+}
+
+/// Computes outputs `start..` in blocks of `B` while a whole block fits; returns
+/// the first output not computed.
+#[inline(always)]
+fn dense_block<const FMA: bool, const B: usize>(
+    l: &Layer,
+    x: &[f32],
+    y: &mut [f32],
+    start: usize,
+) -> usize {
+    let out = l.out;
+    let mut c = start;
+    while c + B <= out {
+        let mut acc = [0.0f32; B];
+        acc.copy_from_slice(&l.b[c..c + B]);
+        for (i, xi) in x.iter().enumerate() {
+            let w = &l.wt[i * out + c..i * out + c + B];
+            for k in 0..B {
+                acc[k] = if FMA {
+                    w[k].mul_add(*xi, acc[k])
+                } else {
+                    acc[k] + w[k] * xi
+                };
+            }
+        }
+        y[c..c + B].copy_from_slice(&acc);
+        c += B;
+    }
+    c
+}
+
+#[inline]
+fn activate(a: Activation, v: &mut [f32]) {
+    match a {
+        Activation::Relu => v.iter_mut().for_each(|x| *x = x.max(0.0)),
+        Activation::Tanh => v.iter_mut().for_each(|x| *x = x.tanh()),
+    }
+}
+
+/// `u = pi_hat(x)`.
+pub struct NnPolicy {
+    pub mlp: Arc<Mlp>,
+}
+
+impl Policy for NnPolicy {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        self.mlp.forward(x, u);
+        Control::default()
+    }
+}
+
+/// The NN checked against the robust rows and `U`, and projected onto them when it
+/// violates: `min |u - u_nn|^2` s.t. the rows (the expert QP with `u_ref = u_nn`).
+pub struct ShieldedPolicy {
+    pub mlp: Arc<Mlp>,
+    scenario: Arc<Scenario>,
+    clarabel: ClarabelQp,
+}
+
+impl ShieldedPolicy {
+    pub fn new(mlp: Arc<Mlp>, scenario: Arc<Scenario>) -> Self {
+        ShieldedPolicy {
+            mlp,
+            scenario,
+            clarabel: ClarabelQp::new(),
+        }
+    }
+}
+
+/// Tolerance of the shield's check (a row violated by less is left alone).
+pub const SHIELD_TOL: f64 = 1e-9;
+
+impl Policy for ShieldedPolicy {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        let sc = &*self.scenario;
+        let m = sc.system.m();
+        let mut proposed = [0.0; MAX_INPUTS];
+        self.mlp.forward(x, &mut proposed[..m]);
+        let rows = RowSet::build(sc, x, true);
+        let in_box = sc
+            .system
+            .u_box
+            .as_ref()
+            .is_none_or(|b| b.contains(&proposed[..m]));
+        if rows.violation(&proposed[..m]) <= SHIELD_TOL && in_box {
+            u[..m].copy_from_slice(&proposed[..m]);
+            return Control::default();
+        }
+        let status = if m == 1 {
+            let (v, s) = solve_exact(proposed[0], &rows, sc.system.u_box.as_ref());
+            u[0] = v;
+            s
+        } else {
+            self.clarabel
+                .solve(&proposed[..m], &rows, sc.system.u_box.as_ref(), &mut u[..m])
+        };
+        Control {
+            status,
+            intervened: true,
+        }
+    }
+}
+
+/// DAgger's mixture `pi_i = beta pi* + (1 - beta) pi_hat_i`; the expert's control at
+/// every state is kept as the label.
+pub struct MixPolicy {
+    expert: ExpertPolicy,
+    mlp: Option<Arc<Mlp>>,
+    beta: f64,
+    label: [f64; MAX_INPUTS],
+}
+
+impl MixPolicy {
+    /// Without a network the mixture is the expert (`beta` is then 1).
+    pub fn new(scenario: Arc<Scenario>, mlp: Option<Arc<Mlp>>, beta: f64) -> Result<Self> {
+        if !(0.0..=1.0).contains(&beta) {
+            return Err(Error::argument(
+                "beta",
+                format!("must lie in [0, 1], got {beta}"),
+            ));
+        }
+        let kind = if scenario.system.m() == 1 {
+            ExpertKind::Exact
+        } else {
+            ExpertKind::Qp
+        };
+        Ok(MixPolicy {
+            expert: ExpertPolicy::new(scenario, kind)?,
+            beta: if mlp.is_some() { beta } else { 1.0 },
+            mlp,
+            label: [0.0; MAX_INPUTS],
+        })
+    }
+}
+
+impl Policy for MixPolicy {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        let m = u.len();
+        let c = self.expert.control(x, &mut self.label[..m]);
+        match &self.mlp {
+            Some(mlp) if self.beta < 1.0 => {
+                let mut nn = [0.0; MAX_INPUTS];
+                mlp.forward(x, &mut nn[..m]);
+                for j in 0..m {
+                    u[j] = self.beta * self.label[j] + (1.0 - self.beta) * nn[j];
+                }
+            }
+            _ => u.copy_from_slice(&self.label[..m]),
+        }
+        c
+    }
+    fn expert_label(&self) -> Option<[f64; MAX_INPUTS]> {
+        Some(self.label)
+    }
+}
+
+/// Builds any policy by name: the experts, or the NN policies from parsed weights.
+pub fn build_policy(
+    name: &str,
+    scenario: Arc<Scenario>,
+    mlp: Option<Arc<Mlp>>,
+    beta: f64,
+) -> Result<Box<dyn Policy>> {
+    if let Some(m) = &mlp {
+        m.check_against(&scenario)?;
+    }
+    let need = |mlp: Option<Arc<Mlp>>| {
+        mlp.ok_or_else(|| {
+            Error::argument(
+                "--weights",
+                format!("policy `{name}` needs trained weights: no weights given"),
+            )
+        })
+    };
+    Ok(match name {
+        "nn" => Box::new(NnPolicy { mlp: need(mlp)? }),
+        "shielded" => Box::new(ShieldedPolicy::new(need(mlp)?, scenario)),
+        "mix" => Box::new(MixPolicy::new(scenario, mlp, beta)?),
+        _ => Box::new(crate::policy::expert(name, scenario).map_err(|_| {
+            Error::argument(
+                "--policy",
+                format!("unknown policy `{name}` (qp, exact, nominal-qp, nn, shielded, mix)"),
+            )
+        })?),
+    })
+}
+
+/// Whether the shield's answer satisfies every robust row (for tests and audits).
+pub fn satisfies_rows(sc: &Scenario, x: &[f64], u: &[f64]) -> bool {
+    RowSet::build(sc, x, true).violation(u) <= 1e-7
+}

@@ -1,0 +1,421 @@
+//! Training the MLP to imitate the expert, with candle (autograd, AdamW, MSE,
+//! minibatches, early stopping on a held-out split).
+
+use crate::error::{Error, Result};
+use crate::limits::*;
+use crate::nn::{Activation, FeatureMap, Layer, Mlp};
+use crate::scenario::{NnConfig, Scenario};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rand::rngs::Xoshiro256PlusPlus;
+use rand::seq::SliceRandom;
+use rand::{RngExt, SeedableRng};
+
+fn terr(e: candle_core::Error) -> Error {
+    Error::Training(e.to_string())
+}
+
+/// Visited states and the expert's control at each (DAgger's `D`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Dataset {
+    pub n: usize,
+    pub m: usize,
+    pub states: Vec<f64>,
+    pub labels: Vec<f64>,
+}
+
+impl Dataset {
+    pub fn new(n: usize, m: usize) -> Self {
+        Dataset {
+            n,
+            m,
+            states: Vec::new(),
+            labels: Vec::new(),
+        }
+    }
+    pub fn len(&self) -> usize {
+        self.labels.len() / self.m.max(1)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn push(&mut self, x: &[f64], u: &[f64]) {
+        self.states.extend_from_slice(&x[..self.n]);
+        self.labels.extend_from_slice(&u[..self.m]);
+    }
+    pub fn extend(&mut self, other: &Dataset) {
+        self.states.extend_from_slice(&other.states);
+        self.labels.extend_from_slice(&other.labels);
+    }
+    pub fn state(&self, i: usize) -> &[f64] {
+        &self.states[i * self.n..(i + 1) * self.n]
+    }
+    pub fn label(&self, i: usize) -> &[f64] {
+        &self.labels[i * self.m..(i + 1) * self.m]
+    }
+
+    /// As safetensors (`states` `[N, n]`, `labels` `[N, m]`, f64).
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        use safetensors::tensor::{Dtype, TensorView};
+        let sb: Vec<u8> = self.states.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let lb: Vec<u8> = self.labels.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let n = self.len();
+        let views = vec![
+            ("labels", TensorView::new(Dtype::F64, vec![n, self.m], &lb)),
+            ("states", TensorView::new(Dtype::F64, vec![n, self.n], &sb)),
+        ];
+        let views: Vec<(&str, TensorView)> = views
+            .into_iter()
+            .map(|(k, v)| {
+                v.map(|v| (k, v))
+                    .map_err(|e| Error::Training(e.to_string()))
+            })
+            .collect::<Result<_>>()?;
+        safetensors::serialize(views, None).map_err(|e| Error::Training(e.to_string()))
+    }
+
+    pub fn from_safetensors(bytes: &[u8]) -> Result<Dataset> {
+        let bad = |m: String| Error::argument("dataset", m);
+        let st = safetensors::SafeTensors::deserialize(bytes)
+            .map_err(|e| bad(format!("corrupt ({e})")))?;
+        let read = |name: &str| -> Result<(Vec<usize>, Vec<f64>)> {
+            let t = st
+                .tensor(name)
+                .map_err(|_| bad(format!("`{name}` missing")))?;
+            if t.dtype() != safetensors::Dtype::F64 || t.shape().len() != 2 {
+                return Err(bad(format!("`{name}` is not a 2-D f64 tensor")));
+            }
+            let v = t
+                .data()
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect();
+            Ok((t.shape().to_vec(), v))
+        };
+        let (ss, states) = read("states")?;
+        let (ls, labels) = read("labels")?;
+        if ss[0] != ls[0] {
+            return Err(bad("states and labels differ in length".into()));
+        }
+        Ok(Dataset {
+            n: ss[1],
+            m: ls[1],
+            states,
+            labels,
+        })
+    }
+}
+
+/// What training did.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct TrainReport {
+    pub samples: usize,
+    pub epochs: usize,
+    pub train_loss: f64,
+    pub val_loss: f64,
+}
+
+struct Params {
+    w: Vec<Var>,
+    b: Vec<Var>,
+}
+
+fn forward(p: &Params, act: Activation, x: &Tensor) -> candle_core::Result<Tensor> {
+    let mut h = x.clone();
+    let last = p.w.len() - 1;
+    for k in 0..p.w.len() {
+        h = h
+            .matmul(&p.w[k].as_tensor().t()?)?
+            .broadcast_add(p.b[k].as_tensor())?;
+        if k != last {
+            h = match act {
+                Activation::Relu => h.relu()?,
+                Activation::Tanh => h.tanh()?,
+            };
+        }
+    }
+    Ok(h)
+}
+
+fn mean_std(v: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = (v.len() / dim).max(1) as f64;
+    let mut mean = vec![0.0f64; dim];
+    for row in v.chunks_exact(dim) {
+        for (m, x) in mean.iter_mut().zip(row) {
+            *m += *x as f64 / n;
+        }
+    }
+    let mut var = vec![0.0f64; dim];
+    for row in v.chunks_exact(dim) {
+        for ((s, x), m) in var.iter_mut().zip(row).zip(&mean) {
+            *s += (*x as f64 - m).powi(2) / n;
+        }
+    }
+    (
+        mean.iter().map(|m| *m as f32).collect(),
+        var.iter().map(|s| (s.sqrt() as f32).max(1e-3)).collect(),
+    )
+}
+
+/// Trains on `data`; `warm` (a previous iteration's network) is the starting point
+/// when given. `on_epoch(epoch, train_loss, val_loss)` reports progress.
+pub fn train(
+    sc: &Scenario,
+    data: &Dataset,
+    cfg: &NnConfig,
+    warm: Option<&Mlp>,
+    seed: u64,
+    on_epoch: &mut dyn FnMut(usize, f64, f64),
+) -> Result<(Mlp, TrainReport)> {
+    if data.len() < 2 {
+        return Err(Error::Training(format!(
+            "needs at least 2 samples, got {}",
+            data.len()
+        )));
+    }
+    let dev = Device::Cpu;
+    let features = FeatureMap::for_scenario(sc);
+    let act = Activation::parse(&cfg.activation)?;
+    let (d, m) = (features.dim(), sc.system.m());
+    let n_all = data.len();
+    let mut feats = vec![0.0f32; n_all * d];
+    let mut labels = vec![0.0f32; n_all * m];
+    for i in 0..n_all {
+        features.apply(data.state(i), &mut feats[i * d..(i + 1) * d]);
+        for j in 0..m {
+            labels[i * m + j] = data.label(i)[j] as f32;
+        }
+    }
+    let ((in_mean, in_std), (out_mean, out_std)) = match warm {
+        Some(w) => (
+            (w.in_mean.clone(), w.in_std.clone()),
+            (w.out_mean.clone(), w.out_std.clone()),
+        ),
+        None => (mean_std(&feats, d), mean_std(&labels, m)),
+    };
+    for row in feats.chunks_exact_mut(d) {
+        for k in 0..d {
+            row[k] = (row[k] - in_mean[k]) / in_std[k];
+        }
+    }
+    for row in labels.chunks_exact_mut(m) {
+        for k in 0..m {
+            row[k] = (row[k] - out_mean[k]) / out_std[k];
+        }
+    }
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    let mut order: Vec<usize> = (0..n_all).collect();
+    order.shuffle(&mut rng);
+    let n_val = (n_all / 10).max(1);
+    let (val_idx, train_idx) = order.split_at(n_val);
+    let gather = |idx: &[usize], src: &[f32], w: usize| -> candle_core::Result<Tensor> {
+        let mut v = Vec::with_capacity(idx.len() * w);
+        for &i in idx {
+            v.extend_from_slice(&src[i * w..(i + 1) * w]);
+        }
+        Tensor::from_vec(v, (idx.len(), w), &dev)
+    };
+    let x_tr = gather(train_idx, &feats, d).map_err(terr)?;
+    let y_tr = gather(train_idx, &labels, m).map_err(terr)?;
+    let x_val = gather(val_idx, &feats, d).map_err(terr)?;
+    let y_val = gather(val_idx, &labels, m).map_err(terr)?;
+
+    let mut widths = vec![d];
+    widths.extend(&cfg.hidden);
+    widths.push(m);
+    let mut params = Params {
+        w: vec![],
+        b: vec![],
+    };
+    for k in 0..widths.len() - 1 {
+        let (inp, out) = (widths[k], widths[k + 1]);
+        let (w, b): (Vec<f32>, Vec<f32>) = match warm {
+            Some(wm)
+                if wm.layers.len() == widths.len() - 1
+                    && wm.layers[k].inp == inp
+                    && wm.layers[k].out == out =>
+            {
+                (wm.layers[k].w.clone(), wm.layers[k].b.clone())
+            }
+            _ => {
+                // He (relu) or Glorot (tanh) uniform initialization, seeded.
+                let bound = match act {
+                    Activation::Relu => (6.0 / inp as f64).sqrt(),
+                    Activation::Tanh => (6.0 / (inp + out) as f64).sqrt(),
+                };
+                (
+                    (0..inp * out)
+                        .map(|_| rng.random_range(-bound..bound) as f32)
+                        .collect(),
+                    vec![0.0; out],
+                )
+            }
+        };
+        params.w.push(
+            Var::from_tensor(&Tensor::from_vec(w, (out, inp), &dev).map_err(terr)?)
+                .map_err(terr)?,
+        );
+        params
+            .b
+            .push(Var::from_tensor(&Tensor::from_vec(b, out, &dev).map_err(terr)?).map_err(terr)?);
+    }
+    let vars: Vec<Var> = params.w.iter().chain(&params.b).cloned().collect();
+    let mut opt = AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: cfg.learning_rate,
+            weight_decay: cfg.weight_decay,
+            ..Default::default()
+        },
+    )
+    .map_err(terr)?;
+    let huber = cfg.loss == "huber";
+    // Huber with delta = 1 standard deviation of the labels: quadratic for ordinary
+    // errors, linear for the expert's rare huge controls near singular states.
+    let loss_of = |p: &Params, x: &Tensor, y: &Tensor| -> candle_core::Result<Tensor> {
+        let pred = forward(p, act, x)?;
+        if !huber {
+            return candle_nn::loss::mse(&pred, y);
+        }
+        let e = (pred - y)?;
+        let a = e.abs()?;
+        let quad = (e.sqr()? * 0.5)?;
+        let lin = (a.clone() - 0.5)?;
+        a.le(1.0)?.where_cond(&quad, &lin)?.mean_all()
+    };
+    let snapshot = |p: &Params| -> candle_core::Result<Vec<(Vec<f32>, Vec<f32>)>> {
+        p.w.iter()
+            .zip(&p.b)
+            .map(|(w, b)| {
+                Ok((
+                    w.as_tensor().flatten_all()?.to_vec1()?,
+                    b.as_tensor().to_vec1()?,
+                ))
+            })
+            .collect()
+    };
+    let n_tr = train_idx.len();
+    let mut best = (f64::INFINITY, snapshot(&params).map_err(terr)?, 0.0);
+    let mut since_best = 0;
+    let mut epochs = 0;
+    let mut perm: Vec<u32> = (0..n_tr as u32).collect();
+    for epoch in 0..cfg.epochs {
+        perm.shuffle(&mut rng);
+        let mut total = 0.0;
+        let mut batches = 0;
+        let take = cfg.samples_per_epoch.min(n_tr);
+        for chunk in perm[..take].chunks(cfg.batch_size) {
+            let idx = Tensor::from_slice(chunk, chunk.len(), &dev).map_err(terr)?;
+            let xb = x_tr.index_select(&idx, 0).map_err(terr)?;
+            let yb = y_tr.index_select(&idx, 0).map_err(terr)?;
+            let loss = loss_of(&params, &xb, &yb).map_err(terr)?;
+            opt.backward_step(&loss).map_err(terr)?;
+            total += loss
+                .to_dtype(DType::F64)
+                .and_then(|l| l.to_scalar::<f64>())
+                .map_err(terr)?;
+            batches += 1;
+        }
+        let train_loss = total / batches.max(1) as f64;
+        let val = loss_of(&params, &x_val, &y_val)
+            .and_then(|l| l.to_dtype(DType::F64))
+            .and_then(|l| l.to_scalar::<f64>())
+            .map_err(terr)?;
+        epochs = epoch + 1;
+        on_epoch(epochs, train_loss, val);
+        if !val.is_finite() {
+            return Err(Error::Training(format!(
+                "validation loss diverged at epoch {epochs}"
+            )));
+        }
+        if val < best.0 {
+            best = (val, snapshot(&params).map_err(terr)?, train_loss);
+            since_best = 0;
+        } else {
+            since_best += 1;
+            if since_best >= cfg.patience {
+                break;
+            }
+        }
+    }
+    let (val_loss, weights, train_loss) = best;
+    let layers = weights
+        .into_iter()
+        .enumerate()
+        .map(|(k, (w, b))| Layer::new(widths[k], widths[k + 1], w, b))
+        .collect();
+    let (u_lower, u_upper) = match &sc.system.u_box {
+        Some(b) => (
+            Some(b.lower()[..m].iter().map(|v| *v as f32).collect()),
+            Some(b.upper()[..m].iter().map(|v| *v as f32).collect()),
+        ),
+        None => (None, None),
+    };
+    let mlp = Mlp {
+        features,
+        activation: act,
+        in_mean,
+        in_std,
+        out_mean,
+        out_std,
+        layers,
+        u_lower,
+        u_upper,
+        scenario_name: sc.name.clone(),
+        scenario_hash: sc.hash,
+        iteration: 0,
+        metrics: String::new(),
+    };
+    mlp.validate()?;
+    let _ = MAX_STATES;
+    Ok((
+        mlp,
+        TrainReport {
+            samples: n_all,
+            epochs,
+            train_loss,
+            val_loss,
+        },
+    ))
+}
+
+/// The training-graph forward pass on one input (for holding the f32 inference
+/// path equal to it in tests).
+pub fn reference_forward(mlp: &Mlp, x: &[f64]) -> Result<Vec<f64>> {
+    let dev = Device::Cpu;
+    let d = mlp.features.dim();
+    let mut f = vec![0.0f32; d];
+    mlp.features.apply(x, &mut f);
+    for k in 0..d {
+        f[k] = (f[k] - mlp.in_mean[k]) / mlp.in_std[k];
+    }
+    let mut params = Params {
+        w: vec![],
+        b: vec![],
+    };
+    for l in &mlp.layers {
+        params.w.push(
+            Var::from_tensor(&Tensor::from_vec(l.w.clone(), (l.out, l.inp), &dev).map_err(terr)?)
+                .map_err(terr)?,
+        );
+        params.b.push(
+            Var::from_tensor(&Tensor::from_vec(l.b.clone(), l.out, &dev).map_err(terr)?)
+                .map_err(terr)?,
+        );
+    }
+    let x = Tensor::from_vec(f, (1, d), &dev).map_err(terr)?;
+    let y: Vec<f32> = forward(&params, mlp.activation, &x)
+        .and_then(|t| t.flatten_all())
+        .and_then(|t| t.to_vec1())
+        .map_err(terr)?;
+    Ok(y.iter()
+        .enumerate()
+        .map(|(j, v)| {
+            let mut u = v * mlp.out_std[j] + mlp.out_mean[j];
+            if let (Some(lo), Some(hi)) = (&mlp.u_lower, &mlp.u_upper) {
+                u = u.clamp(lo[j], hi[j]);
+            }
+            u as f64
+        })
+        .collect())
+}
