@@ -228,6 +228,7 @@ fn round_trip(
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let _ = child.wait();
     inst.remove_stale_resources();
+    inst.remove_domain_if_unused();
     result
 }
 

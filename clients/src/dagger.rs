@@ -179,6 +179,9 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
         let mut env = DaemonEnv::connect(sc.clone(), &opts.config, &opts.instance, &opts.out)?;
         let r = dagger::run(&sc, &mut env, resume, &mut obs);
         env.shutdown();
+        let inst = env.inst.clone();
+        drop(env);
+        inst.remove_domain_if_unused();
         r?
     };
     bar.finish_and_clear();
@@ -213,7 +216,8 @@ pub fn load_state(dir: &Path, sc: &Arc<Scenario>) -> anyhow::Result<DaggerState>
 struct DaemonEnv {
     sc: Arc<Scenario>,
     inst: Instance,
-    node: services::IpcNode,
+    // Owns the ports above.
+    _node: services::IpcNode,
     plant_cmd: Pub<PlantCommand>,
     ctrl_cmd: Pub<ControllerCommand>,
     ctrl_status: Sub<ControllerStatus>,
@@ -237,7 +241,19 @@ impl DaemonEnv {
     ) -> anyhow::Result<Self> {
         let inst = Instance::new(instance)?;
         let mut started = None;
-        if inst.alive_nodes() == 0 {
+        let node = inst.node("dagger")?;
+        // Serving means: the plant takes commands and the controller takes swaps.
+        let serving = |node: &services::IpcNode| -> anyhow::Result<bool> {
+            Ok(
+                services::subscriber_count::<PlantCommand>(&inst, node, topic::PLANT_COMMAND)? > 0
+                    && services::subscriber_count::<ControllerCommand>(
+                        &inst,
+                        node,
+                        topic::CONTROLLER_COMMAND,
+                    )? > 0,
+            )
+        };
+        if !serving(&node)? {
             let exe = std::env::current_exe()?;
             let child = Command::new(exe)
                 .args(["up", "--config"])
@@ -257,14 +273,13 @@ impl DaemonEnv {
                 .context("starting `cbfd up` for DAgger")?;
             started = Some(child);
             let t0 = Instant::now();
-            while inst.alive_nodes() < 3 {
+            while !serving(&node)? {
                 if t0.elapsed() > Duration::from_secs(20) {
                     anyhow::bail!("the daemon did not come up under instance `{instance}`");
                 }
                 std::thread::sleep(Duration::from_millis(20));
             }
         }
-        let node = inst.node("dagger")?;
         let env = DaemonEnv {
             plant_cmd: services::publisher(&inst, &node, topic::PLANT_COMMAND)?,
             ctrl_cmd: services::publisher(&inst, &node, topic::CONTROLLER_COMMAND)?,
@@ -276,7 +291,7 @@ impl DaemonEnv {
             subsample: sc.dagger.subsample,
             sc,
             inst,
-            node,
+            _node: node,
             started,
             dir: dir.to_path_buf(),
             seq: 0,
@@ -324,7 +339,6 @@ impl DaemonEnv {
             unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
             let _ = c.wait();
         }
-        let _ = &self.node;
         self.inst.remove_stale_resources();
     }
 }

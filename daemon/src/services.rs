@@ -222,6 +222,18 @@ fn buffer_of(topic: &str) -> usize {
     }
 }
 
+/// How many subscribers `topic` has right now (a peer is listening once it counts).
+pub fn subscriber_count<T: Debug + ZeroCopySend + 'static>(
+    inst: &Instance,
+    node: &Node<Svc>,
+    topic: &str,
+) -> anyhow::Result<usize> {
+    use iceoryx2::service::port_factory::PortFactory;
+    Ok(pubsub::<T>(inst, node, topic, buffer_of(topic))?
+        .dynamic_config()
+        .number_of_subscribers())
+}
+
 pub fn notifier(inst: &Instance, node: &Node<Svc>, topic: &str) -> anyhow::Result<Notifier<Svc>> {
     event_service(inst, node, topic)?
         .notifier_builder()

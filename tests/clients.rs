@@ -1,0 +1,229 @@
+//! The clients end to end: DAgger through the daemon, the latency bench, weight
+//! swaps in a running controller.
+
+mod common;
+
+use common::*;
+use serde_json::Value;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// The water vehicle with a tiny DAgger and training budget.
+fn small_config(dir: &std::path::Path) -> PathBuf {
+    let text = std::fs::read_to_string(root().join("config/water_vehicle.toml")).unwrap();
+    let text = text
+        .replace("iterations = 12", "iterations = 1")
+        .replace("initial_states = 40", "initial_states = 2")
+        .replace("validation_states = 50", "validation_states = 3")
+        .replace("subsample = 2", "subsample = 5")
+        .replace("epochs = 60", "epochs = 4");
+    assert!(text.contains("iterations = 1\n") && text.contains("epochs = 4"));
+    let p = dir.join("small.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn temp_dir(d: &Domain) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cbfd-{}", d.prefix));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
+    let d = Domain::new("dag");
+    let dir = temp_dir(&d);
+    let cfg = small_config(&dir);
+    let out = dir.join("run");
+    let (code, stdout, err) = Proc::spawn(d.command(&[
+        "dagger",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--instance",
+        &d.instance,
+        "--json",
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    let reports: Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(reports.as_array().unwrap().len(), 2, "{reports}");
+    // Labels came back through telemetry: the first dataset is non-empty.
+    assert!(reports[0]["dataset_size"].as_u64().unwrap() > 50);
+    assert!(reports[1]["dataset_size"].as_u64() > reports[0]["dataset_size"].as_u64());
+    for f in [
+        "best.safetensors",
+        "pi_hat_01.safetensors",
+        "pi_hat_02.safetensors",
+        "dataset.safetensors",
+        "iterations.json",
+        "iterations.md",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    // The best network runs in simulate.
+    let (code, s, err) = Proc::spawn(d.command(&[
+        "simulate",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--policy",
+        "shielded",
+        "--weights",
+        out.join("best.safetensors").to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&s).unwrap();
+    assert_eq!(v["collisions"], 0);
+    // Resume with one more iteration: continues from the saved state (in process).
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("iterations = 1\n", "iterations = 2\n");
+    std::fs::write(&cfg, text).unwrap();
+    let (code, stdout, err) = Proc::spawn(d.command(&[
+        "dagger",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--resume",
+        out.to_str().unwrap(),
+        "--inproc",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    let reports: Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(reports.as_array().unwrap().len(), 3);
+    assert!(out.join("pi_hat_03.safetensors").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
+fn bench_json_has_every_field() {
+    let d = Domain::new("bench");
+    let dir = temp_dir(&d);
+    let (code, stdout, err) = Proc::spawn(d.command(&[
+        "bench",
+        "--config",
+        "config/water_vehicle.toml",
+        "--policies",
+        "qp,exact",
+        "--samples",
+        "60",
+        "--out",
+        dir.to_str().unwrap(),
+        "--json",
+    ]))
+    .finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&stdout).unwrap();
+    assert!(v["machine"]["cores"].as_u64().unwrap() >= 1);
+    for p in ["qp", "exact"] {
+        for k in ["p50", "p90", "p99", "p999", "max", "n"] {
+            assert!(
+                v["compute_ns"][p][k].as_u64().is_some(),
+                "compute {p}.{k}: {v}"
+            );
+        }
+        for mode in ["spin", "event"] {
+            for k in ["p50", "p90", "p99", "p999", "max", "n"] {
+                assert!(
+                    v["round_trip_ns"][format!("{p}/{mode}")][k]
+                        .as_u64()
+                        .is_some(),
+                    "{p}/{mode}.{k}"
+                );
+            }
+        }
+    }
+    assert_eq!(v["compute_ns"]["exact"]["n"], 60);
+    for f in ["bench.json", "bench.md", "bench.png"] {
+        assert!(dir.join(f).exists(), "{f}");
+    }
+    let png = std::fs::read(dir.join("bench.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
+fn a_running_controller_refuses_bad_weights_and_keeps_its_policy() {
+    use cbfd_daemon::services::{self, topic};
+    use cbfd_daemon::wire::*;
+    use std::time::Instant;
+    let d = Domain::new("wts");
+    let dir = temp_dir(&d);
+    // A real network: one DAgger iteration in process.
+    let cfg = small_config(&dir);
+    let out = dir.join("run");
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "dagger",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--inproc",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    let good = out.join("best.safetensors");
+    let truncated = dir.join("truncated.safetensors");
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() - 100]).unwrap();
+    let mut ctl = Proc::spawn(d.command(&[
+        "controller",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+        "--policy",
+        "exact",
+    ]));
+    ctl.wait_for_line("event-driven", Duration::from_secs(20))
+        .unwrap();
+    let inst = d.instance();
+    let node = inst.node("test-weights").unwrap();
+    let cmd: services::Pub<ControllerCommand> =
+        services::publisher(&inst, &node, topic::CONTROLLER_COMMAND).unwrap();
+    let status: services::Sub<ControllerStatus> =
+        services::subscriber(&inst, &node, topic::CONTROLLER_STATUS).unwrap();
+    let poke = services::notifier(&inst, &node, topic::STATE_EVENT).unwrap();
+    let ask = |seq: u64, policy: PolicyCode, path: &std::path::Path| -> ControllerStatus {
+        services::send(
+            &cmd,
+            ControllerCommand::set_policy(seq, policy, 1.0, Some(path.to_str().unwrap())),
+        )
+        .unwrap();
+        let end = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < end {
+            let _ = poke.notify();
+            if let Ok(Some(s)) = status.receive() {
+                if s.command_seq == seq {
+                    return *s;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        panic!("no status");
+    };
+    let s = ask(1, PolicyCode::Nn, &good);
+    assert_eq!((s.ok, s.policy), (1, PolicyCode::Nn as u32));
+    let s = ask(2, PolicyCode::Shielded, &truncated);
+    assert_eq!(s.ok, 0);
+    assert_eq!(s.policy, PolicyCode::Nn as u32, "the previous policy stays");
+    let s = ask(3, PolicyCode::Nn, &dir.join("missing.safetensors"));
+    assert_eq!(s.ok, 0);
+    drop((cmd, status, poke));
+    drop(node);
+    ctl.signal(libc::SIGTERM);
+    let (code, _, err) = ctl.finish(Duration::from_secs(5));
+    assert_eq!(code, Some(0), "{err}");
+    inst.remove_domain_if_unused();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
