@@ -30,6 +30,9 @@ enum Command {
         /// Episodes per table cell.
         #[arg(long, default_value_t = 100)]
         episodes: usize,
+        /// Bench samples per policy.
+        #[arg(long, default_value_t = 20000)]
+        bench_samples: usize,
     },
     /// Supervisor: starts the controller and the plant, restarts a crashed controller.
     Up {
@@ -266,12 +269,16 @@ fn load(path: &Path) -> anyhow::Result<Arc<Scenario>> {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Demo { out, episodes } => {
-            let dir = cbfd_clients::demo::run(&cbfd_clients::demo::DemoOptions {
+        Command::Demo {
+            out,
+            episodes,
+            bench_samples,
+        } => {
+            cbfd_clients::demo::run(&cbfd_clients::demo::DemoOptions {
                 out_root: out,
                 episodes,
+                bench_samples,
             })?;
-            println!("results in {}", dir.display());
         }
         Command::Up {
             common,

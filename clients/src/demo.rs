@@ -1,62 +1,132 @@
-//! `cbfd demo`: the main job on embedded defaults. It runs everything cbfd can do
-//! on the paper's scenarios and leaves the results in `runs/demo-<time>/`.
+//! `cbfd demo`: the main job on embedded defaults. It starts the daemon, trains the
+//! NN with DAgger against it (Algorithm 1, the paper's settings), benchmarks the
+//! policies side by side, evaluates them under disturbances, draws the paper's
+//! Figure 1, and leaves everything in `runs/demo-<time>/`.
 
 use crate::files::write_atomic;
-use crate::simulate;
-use cbfd_core::disturbance::DisturbanceSpec;
+use crate::plots::{trajectories, Track};
+use crate::{bench, dagger, simulate, weights};
+use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
+use cbfd_core::nn::build_policy;
+use cbfd_core::simulate::{episode_seed, run_episode, EpisodeEnd};
 use cbfd_core::Scenario;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::Instant;
 
 /// The shipped scenarios, embedded so the demo needs no files.
 pub const WATER_VEHICLE: &str = include_str!("../../config/water_vehicle.toml");
 pub const DOUBLE_INTEGRATOR: &str = include_str!("../../config/double_integrator.toml");
 
-/// Options of the demo.
 pub struct DemoOptions {
     pub out_root: PathBuf,
+    /// Episodes per cell of the evaluation table.
     pub episodes: usize,
+    /// Bench samples per policy.
+    pub bench_samples: usize,
+}
+
+fn stage(t0: &Instant, msg: &str) {
+    eprintln!("[demo {:>6.1} s] {msg}", t0.elapsed().as_secs_f64());
+}
+
+/// Rollouts of `policy` from `x0s` for a figure.
+fn tracks(sc: &Arc<Scenario>, policy: &str, mlp: Option<&Arc<cbfd_core::nn::Mlp>>, spec: &DisturbanceSpec, x0s: &[Vec<f64>]) -> anyhow::Result<Vec<Track>> {
+    let mut p = build_policy(policy, sc.clone(), mlp.cloned(), 1.0)?;
+    let mut out = Vec::new();
+    for (i, x0) in x0s.iter().enumerate() {
+        let d = Disturbance::new(spec, &sc.system.w_box, episode_seed(99, i))?;
+        let mut pts = Vec::new();
+        let e = run_episode(sc, &mut p, d, x0, |r| {
+            if r.step % 5 == 0 {
+                pts.push((r.x[0], r.x[1]));
+            }
+        });
+        out.push(Track { points: pts, collided: e.end == EpisodeEnd::Collision });
+    }
+    Ok(out)
 }
 
 /// Runs the demo and returns the run folder.
 pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
+    let t0 = Instant::now();
     let stamp = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
     let dir = opts.out_root.join(format!("demo-{stamp}"));
     std::fs::create_dir_all(&dir)?;
+    let config = dir.join("water_vehicle.toml");
+    write_atomic(&config, WATER_VEHICLE.as_bytes())?;
+    write_atomic(&dir.join("double_integrator.toml"), DOUBLE_INTEGRATOR.as_bytes())?;
+    let sc = Arc::new(Scenario::from_toml(WATER_VEHICLE)?);
     let mut report = String::from("# cbfd demo\n\n");
-    for (label, text) in [
-        ("water vehicle", WATER_VEHICLE),
-        ("double integrator", DOUBLE_INTEGRATOR),
-    ] {
-        let sc = Arc::new(Scenario::from_toml(text)?);
-        eprintln!(
-            "[demo] {label}: robust vs nominal expert, {} episodes per cell",
-            opts.episodes
-        );
-        let mut rows = Vec::new();
-        for policy in ["exact", "nominal-qp"] {
-            for d in ["none", "constant:0.1", "constant:-0.1", "random", "worst"] {
-                let spec: DisturbanceSpec = d.parse()?;
-                rows.push(simulate::run(
-                    &sc,
-                    policy,
-                    None,
-                    &spec,
-                    opts.episodes,
-                    sc.seed,
-                )?);
-            }
+
+    stage(&t0, "DAgger (Algorithm 1) against the daemon: plant and controller processes over iceoryx2");
+    let instance = format!("demo{}", std::process::id());
+    let dagger_dir = dir.join("dagger");
+    let reports = dagger::run(&dagger::DaggerOptions {
+        config: config.clone(),
+        out: dagger_dir.clone(),
+        inproc: false,
+        resume: false,
+        instance,
+        iterations: None,
+        quiet: false,
+    })?;
+    let best_path = dagger_dir.join("best.safetensors");
+    let mlp = weights::load(&best_path, &sc)?;
+    report += &format!("## DAgger (`dagger/`)\n\n{}\n", dagger::table(&reports));
+
+    stage(&t0, "latency bench: compute in process, round trips through controller processes");
+    let (_, bench_text) = bench::run(&bench::BenchOptions {
+        config: config.clone(),
+        weights: Some(best_path.clone()),
+        policies: vec!["qp".into(), "exact".into(), "nn".into(), "shielded".into()],
+        samples: opts.bench_samples,
+        round_trip: true,
+        out: Some(dir.clone()),
+    })?;
+    report += &format!("## Latency (`bench.png`)\n\n{bench_text}\n");
+
+    stage(&t0, "evaluation: every policy under every disturbance");
+    let mut rows = Vec::new();
+    for policy in ["exact", "nominal-qp", "nn", "shielded"] {
+        for d in ["none", "random", "worst"] {
+            let spec: DisturbanceSpec = d.parse()?;
+            let w = matches!(policy, "nn" | "shielded").then_some(&mlp);
+            rows.push(simulate::run(&sc, policy, w, &spec, opts.episodes, sc.seed)?);
         }
-        report += &format!("## {label}\n\n{}\n", simulate::table(&rows));
-        write_atomic(
-            &dir.join(format!("{}_summary.json", sc.name)),
-            serde_json::to_string_pretty(&rows)?.as_bytes(),
-        )?;
     }
+    write_atomic(&dir.join("evaluation.json"), serde_json::to_string_pretty(&rows)?.as_bytes())?;
+    report += &format!("## Evaluation, {} episodes per row\n\n{}\n", opts.episodes, simulate::table(&rows));
+
+    stage(&t0, "figures: the paper's Figure 1");
+    let x0s = sc.sample_initial_states(sc.dagger.initial_states, sc.dagger.seed);
+    let a = tracks(&sc, "exact", None, &DisturbanceSpec::None, &x0s)?;
+    trajectories(&dir.join("figure1a_expert.png"), "(a) the robust CBF-QP expert, w = 0", &sc, &a)?;
+    let b = tracks(&sc, "nn", Some(&mlp), &DisturbanceSpec::Random, &x0s)?;
+    trajectories(&dir.join("figure1b_nn.png"), "(b) the trained NN, random disturbance", &sc, &b)?;
+    report += "## Figures\n\n![expert](figure1a_expert.png) ![nn](figure1b_nn.png)\n";
+
     write_atomic(&dir.join("report.md"), report.as_bytes())?;
     print!("{report}");
+    stage(&t0, "done");
+    print_index(&dir);
     Ok(dir)
+}
+
+fn print_index(dir: &Path) {
+    println!("\nresults in {}:", dir.display());
+    for (f, what) in [
+        ("report.md", "everything below, as Markdown"),
+        ("dagger/best.safetensors", "the best network (weights + metadata)"),
+        ("dagger/iterations.md", "the DAgger table"),
+        ("bench.md", "the latency table (bench.json, bench.png)"),
+        ("evaluation.json", "the evaluation table"),
+        ("figure1a_expert.png", "trajectories of the expert"),
+        ("figure1b_nn.png", "trajectories of the NN"),
+    ] {
+        println!("  {:<28} {what}", f);
+    }
 }
