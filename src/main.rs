@@ -60,6 +60,12 @@ enum Command {
         /// SCHED_FIFO (priority 50) and mlockall in plant and controller; fails soft.
         #[arg(long)]
         rt: bool,
+        /// Also start `cbfd record` writing this .rrd file.
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// The recorder logs time series every N-th step.
+        #[arg(long, default_value_t = 1)]
+        record_every: u64,
         #[arg(long)]
         json: bool,
         /// Extra plant options, e.g. --plant-arg=--trace --plant-arg=FILE.
@@ -134,6 +140,9 @@ enum Command {
         /// Override the scenario's iteration count N.
         #[arg(long)]
         iterations: Option<usize>,
+        /// Write a Rerun recording (with the daemon: every rollout and the metrics).
+        #[arg(long)]
+        record: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -156,6 +165,23 @@ enum Command {
         out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
+    },
+    /// Records the plant's telemetry of an instance to Rerun (never on the real-time path).
+    Record {
+        #[command(flatten)]
+        common: Common,
+        /// The .rrd file (default runs/record-<time>.rrd).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Spawn a Rerun viewer instead.
+        #[arg(long)]
+        spawn: bool,
+        /// Stream to a viewer at this gRPC address.
+        #[arg(long)]
+        connect: Option<String>,
+        /// Log time series every N-th step (the trajectory keeps every step).
+        #[arg(long, default_value_t = 1)]
+        every: u64,
     },
     /// The robust HOCBF constraint terms at one state, as JSON.
     Eval {
@@ -191,6 +217,9 @@ enum Command {
         /// Also write every step as CSV (one policy and disturbance only).
         #[arg(long)]
         trace: Option<PathBuf>,
+        /// Also write the episodes to a Rerun recording (one policy and disturbance only).
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
 }
 
@@ -291,6 +320,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             spin,
             rate,
             rt,
+            record,
+            record_every,
             json,
             plant_args,
         } => {
@@ -332,7 +363,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     common_args: common.args(),
                     controller_args,
                     plant_args: plant,
-                    extra_children: vec![],
+                    extra_children: match &record {
+                        Some(f) => vec![[
+                            vec!["record".to_string()],
+                            common.args(),
+                            vec![
+                                "--out".into(),
+                                f.display().to_string(),
+                                "--every".into(),
+                                record_every.to_string(),
+                            ],
+                        ]
+                        .concat()],
+                        None => vec![],
+                    },
                     finite: episodes.is_some(),
                     ready_timeout: std::time::Duration::from_secs(10),
                 },
@@ -447,6 +491,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             inproc,
             instance,
             iterations,
+            record,
             json,
         } => {
             let (dir, resuming) = match (out, resume) {
@@ -465,6 +510,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 instance,
                 iterations,
                 quiet: json,
+                record,
             })?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&reports)?);
@@ -500,6 +546,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 print!("{text}");
             }
         }
+        Command::Record {
+            common,
+            out,
+            spawn,
+            connect,
+            every,
+        } => {
+            let sc = load(&common.config)?;
+            let sink = cbfd_clients::record::sink_from(out, spawn, connect)?;
+            cbfd_clients::record::run_process(sc, &common.instance, &sink, every)?;
+        }
         Command::Eval { config, state, w } => {
             let sc = load(&config)?;
             let v = cbfd_clients::eval::eval(&sc, &state.0, w.as_ref().map(|w| w.0.as_slice()))?;
@@ -513,6 +570,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             json,
             trace,
+            record,
             weights,
         } => {
             let sc = load(&config)?;
@@ -523,20 +581,33 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if episodes == 0 {
                 anyhow::bail!("argument `--episodes`: must be >= 1");
             }
+            if (trace.is_some() || record.is_some())
+                && (policy.len() != 1 || disturbance.len() != 1)
+            {
+                anyhow::bail!("arguments `--trace`/`--record`: need exactly one --policy and one --disturbance");
+            }
             if let Some(path) = &trace {
-                if policy.len() != 1 || disturbance.len() != 1 {
-                    anyhow::bail!(
-                        "argument `--trace`: needs exactly one --policy and one --disturbance"
-                    );
-                }
                 let text = cbfd_clients::simulate::trace(
                     &sc,
                     &policy[0],
+                    weights.as_ref(),
                     &disturbance[0].parse()?,
                     episodes,
                     seed,
                 )?;
                 cbfd_clients::files::write_atomic(path, text.as_bytes())?;
+            }
+            if let Some(path) = &record {
+                cbfd_clients::simulate::record(
+                    &sc,
+                    &policy[0],
+                    weights.as_ref(),
+                    &disturbance[0].parse()?,
+                    episodes,
+                    seed,
+                    &cbfd_clients::record::Sink::File(path.clone()),
+                )?
+                .finish()?;
             }
             let specs: Vec<DisturbanceSpec> = disturbance
                 .iter()

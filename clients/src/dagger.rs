@@ -31,6 +31,9 @@ pub struct DaggerOptions {
     /// Override of the scenario's iteration count.
     pub iterations: Option<usize>,
     pub quiet: bool,
+    /// A Rerun recording: through the daemon's recorder (trajectories of every
+    /// iteration and the metrics), or in process (the metrics).
+    pub record: Option<PathBuf>,
 }
 
 /// Files of a run folder.
@@ -42,6 +45,10 @@ struct FileObserver {
     dir: PathBuf,
     bar: ProgressBar,
     started: Instant,
+    /// In-process runs log their metrics here.
+    recorder: Option<crate::record::Recorder>,
+    /// Daemon runs publish them for the recorder process.
+    progress: Option<(services::IpcNode, Pub<DaggerProgress>)>,
 }
 
 impl Observer for FileObserver {
@@ -71,6 +78,26 @@ impl Observer for FileObserver {
             let src = iteration_path(&self.dir, best.network);
             let bytes = std::fs::read(&src).map_err(|e| io(e.into()))?;
             write_atomic(&self.dir.join("best.safetensors"), &bytes).map_err(io)?;
+        }
+        if let Some(rec) = &self.recorder {
+            rec.dagger(r).map_err(io)?;
+        }
+        if let Some((_, p)) = &self.progress {
+            let _ = services::send(
+                p,
+                DaggerProgress {
+                    seq: r.network as u64,
+                    stamp_ns: now_ns(),
+                    network: r.network as u64,
+                    dataset_size: r.dataset_size as u64,
+                    collisions: r.validation.collisions as u64,
+                    beta: r.beta,
+                    train_loss: r.train_loss,
+                    val_loss: r.val_loss,
+                    reach_rate: r.validation.reach_rate(),
+                    imitation_rmse: r.validation.imitation_rmse,
+                },
+            );
         }
         self.bar.inc(1);
         self.bar.println(format!(
@@ -171,13 +198,37 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
         dir: opts.out.clone(),
         bar: bar.clone(),
         started: Instant::now(),
+        recorder: None,
+        progress: None,
     };
     let state = if opts.inproc {
+        if let Some(f) = &opts.record {
+            obs.recorder = Some(crate::record::Recorder::new(
+                sc.clone(),
+                &crate::record::Sink::File(f.clone()),
+            )?);
+        }
         let mut env = InProcessEnv::new(sc.clone())?;
-        dagger::run(&sc, &mut env, resume, &mut obs)?
+        let st = dagger::run(&sc, &mut env, resume, &mut obs)?;
+        if let Some(r) = obs.recorder.take() {
+            r.finish()?;
+        }
+        st
     } else {
-        let mut env = DaemonEnv::connect(sc.clone(), &opts.config, &opts.instance, &opts.out)?;
+        let mut env = DaemonEnv::connect(
+            sc.clone(),
+            &opts.config,
+            &opts.instance,
+            &opts.out,
+            opts.record.as_deref(),
+        )?;
+        if opts.record.is_some() {
+            let node = env.inst.node("dagger-progress")?;
+            let p = services::publisher(&env.inst, &node, topic::DAGGER_PROGRESS)?;
+            obs.progress = Some((node, p));
+        }
         let r = dagger::run(&sc, &mut env, resume, &mut obs);
+        obs.progress = None;
         env.shutdown();
         let inst = env.inst.clone();
         drop(env);
@@ -238,6 +289,7 @@ impl DaemonEnv {
         config: &Path,
         instance: &str,
         dir: &Path,
+        record: Option<&Path>,
     ) -> anyhow::Result<Self> {
         let inst = Instance::new(instance)?;
         let mut started = None;
@@ -255,17 +307,20 @@ impl DaemonEnv {
         };
         if !serving(&node)? {
             let exe = std::env::current_exe()?;
-            let child = Command::new(exe)
-                .args(["up", "--config"])
-                .arg(config)
-                .args([
-                    "--instance",
-                    instance,
-                    "--clock",
-                    "lockstep",
-                    "--policy",
-                    "mix",
-                ])
+            let mut cmd = Command::new(exe);
+            cmd.args(["up", "--config"]).arg(config).args([
+                "--instance",
+                instance,
+                "--clock",
+                "lockstep",
+                "--policy",
+                "mix",
+            ]);
+            if let Some(f) = record {
+                // Every rollout step is kept in the trajectories; plots at 10 Hz.
+                cmd.arg("--record").arg(f).args(["--record-every", "10"]);
+            }
+            let child = cmd
                 .stdin(Stdio::null())
                 .stdout(Stdio::null())
                 .stderr(Stdio::null())

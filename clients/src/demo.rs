@@ -31,7 +31,13 @@ fn stage(t0: &Instant, msg: &str) {
 }
 
 /// Rollouts of `policy` from `x0s` for a figure.
-fn tracks(sc: &Arc<Scenario>, policy: &str, mlp: Option<&Arc<cbfd_core::nn::Mlp>>, spec: &DisturbanceSpec, x0s: &[Vec<f64>]) -> anyhow::Result<Vec<Track>> {
+fn tracks(
+    sc: &Arc<Scenario>,
+    policy: &str,
+    mlp: Option<&Arc<cbfd_core::nn::Mlp>>,
+    spec: &DisturbanceSpec,
+    x0s: &[Vec<f64>],
+) -> anyhow::Result<Vec<Track>> {
     let mut p = build_policy(policy, sc.clone(), mlp.cloned(), 1.0)?;
     let mut out = Vec::new();
     for (i, x0) in x0s.iter().enumerate() {
@@ -42,7 +48,10 @@ fn tracks(sc: &Arc<Scenario>, policy: &str, mlp: Option<&Arc<cbfd_core::nn::Mlp>
                 pts.push((r.x[0], r.x[1]));
             }
         });
-        out.push(Track { points: pts, collided: e.end == EpisodeEnd::Collision });
+        out.push(Track {
+            points: pts,
+            collided: e.end == EpisodeEnd::Collision,
+        });
     }
     Ok(out)
 }
@@ -58,11 +67,17 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
     std::fs::create_dir_all(&dir)?;
     let config = dir.join("water_vehicle.toml");
     write_atomic(&config, WATER_VEHICLE.as_bytes())?;
-    write_atomic(&dir.join("double_integrator.toml"), DOUBLE_INTEGRATOR.as_bytes())?;
+    write_atomic(
+        &dir.join("double_integrator.toml"),
+        DOUBLE_INTEGRATOR.as_bytes(),
+    )?;
     let sc = Arc::new(Scenario::from_toml(WATER_VEHICLE)?);
     let mut report = String::from("# cbfd demo\n\n");
 
-    stage(&t0, "DAgger (Algorithm 1) against the daemon: plant and controller processes over iceoryx2");
+    stage(
+        &t0,
+        "DAgger (Algorithm 1) against the daemon: plant and controller processes over iceoryx2",
+    );
     let instance = format!("demo{}", std::process::id());
     let dagger_dir = dir.join("dagger");
     let reports = dagger::run(&dagger::DaggerOptions {
@@ -73,12 +88,16 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         instance,
         iterations: None,
         quiet: false,
+        record: Some(dir.join("dagger.rrd")),
     })?;
     let best_path = dagger_dir.join("best.safetensors");
     let mlp = weights::load(&best_path, &sc)?;
     report += &format!("## DAgger (`dagger/`)\n\n{}\n", dagger::table(&reports));
 
-    stage(&t0, "latency bench: compute in process, round trips through controller processes");
+    stage(
+        &t0,
+        "latency bench: compute in process, round trips through controller processes",
+    );
     let (_, bench_text) = bench::run(&bench::BenchOptions {
         config: config.clone(),
         weights: Some(best_path.clone()),
@@ -95,18 +114,42 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         for d in ["none", "random", "worst"] {
             let spec: DisturbanceSpec = d.parse()?;
             let w = matches!(policy, "nn" | "shielded").then_some(&mlp);
-            rows.push(simulate::run(&sc, policy, w, &spec, opts.episodes, sc.seed)?);
+            rows.push(simulate::run(
+                &sc,
+                policy,
+                w,
+                &spec,
+                opts.episodes,
+                sc.seed,
+            )?);
         }
     }
-    write_atomic(&dir.join("evaluation.json"), serde_json::to_string_pretty(&rows)?.as_bytes())?;
-    report += &format!("## Evaluation, {} episodes per row\n\n{}\n", opts.episodes, simulate::table(&rows));
+    write_atomic(
+        &dir.join("evaluation.json"),
+        serde_json::to_string_pretty(&rows)?.as_bytes(),
+    )?;
+    report += &format!(
+        "## Evaluation, {} episodes per row\n\n{}\n",
+        opts.episodes,
+        simulate::table(&rows)
+    );
 
     stage(&t0, "figures: the paper's Figure 1");
     let x0s = sc.sample_initial_states(sc.dagger.initial_states, sc.dagger.seed);
     let a = tracks(&sc, "exact", None, &DisturbanceSpec::None, &x0s)?;
-    trajectories(&dir.join("figure1a_expert.png"), "(a) the robust CBF-QP expert, w = 0", &sc, &a)?;
+    trajectories(
+        &dir.join("figure1a_expert.png"),
+        "(a) the robust CBF-QP expert, w = 0",
+        &sc,
+        &a,
+    )?;
     let b = tracks(&sc, "nn", Some(&mlp), &DisturbanceSpec::Random, &x0s)?;
-    trajectories(&dir.join("figure1b_nn.png"), "(b) the trained NN, random disturbance", &sc, &b)?;
+    trajectories(
+        &dir.join("figure1b_nn.png"),
+        "(b) the trained NN, random disturbance",
+        &sc,
+        &b,
+    )?;
     report += "## Figures\n\n![expert](figure1a_expert.png) ![nn](figure1b_nn.png)\n";
 
     write_atomic(&dir.join("report.md"), report.as_bytes())?;
@@ -120,7 +163,14 @@ fn print_index(dir: &Path) {
     println!("\nresults in {}:", dir.display());
     for (f, what) in [
         ("report.md", "everything below, as Markdown"),
-        ("dagger/best.safetensors", "the best network (weights + metadata)"),
+        (
+            "dagger.rrd",
+            "Rerun recording of every DAgger rollout and metric (rerun dagger.rrd)",
+        ),
+        (
+            "dagger/best.safetensors",
+            "the best network (weights + metadata)",
+        ),
         ("dagger/iterations.md", "the DAgger table"),
         ("bench.md", "the latency table (bench.json, bench.png)"),
         ("evaluation.json", "the evaluation table"),

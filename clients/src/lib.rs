@@ -7,6 +7,7 @@ pub mod demo;
 pub mod eval;
 pub mod files;
 pub mod plots;
+pub mod record;
 pub mod simulate;
 pub mod table;
 pub mod weights;

@@ -1,10 +1,13 @@
 //! `cbfd simulate`: in-process Monte-Carlo of a policy under a disturbance.
 
 use crate::table::markdown;
+use cbfd_core::disturbance::Disturbance;
 use cbfd_core::disturbance::DisturbanceSpec;
 use cbfd_core::nn::{build_policy, Mlp};
-use cbfd_core::policy::ExpertPolicy;
-use cbfd_core::simulate::{simulate, Summary};
+use cbfd_core::simulate::{
+    episode_seed, run_episode, simulate, trace_header, trace_line, EpisodeSummary, StepRecord,
+    Summary,
+};
 use cbfd_core::Scenario;
 use std::sync::Arc;
 
@@ -28,33 +31,113 @@ pub fn run(
 }
 
 /// Runs one policy serially from the same initial states and disturbance seeds as
-/// [`run`] and returns the trajectory trace (CSV), for comparison with the plant's.
-pub fn trace(
+/// [`run`], handing every step and every episode's end to the callbacks.
+#[allow(clippy::too_many_arguments)]
+pub fn serial(
     scenario: &Arc<Scenario>,
     policy: &str,
+    weights: Option<&Arc<Mlp>>,
     disturbance: &DisturbanceSpec,
     episodes: usize,
     seed: u64,
-) -> anyhow::Result<String> {
-    use cbfd_core::disturbance::Disturbance;
-    use cbfd_core::simulate::{episode_seed, run_episode, trace_header, trace_line};
+    mut on_step: impl FnMut(u64, &StepRecord),
+    mut on_end: impl FnMut(u64, &EpisodeSummary),
+) -> anyhow::Result<()> {
     let sys = &scenario.system;
-    let (n, m, l) = (sys.n(), sys.m(), sys.l());
-    let mut p: ExpertPolicy = cbfd_core::policy::expert(policy, scenario.clone())?;
-    let mut out = trace_header(n, m, l);
-    out.push('\n');
+    let mut p = build_policy(policy, scenario.clone(), weights.cloned(), 1.0)?;
     for (i, x0) in scenario
         .sample_initial_states(episodes, seed)
         .iter()
         .enumerate()
     {
         let d = Disturbance::new(disturbance, &sys.w_box, episode_seed(seed, i))?;
-        run_episode(scenario, &mut p, d, x0, |r| {
-            out.push_str(&trace_line(i as u64 + 1, r, n, m, l));
-            out.push('\n');
-        });
+        let ep = i as u64 + 1;
+        let e = run_episode(scenario, &mut p, d, x0, |r| on_step(ep, r));
+        on_end(ep, &e);
     }
+    Ok(())
+}
+
+/// The trajectory trace (CSV) of [`serial`], for comparison with the plant's.
+pub fn trace(
+    scenario: &Arc<Scenario>,
+    policy: &str,
+    weights: Option<&Arc<Mlp>>,
+    disturbance: &DisturbanceSpec,
+    episodes: usize,
+    seed: u64,
+) -> anyhow::Result<String> {
+    let sys = &scenario.system;
+    let (n, m, l) = (sys.n(), sys.m(), sys.l());
+    let mut out = trace_header(n, m, l);
+    out.push('\n');
+    serial(
+        scenario,
+        policy,
+        weights,
+        disturbance,
+        episodes,
+        seed,
+        |ep, r| {
+            out.push_str(&trace_line(ep, r, n, m, l));
+            out.push('\n');
+        },
+        |_, _| {},
+    )?;
     Ok(out)
+}
+
+/// Logs the episodes of [`serial`] to a Rerun recording.
+pub fn record(
+    scenario: &Arc<Scenario>,
+    policy: &str,
+    weights: Option<&Arc<Mlp>>,
+    disturbance: &DisturbanceSpec,
+    episodes: usize,
+    seed: u64,
+    sink: &crate::record::Sink,
+) -> anyhow::Result<crate::record::Recorder> {
+    use crate::record::{Recorder, StepView};
+    let sys = &scenario.system;
+    let (n, m, l) = (sys.n(), sys.m(), sys.l());
+    let mut rec = Recorder::new(scenario.clone(), sink)?;
+    let mut failure = None;
+    let cell = std::cell::RefCell::new(&mut rec);
+    serial(
+        scenario,
+        policy,
+        weights,
+        disturbance,
+        episodes,
+        seed,
+        |ep, r| {
+            let v = StepView {
+                episode: ep,
+                step: r.step as u64,
+                t: r.t,
+                x: &r.x[..n],
+                u: &r.u[..m],
+                expert_u: None,
+                w: &r.w[..l],
+                compute_ns: 0,
+                round_trip_ns: 0,
+                deadline_miss: false,
+            };
+            if let Err(e) = cell.borrow_mut().step(&v) {
+                failure.get_or_insert(e);
+            }
+        },
+        |ep, e| {
+            let _ = cell.borrow_mut().episode_end(
+                ep,
+                &format!("{:?} after {} steps, min h {:.4}", e.end, e.steps, e.min_h),
+            );
+        },
+    )?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    Ok(rec)
 }
 
 fn fmt_opt(v: Option<f64>) -> String {

@@ -134,6 +134,7 @@ pub mod topic {
     pub const PLANT_COMMAND: &str = "plant-command";
     pub const CONTROLLER_COMMAND: &str = "controller-command";
     pub const CONTROLLER_STATUS: &str = "controller-status";
+    pub const DAGGER_PROGRESS: &str = "dagger-progress";
 }
 
 /// Telemetry buffers this many steps per subscriber before the oldest is overwritten.

@@ -138,6 +138,33 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         inst.remove_domain_if_unused();
         return Err(e);
     }
+    // Observers (the recorder) first, so they see the first step.
+    let mut extras: Vec<Child> = Vec::new();
+    for args in &opts.extra_children {
+        let c = spawn(args, false)?;
+        eprintln!("[up] {} started (pid {})", args[0], c.id());
+        extras.push(c);
+    }
+    if !extras.is_empty() {
+        let node = inst.node("supervisor")?;
+        let t0 = Instant::now();
+        while crate::services::subscriber_count::<TelemetryMsg>(
+            inst,
+            &node,
+            crate::services::topic::TELEMETRY,
+        )? < extras.len()
+        {
+            if t0.elapsed() > opts.ready_timeout
+                || extras
+                    .iter_mut()
+                    .any(|c| matches!(c.try_wait(), Ok(Some(_))))
+            {
+                eprintln!("[up] an observer did not subscribe; going on without waiting");
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
     let mut plant = spawn(&plant_cmd, true)?;
     eprintln!("[up] plant started (pid {})", plant.id());
     let mut plant_stdout = plant.stdout.take();
@@ -148,12 +175,6 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         }
         s
     });
-    let mut extras: Vec<Child> = Vec::new();
-    for args in &opts.extra_children {
-        let c = spawn(args, false)?;
-        eprintln!("[up] {} started (pid {})", args[0], c.id());
-        extras.push(c);
-    }
     let mut restarts = 0u32;
     let mut plant_status = None;
     let mut last_restart = Instant::now() - Duration::from_secs(10);
@@ -181,11 +202,15 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    {
-        let mut all: Vec<&mut Child> = vec![&mut plant, &mut controller];
-        all.extend(extras.iter_mut());
-        terminate(&mut all, Duration::from_millis(800));
-    }
+    terminate(
+        &mut [&mut plant, &mut controller],
+        Duration::from_millis(800),
+    );
+    // Observers last: they drain what the plant sent before they flush.
+    terminate(
+        &mut extras.iter_mut().collect::<Vec<_>>(),
+        Duration::from_millis(900),
+    );
     if plant_status.is_none() {
         plant_status = plant.try_wait().ok().flatten();
     }

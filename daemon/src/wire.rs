@@ -359,3 +359,20 @@ pub struct ControllerStatus {
     pub _pad: u32,
     pub message: [u8; 256],
 }
+
+/// DAgger client -> anyone (the recorder): one trained and validated network.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("cbfd::DaggerProgress")]
+pub struct DaggerProgress {
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub network: u64,
+    pub dataset_size: u64,
+    pub collisions: u64,
+    pub beta: f64,
+    pub train_loss: f64,
+    pub val_loss: f64,
+    pub reach_rate: f64,
+    pub imitation_rmse: f64,
+}

@@ -1,0 +1,171 @@
+//! Recordings, decoded with Rerun's own code; the recorder never slows the plant.
+
+mod common;
+
+use common::*;
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+/// Entity path -> number of rows logged on it, from an .rrd file.
+fn decode(path: &Path) -> BTreeMap<String, usize> {
+    use re_log_encoding::DecoderApp;
+    use rerun::external::re_log_types::LogMsg;
+    let file = std::fs::File::open(path).unwrap();
+    let msgs = DecoderApp::decode_eager(std::io::BufReader::new(file)).expect("a valid .rrd");
+    let mut rows = BTreeMap::new();
+    for msg in msgs {
+        if let LogMsg::ArrowMsg(_, arrow) = msg.expect("decodes") {
+            let chunk = rerun::log::Chunk::from_arrow_msg(&arrow).expect("a chunk");
+            *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
+        }
+    }
+    rows
+}
+
+fn temp_dir(d: &Domain) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("cbfd-{}", d.prefix));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn simulate_writes_a_recording_with_the_scene_and_every_step() {
+    let d = Domain::new("rrd");
+    let dir = temp_dir(&d);
+    let rrd = dir.join("sim.rrd");
+    let args = [
+        "simulate",
+        "--config",
+        "config/water_vehicle.toml",
+        "--policy",
+        "exact",
+        "--disturbance",
+        "random",
+        "--episodes",
+        "2",
+        "--seed",
+        "4",
+    ];
+    let mut with_record: Vec<&str> = args.to_vec();
+    with_record.extend(["--record", rrd.to_str().unwrap(), "--json"]);
+    let (code, out, err) = Proc::spawn(d.command(&with_record)).finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let steps = v["steps"].as_u64().unwrap() as usize;
+    let rows = decode(&rrd);
+    for e in [
+        "/world/obstacles",
+        "/world/goal",
+        "/world/x0",
+        "/world/vehicle",
+        "/world/vehicle/heading",
+        "/world/trajectory/1",
+        "/world/trajectory/2",
+        "/plots/control/u",
+        "/plots/control/u_ref",
+        "/plots/w",
+        "/plots/h/h_min",
+        "/plots/h/obstacle_3",
+        "/events",
+    ] {
+        assert!(
+            rows.contains_key(e),
+            "{e} missing: {:?}",
+            rows.keys().collect::<Vec<_>>()
+        );
+    }
+    assert_eq!(rows["/plots/control/u"], steps, "one u per step");
+    assert_eq!(rows["/world/vehicle"], steps);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn up_with_a_recorder_records_every_step_or_counts_what_it_dropped() {
+    let d = Domain::new("uprec");
+    let dir = temp_dir(&d);
+    let rrd = dir.join("up.rrd");
+    let (code, out, err) = Proc::spawn(d.command(&[
+        "up",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+        "--policy",
+        "exact",
+        "--clock",
+        "lockstep",
+        "--episodes",
+        "3",
+        "--record",
+        rrd.to_str().unwrap(),
+        "--json",
+    ]))
+    .finish(Duration::from_secs(180));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["deadline_misses"], 0);
+    let steps = v["steps"].as_u64().unwrap() as usize;
+    let line = err
+        .lines()
+        .find(|l| l.contains("[record]") && l.contains("steps recorded"))
+        .expect(&err);
+    let nums: Vec<usize> = line
+        .split_whitespace()
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    let (recorded, dropped) = (nums[0], nums[1]);
+    assert_eq!(recorded + dropped, steps, "{line}");
+    let rows = decode(&rrd);
+    assert_eq!(rows["/plots/control/u"], recorded);
+    for ep in 1..=3 {
+        assert!(
+            rows.contains_key(&format!("/world/trajectory/{ep}")),
+            "{:?}",
+            rows.keys().collect::<Vec<_>>()
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
+fn a_killed_recorder_does_not_slow_the_plant() {
+    let d = Domain::new("rkill");
+    let dir = temp_dir(&d);
+    let rrd = dir.join("killed.rrd");
+    let mut up = Proc::spawn(d.command(&[
+        "up",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+        "--policy",
+        "exact",
+        "--clock",
+        "lockstep",
+        "--episodes",
+        "40",
+        "--record",
+        rrd.to_str().unwrap(),
+        "--json",
+    ]));
+    let rec = pid_in(
+        &up.wait_for_line("record started", Duration::from_secs(20))
+            .unwrap(),
+    );
+    up.wait_for_line("plant started", Duration::from_secs(20))
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(150));
+    // SAFETY: kill(2) on the recorder of the supervisor this test started.
+    unsafe { libc::kill(rec, libc::SIGKILL) };
+    let (code, out, err) = up.finish(Duration::from_secs(180));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["episodes"], 40);
+    assert_eq!(v["deadline_misses"], 0, "{v}");
+    assert_eq!(v["controller_restarts"], 0);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
