@@ -119,6 +119,40 @@ impl<'a> Stepper<'a> {
     }
 }
 
+/// How the controls of an episode were obtained, counted step by step.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ControlCounts {
+    pub relaxed: usize,
+    pub infeasible: usize,
+    pub interventions: usize,
+}
+
+impl ControlCounts {
+    pub fn count(&mut self, c: &Control) {
+        match c.status {
+            QpStatus::Solved => {}
+            QpStatus::Relaxed => self.relaxed += 1,
+            QpStatus::Infeasible => self.infeasible += 1,
+        }
+        self.interventions += c.intervened as usize;
+    }
+}
+
+impl Stepper<'_> {
+    /// The summary of the episode so far.
+    pub fn summary(&self, counts: &ControlCounts) -> EpisodeSummary {
+        EpisodeSummary {
+            end: self.end.unwrap_or(EpisodeEnd::Horizon),
+            steps: self.step,
+            time: self.time(),
+            min_h: self.min_h,
+            infeasible_steps: counts.infeasible,
+            relaxed_steps: counts.relaxed,
+            interventions: counts.interventions,
+        }
+    }
+}
+
 /// What one episode did.
 #[derive(Clone, Debug, Serialize)]
 pub struct EpisodeSummary {
@@ -141,18 +175,13 @@ pub fn run_episode(
 ) -> EpisodeSummary {
     let m = scenario.system.m();
     let mut stepper = Stepper::new(scenario, disturbance, x0);
-    let (mut infeasible, mut relaxed, mut interventions) = (0, 0, 0);
+    let mut counts = ControlCounts::default();
     while stepper.end().is_none() {
         let mut u = [0.0; MAX_INPUTS];
         let mut x = [0.0; MAX_STATES];
         x[..stepper.state().len()].copy_from_slice(stepper.state());
         let control = policy.control(stepper.state(), &mut u[..m]);
-        match control.status {
-            QpStatus::Solved => {}
-            QpStatus::Relaxed => relaxed += 1,
-            QpStatus::Infeasible => infeasible += 1,
-        }
-        interventions += control.intervened as usize;
+        counts.count(&control);
         let (h_min, _) = scenario.min_h(stepper.state());
         let (step, t) = (stepper.step_index(), stepper.time());
         let label = policy.expert_label();
@@ -168,15 +197,7 @@ pub fn run_episode(
             label,
         });
     }
-    EpisodeSummary {
-        end: stepper.end().unwrap_or(EpisodeEnd::Horizon),
-        steps: stepper.step_index(),
-        time: stepper.time(),
-        min_h: stepper.min_h(),
-        infeasible_steps: infeasible,
-        relaxed_steps: relaxed,
-        interventions,
-    }
+    stepper.summary(&counts)
 }
 
 /// The Monte-Carlo summary (the `cbfd simulate --json` object).

@@ -13,8 +13,8 @@ use cbfd_core::limits::*;
 use cbfd_core::policy::Control;
 use cbfd_core::qp::QpStatus;
 use cbfd_core::simulate::{
-    episode_seed, trace_header, trace_line, EpisodeEnd, EpisodeSummary, StepRecord, Stepper,
-    Summary,
+    episode_seed, trace_header, trace_line, ControlCounts, EpisodeEnd, EpisodeSummary, StepRecord,
+    Stepper, Summary,
 };
 use cbfd_core::Scenario;
 use hdrhistogram::Histogram;
@@ -292,15 +292,7 @@ impl Ctx<'_> {
                 *self.seq,
                 episode,
                 None,
-                &EpisodeSummary {
-                    end: EpisodeEnd::Horizon,
-                    steps: 0,
-                    time: 0.0,
-                    min_h: stepper.min_h(),
-                    infeasible_steps: 0,
-                    relaxed_steps: 0,
-                    interventions: 0,
-                },
+                &stepper.summary(&ControlCounts::default()),
                 0,
                 0,
             ),
@@ -309,8 +301,8 @@ impl Ctx<'_> {
         if let Fallback::Constant(c) = &self.opts.fallback {
             last_u[..m].copy_from_slice(&c[..m]);
         }
-        let (mut relaxed, mut infeasible, mut interventions, mut misses, mut refused) =
-            (0usize, 0usize, 0usize, 0u64, 0u64);
+        let mut counts = ControlCounts::default();
+        let (mut misses, mut refused) = (0u64, 0u64);
         let period = Duration::from_secs_f64(self.dt);
         let start = now_ns();
         let mut tick = 0u64;
@@ -373,19 +365,13 @@ impl Ctx<'_> {
                     flags |= flags::DEADLINE_MISS;
                 }
             }
-            match control.status {
-                QpStatus::Solved => {}
-                QpStatus::Relaxed => {
-                    relaxed += 1;
-                    flags |= flags::RELAXED
-                }
-                QpStatus::Infeasible => {
-                    infeasible += 1;
-                    flags |= flags::INFEASIBLE
-                }
-            }
+            counts.count(&control);
+            flags |= match control.status {
+                QpStatus::Solved => 0,
+                QpStatus::Relaxed => flags::RELAXED,
+                QpStatus::Infeasible => flags::INFEASIBLE,
+            };
             if control.intervened {
-                interventions += 1;
                 flags |= flags::INTERVENED;
             }
             let (h_min, _) = sc.min_h(&x);
@@ -439,15 +425,7 @@ impl Ctx<'_> {
         }
         self.stats.deadline_misses += misses;
         self.stats.refused += refused;
-        let summary = EpisodeSummary {
-            end: stepper.end().unwrap_or(EpisodeEnd::Horizon),
-            steps: stepper.step_index(),
-            time: stepper.time(),
-            min_h: stepper.min_h(),
-            infeasible_steps: infeasible,
-            relaxed_steps: relaxed,
-            interventions,
-        };
+        let summary = stepper.summary(&counts);
         *self.seq += 1;
         services::send(
             &self.ports.episodes,
