@@ -183,6 +183,14 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         every: u64,
     },
+    /// The paper's Figure 1 (PNG) for a run folder of `dagger` or `demo`.
+    Plot {
+        /// The run folder (holds best.safetensors, or dagger/best.safetensors).
+        run: PathBuf,
+        /// The scenario (default: the water vehicle).
+        #[arg(long, default_value = "config/water_vehicle.toml")]
+        config: PathBuf,
+    },
     /// The robust HOCBF constraint terms at one state, as JSON.
     Eval {
         #[arg(long)]
@@ -556,6 +564,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let sc = load(&common.config)?;
             let sink = cbfd_clients::record::sink_from(out, spawn, connect)?;
             cbfd_clients::record::run_process(sc, &common.instance, &sink, every)?;
+        }
+        Command::Plot { run, config } => {
+            let sc = load(&config)?;
+            let weights = [
+                run.join("best.safetensors"),
+                run.join("dagger/best.safetensors"),
+            ]
+            .into_iter()
+            .find(|p| p.exists())
+            .ok_or_else(|| {
+                anyhow::anyhow!("argument `RUN`: no best.safetensors in {}", run.display())
+            })?;
+            let mlp = cbfd_clients::weights::load(&weights, &sc)?;
+            let (a, b) = cbfd_clients::demo::figure1(&sc, &mlp, &run)?;
+            println!("{}\n{}", a.display(), b.display());
         }
         Command::Eval { config, state, w } => {
             let sc = load(&config)?;

@@ -79,6 +79,19 @@ fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
     assert_eq!(code, Some(0), "{err}");
     let v: Value = serde_json::from_str(&s).unwrap();
     assert_eq!(v["collisions"], 0);
+    // The paper's Figure 1 for the run.
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "plot",
+        out.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]))
+    .finish(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{err}");
+    for f in ["figure1a_expert.png", "figure1b_nn.png"] {
+        let png = std::fs::read(out.join(f)).unwrap();
+        assert_eq!(&png[1..4], b"PNG", "{f}");
+    }
     // Resume with one more iteration: continues from the saved state (in process).
     let text = std::fs::read_to_string(&cfg)
         .unwrap()

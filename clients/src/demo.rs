@@ -56,6 +56,22 @@ fn tracks(
     Ok(out)
 }
 
+/// The paper's Figure 1 for a trained network: (a) the expert with `w = 0`, (b) the
+/// NN under random disturbance, from the `X0^s` of the scenario's DAgger settings.
+pub fn figure1(
+    sc: &Arc<Scenario>,
+    mlp: &Arc<cbfd_core::nn::Mlp>,
+    dir: &Path,
+) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let x0s = sc.sample_initial_states(sc.dagger.initial_states, sc.dagger.seed);
+    let (fa, fb) = (dir.join("figure1a_expert.png"), dir.join("figure1b_nn.png"));
+    let a = tracks(sc, "exact", None, &DisturbanceSpec::None, &x0s)?;
+    trajectories(&fa, "(a) the robust CBF-QP expert, w = 0", sc, &a)?;
+    let b = tracks(sc, "nn", Some(mlp), &DisturbanceSpec::Random, &x0s)?;
+    trajectories(&fb, "(b) the trained NN, random disturbance", sc, &b)?;
+    Ok((fa, fb))
+}
+
 /// Runs the demo and returns the run folder.
 pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
     let t0 = Instant::now();

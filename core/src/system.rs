@@ -130,6 +130,16 @@ impl Dynamics {
 /// Wraps an angle into `[-pi, pi)`.
 pub fn wrap_angle(a: f64) -> f64 {
     use std::f64::consts::{PI, TAU};
+    // The common case (within one turn) without a floating-point remainder.
+    if (-PI..PI).contains(&a) {
+        return a;
+    }
+    if (-3.0 * PI..-PI).contains(&a) {
+        return a + TAU;
+    }
+    if (PI..3.0 * PI).contains(&a) {
+        return a - TAU;
+    }
     let r = (a + PI).rem_euclid(TAU) - PI;
     if r.is_finite() {
         r

@@ -291,3 +291,17 @@ fn fast_constraints_equal_the_autodiff_rows() {
         }
     }
 }
+
+#[test]
+fn wrap_angle_lands_in_minus_pi_to_pi() {
+    use cbfd_core::system::wrap_angle;
+    use std::f64::consts::PI;
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
+    for _ in 0..10000 {
+        let a = rng.random_range(-50.0..50.0);
+        let w = wrap_angle(a);
+        assert!((-PI..PI).contains(&w), "{a} -> {w}");
+        let k = ((a - w) / (2.0 * PI)).round();
+        assert!((a - w - k * 2.0 * PI).abs() < 1e-9, "{a} -> {w}");
+    }
+}
