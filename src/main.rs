@@ -385,7 +385,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         .concat()],
                         None => vec![],
                     },
-                    finite: episodes.is_some(),
                     ready_timeout: std::time::Duration::from_secs(10),
                 },
                 sc.system.n(),
@@ -400,6 +399,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     })?;
                 v["policy"] = policy.into();
                 v["controller_restarts"] = report.controller_restarts.into();
+                v["stale_nodes_cleaned"] = report.stale_nodes_cleaned.into();
                 if json {
                     println!("{}", serde_json::to_string_pretty(&v)?);
                 } else {

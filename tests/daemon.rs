@@ -290,7 +290,6 @@ fn bad_requests_get_error_replies_and_the_controller_keeps_serving() {
     assert_eq!(code, Some(0), "{err}");
     inst.remove_domain_if_unused();
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
-    let _ = topic::STATE;
 }
 
 #[test]

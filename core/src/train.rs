@@ -2,7 +2,6 @@
 //! minibatches, early stopping on a held-out split).
 
 use crate::error::{Error, Result};
-use crate::limits::*;
 use crate::nn::{Activation, FeatureMap, Layer, Mlp};
 use crate::scenario::{NnConfig, Scenario};
 use candle_core::{DType, Device, Tensor, Var};
@@ -367,7 +366,6 @@ pub fn train(
         metrics: String::new(),
     };
     mlp.validate()?;
-    let _ = MAX_STATES;
     Ok((
         mlp,
         TrainReport {

@@ -20,14 +20,13 @@ fn scenario(name: &str) -> Scenario {
     .unwrap()
 }
 
-fn smooth_dataset(sc: &Scenario, count: usize, seed: u64) -> Dataset {
+fn smooth_dataset(count: usize, seed: u64) -> Dataset {
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
     let mut d = Dataset::new(2, 1);
     for _ in 0..count {
         let x = [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)];
         d.push(&x, &[x[0].sin() + 0.5 * x[1] * x[1]]);
     }
-    let _ = sc;
     d
 }
 
@@ -44,10 +43,10 @@ fn quick_cfg(sc: &Scenario) -> cbfd_core::scenario::NnConfig {
 #[test]
 fn the_mlp_learns_a_smooth_function() {
     let sc = scenario("double_integrator.toml");
-    let data = smooth_dataset(&sc, 3000, 1);
+    let data = smooth_dataset(3000, 1);
     let (mlp, rep) = train(&sc, &data, &quick_cfg(&sc), None, 7, &mut |_, _, _| {}).unwrap();
     assert!(rep.val_loss < 0.02, "{rep:?}");
-    let test = smooth_dataset(&sc, 500, 2);
+    let test = smooth_dataset(500, 2);
     let mut se = 0.0;
     for i in 0..test.len() {
         let mut u = [0.0];

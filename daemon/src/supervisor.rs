@@ -21,8 +21,6 @@ pub struct UpOptions {
     pub plant_args: Vec<String>,
     /// Extra children (e.g. `record`), started after the plant, stopped at the end.
     pub extra_children: Vec<Vec<String>>,
-    /// The plant runs a fixed number of episodes and exits.
-    pub finite: bool,
     /// How long the controller may take to answer its first probe.
     pub ready_timeout: Duration,
 }
@@ -220,7 +218,6 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         eprintln!("[up] removed the resources of {cleaned} node(s) that did not exit cleanly");
     }
     inst.remove_domain_if_unused();
-    let _ = opts.finite;
     Ok(UpReport {
         plant_output,
         plant_status,
