@@ -573,8 +573,10 @@ impl MixPolicy {
         } else {
             ExpertKind::Qp
         };
+        // The teacher may be more cautious than the scenario (dagger.label_margin).
+        let teacher = Arc::new(scenario.with_label_margin());
         Ok(MixPolicy {
-            expert: ExpertPolicy::new(scenario, kind)?,
+            expert: ExpertPolicy::new(teacher, kind)?,
             beta: if mlp.is_some() { beta } else { 1.0 },
             mlp,
             label: [0.0; MAX_INPUTS],

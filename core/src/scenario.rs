@@ -48,6 +48,9 @@ pub struct DaggerConfig {
     pub subsample: usize,
     /// The disturbance of the training rollouts (the paper trains on w = 0).
     pub disturbance: String,
+    /// Added to every circle's `radius_sq` for the teacher only: the NN imitates a
+    /// slightly more cautious expert, so that its imitation error is not a collision.
+    pub label_margin: f64,
     pub seed: u64,
 }
 
@@ -61,6 +64,7 @@ impl Default for DaggerConfig {
             horizon_s: None,
             subsample: 2,
             disturbance: "none".into(),
+            label_margin: 0.0,
             seed: 11,
         }
     }
@@ -604,6 +608,9 @@ impl Scenario {
         {
             return Err(Error::invalid("dagger.disturbance", e.to_string()));
         }
+        if !(dagger.label_margin.is_finite() && dagger.label_margin >= 0.0) {
+            return Err(Error::invalid("dagger.label_margin", "must be finite and >= 0"));
+        }
         if let Some(h) = dagger.horizon_s {
             positive("dagger.horizon_s", h)?;
         }
@@ -732,6 +739,20 @@ impl Scenario {
             .row(&self.system, &at, x)
             .worst_case(&self.system.w_box)
             .0
+    }
+
+    /// The teacher's scenario for DAgger: every circle grown by `dagger.label_margin`.
+    pub fn with_label_margin(&self) -> Scenario {
+        let mut sc = self.clone();
+        let m = self.dagger.label_margin;
+        if m > 0.0 {
+            for b in &mut sc.barriers {
+                if let Shape::Circle { radius_sq, .. } = &mut b.shape {
+                    *radius_sq += m;
+                }
+            }
+        }
+        sc
     }
 
     /// Checks a state given by a user or a peer: length and finiteness.
