@@ -609,7 +609,10 @@ impl Scenario {
             return Err(Error::invalid("dagger.disturbance", e.to_string()));
         }
         if !(dagger.label_margin.is_finite() && dagger.label_margin >= 0.0) {
-            return Err(Error::invalid("dagger.label_margin", "must be finite and >= 0"));
+            return Err(Error::invalid(
+                "dagger.label_margin",
+                "must be finite and >= 0",
+            ));
         }
         if let Some(h) = dagger.horizon_s {
             positive("dagger.horizon_s", h)?;
