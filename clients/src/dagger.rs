@@ -263,6 +263,19 @@ pub fn load_state(dir: &Path, sc: &Arc<Scenario>) -> anyhow::Result<DaggerState>
     })
 }
 
+/// A `cbfd up` this client started: stopped by its id when dropped, on every path.
+struct StartedDaemon(Option<Child>);
+
+impl Drop for StartedDaemon {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            // SAFETY: kill(2) on the id of the `cbfd up` this client started.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+            let _ = c.wait();
+        }
+    }
+}
+
 /// Rollouts through the running daemon.
 struct DaemonEnv {
     sc: Arc<Scenario>,
@@ -275,7 +288,7 @@ struct DaemonEnv {
     telemetry: Sub<TelemetryMsg>,
     episodes: Sub<EpisodeMsg>,
     state_event: services::IpcNotifier,
-    started: Option<Child>,
+    started: StartedDaemon,
     dir: PathBuf,
     seq: u64,
     episode: u64,
@@ -292,7 +305,7 @@ impl DaemonEnv {
         record: Option<&Path>,
     ) -> anyhow::Result<Self> {
         let inst = Instance::new(instance)?;
-        let mut started = None;
+        let mut started = StartedDaemon(None);
         let node = inst.node("dagger")?;
         // Serving means: the plant takes commands and the controller takes swaps.
         let serving = |node: &services::IpcNode| -> anyhow::Result<bool> {
@@ -326,9 +339,10 @@ impl DaemonEnv {
                 .stderr(Stdio::null())
                 .spawn()
                 .context("starting `cbfd up` for DAgger")?;
-            started = Some(child);
+            // From here on, any early return stops it.
+            started = StartedDaemon(Some(child));
             let t0 = Instant::now();
-            while !serving(&node)? {
+            while !serving(&node).unwrap_or(false) {
                 if t0.elapsed() > Duration::from_secs(20) {
                     anyhow::bail!("the daemon did not come up under instance `{instance}`");
                 }
@@ -389,11 +403,7 @@ impl DaemonEnv {
     }
 
     fn shutdown(&mut self) {
-        if let Some(mut c) = self.started.take() {
-            // SAFETY: kill(2) on the id of the `cbfd up` this client started.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-            let _ = c.wait();
-        }
+        drop(std::mem::replace(&mut self.started, StartedDaemon(None)));
         self.inst.remove_stale_resources();
     }
 }
