@@ -188,17 +188,7 @@ fn a_running_controller_refuses_bad_weights_and_keeps_its_policy() {
     let truncated = dir.join("truncated.safetensors");
     let bytes = std::fs::read(&good).unwrap();
     std::fs::write(&truncated, &bytes[..bytes.len() - 100]).unwrap();
-    let mut ctl = Proc::spawn(d.command(&[
-        "controller",
-        "--config",
-        "config/water_vehicle.toml",
-        "--instance",
-        &d.instance,
-        "--policy",
-        "exact",
-    ]));
-    ctl.wait_for_line("event-driven", Duration::from_secs(20))
-        .unwrap();
+    let ctl = start_controller(&d);
     let inst = d.instance();
     let node = inst.node("test-weights").unwrap();
     let cmd: services::Pub<ControllerCommand> =
@@ -233,10 +223,6 @@ fn a_running_controller_refuses_bad_weights_and_keeps_its_policy() {
     assert_eq!(s.ok, 0);
     drop((cmd, status, poke));
     drop(node);
-    ctl.signal(libc::SIGTERM);
-    let (code, _, err) = ctl.finish(Duration::from_secs(5));
-    assert_eq!(code, Some(0), "{err}");
-    inst.remove_domain_if_unused();
     let _ = std::fs::remove_dir_all(&dir);
-    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+    stop_controller(ctl, &d, &inst);
 }

@@ -214,17 +214,7 @@ fn two_instances_side_by_side_do_not_see_each_other() {
 #[test]
 fn bad_requests_get_error_replies_and_the_controller_keeps_serving() {
     let d = Domain::new("bad");
-    let mut ctl = Proc::spawn(d.command(&[
-        "controller",
-        "--config",
-        "config/water_vehicle.toml",
-        "--instance",
-        &d.instance,
-        "--policy",
-        "exact",
-    ]));
-    ctl.wait_for_line("event-driven", Duration::from_secs(20))
-        .expect("controller up");
+    let ctl = start_controller(&d);
     let inst = d.instance();
     let node = inst.node("test-client").unwrap();
     let ports = ControllerPorts::open(&inst, &node).unwrap();
@@ -285,27 +275,13 @@ fn bad_requests_get_error_replies_and_the_controller_keeps_serving() {
     assert_eq!(r.u[0], u[0]);
     drop(ports);
     drop(node);
-    ctl.signal(libc::SIGTERM);
-    let (code, _, err) = ctl.finish(Duration::from_secs(5));
-    assert_eq!(code, Some(0), "{err}");
-    inst.remove_domain_if_unused();
-    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+    stop_controller(ctl, &d, &inst);
 }
 
 #[test]
 fn a_controller_policy_swap_takes_effect_and_a_bad_one_is_refused() {
     let d = Domain::new("swap");
-    let mut ctl = Proc::spawn(d.command(&[
-        "controller",
-        "--config",
-        "config/water_vehicle.toml",
-        "--instance",
-        &d.instance,
-        "--policy",
-        "exact",
-    ]));
-    ctl.wait_for_line("event-driven", Duration::from_secs(20))
-        .expect("controller up");
+    let ctl = start_controller(&d);
     let inst = d.instance();
     let node = inst.node("test-swap").unwrap();
     let cmd: services::Pub<ControllerCommand> =
@@ -346,9 +322,5 @@ fn a_controller_policy_swap_takes_effect_and_a_bad_one_is_refused() {
     assert_eq!(s.policy, PolicyCode::NominalQp as u32);
     drop((cmd, status, ports));
     drop(node);
-    ctl.signal(libc::SIGTERM);
-    let (code, _, err) = ctl.finish(Duration::from_secs(5));
-    assert_eq!(code, Some(0), "{err}");
-    inst.remove_domain_if_unused();
-    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+    stop_controller(ctl, &d, &inst);
 }

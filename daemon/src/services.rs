@@ -33,6 +33,11 @@ impl Instance {
     /// `name` must be a plain word (letters, digits, `-`, `_`); the iceoryx2 prefix
     /// comes from `CBFD_IOX_PREFIX` when set.
     pub fn new(name: &str) -> anyhow::Result<Self> {
+        Self::with_prefix(name, std::env::var(PREFIX_ENV).ok().as_deref())
+    }
+
+    /// As [`Instance::new`], with the iceoryx2 prefix given (`None`: iceoryx2's default).
+    pub fn with_prefix(name: &str, prefix: Option<&str>) -> anyhow::Result<Self> {
         if name.is_empty()
             || !name
                 .chars()
@@ -41,7 +46,7 @@ impl Instance {
             anyhow::bail!("argument `--instance`: `{name}` must be letters, digits, '-' or '_'");
         }
         let mut config = Config::default();
-        if let Ok(prefix) = std::env::var(PREFIX_ENV) {
+        if let Some(prefix) = prefix {
             config.global.prefix = FileName::new(prefix.as_bytes())
                 .map_err(|e| anyhow!("{PREFIX_ENV}=`{prefix}` is not a valid prefix: {e:?}"))?;
         }

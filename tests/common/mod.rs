@@ -54,14 +54,10 @@ impl Domain {
         found
     }
 
-    /// Uses the daemon crate in this process with this domain.
+    /// Uses the daemon crate in this process with this domain (no environment
+    /// variable: tests run in parallel threads).
     pub fn instance(&self) -> cbfd_daemon::services::Instance {
-        // SAFETY (test-only): set before any iceoryx2 use in this thread's instance; the
-        // variable is read once when the Instance is built.
-        unsafe { std::env::set_var("CBFD_IOX_PREFIX", &self.prefix) };
-        let inst = cbfd_daemon::services::Instance::new(&self.instance).unwrap();
-        unsafe { std::env::remove_var("CBFD_IOX_PREFIX") };
-        inst
+        cbfd_daemon::services::Instance::with_prefix(&self.instance, Some(&self.prefix)).unwrap()
     }
 }
 
@@ -203,4 +199,29 @@ pub fn alive(pid: i32) -> bool {
         Ok(s) => s.split_whitespace().nth(2).is_none_or(|st| st != "Z"),
         Err(_) => false,
     }
+}
+
+/// Starts `cbfd controller --policy exact` in the domain and waits until it serves.
+pub fn start_controller(d: &Domain) -> Proc {
+    let mut ctl = Proc::spawn(d.command(&[
+        "controller",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+        "--policy",
+        "exact",
+    ]));
+    ctl.wait_for_line("event-driven", Duration::from_secs(20))
+        .expect("controller up");
+    ctl
+}
+
+/// Stops a controller by its id and checks it exited cleanly, leaving nothing.
+pub fn stop_controller(ctl: Proc, d: &Domain, inst: &cbfd_daemon::services::Instance) {
+    ctl.signal(libc::SIGTERM);
+    let (code, _, err) = ctl.finish(Duration::from_secs(5));
+    assert_eq!(code, Some(0), "{err}");
+    inst.remove_domain_if_unused();
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }
