@@ -328,8 +328,11 @@ impl Ctx<'_> {
             }
             *self.seq += 1;
             let seq = *self.seq;
-            let x: Vec<f64> = stepper.state().to_vec();
-            let req = StateMsg::new(PLANT_CLIENT, seq, episode, &x);
+            // The state before the step, on the stack (no allocation per tick).
+            let mut x_buf = [0.0; MAX_STATES];
+            x_buf[..n].copy_from_slice(stepper.state());
+            let x = &x_buf[..n];
+            let req = StateMsg::new(PLANT_CLIENT, seq, episode, x);
             services::send(&self.ports.state, req)?;
             let _ = self.ports.state_event.notify();
             let reply = self.await_reply(seq, deadline_ns);
@@ -374,7 +377,7 @@ impl Ctx<'_> {
             if control.intervened {
                 flags |= flags::INTERVENED;
             }
-            let (h_min, _) = sc.min_h(&x);
+            let (h_min, _) = sc.min_h(x);
             let (step, t) = (stepper.step_index(), stepper.time());
             let (w, end) = stepper.advance(&u[..m], None);
             self.stats.steps += 1;
@@ -402,9 +405,9 @@ impl Ctx<'_> {
                 w,
                 h: [0.0; MAX_BARRIERS],
             };
-            tel.x[..n].copy_from_slice(&x);
+            tel.x[..n].copy_from_slice(x);
             for (i, b) in sc.barriers.iter().enumerate() {
-                tel.h[i] = b.h(&x);
+                tel.h[i] = b.h(x);
             }
             // Never blocks: a full subscriber loses its oldest sample.
             let _ = services::send(&self.ports.telemetry, tel);
@@ -419,7 +422,7 @@ impl Ctx<'_> {
                     control,
                     label: expert,
                 };
-                rec.x[..n].copy_from_slice(&x);
+                rec.x[..n].copy_from_slice(x);
                 writeln!(tr, "{}", trace_line(episode, &rec, n, m, l))?;
             }
         }
