@@ -42,21 +42,11 @@ enum Command {
         policy: String,
         #[arg(long)]
         weights: Option<String>,
-        #[arg(long, default_value = "realtime", value_parser = ["realtime", "lockstep"])]
-        clock: String,
-        /// Run N episodes from X0 samples, print the summary and exit (else serve until Ctrl-C).
-        #[arg(long)]
-        episodes: Option<usize>,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        #[arg(long, default_value = "random", allow_hyphen_values = true)]
-        disturbance: String,
+        #[command(flatten)]
+        run: PlantRun,
         /// Busy-poll in both processes (lowest latency, one core each).
         #[arg(long)]
         spin: bool,
-        /// Plant rate override in Hz.
-        #[arg(long)]
-        rate: Option<f64>,
         /// SCHED_FIFO (priority 50) and mlockall in plant and controller; fails soft.
         #[arg(long)]
         rt: bool,
@@ -76,10 +66,8 @@ enum Command {
     Plant {
         #[command(flatten)]
         common: Common,
-        #[arg(long, default_value = "realtime", value_parser = ["realtime", "lockstep"])]
-        clock: String,
-        #[arg(long)]
-        rate: Option<f64>,
+        #[command(flatten)]
+        run: PlantRun,
         #[arg(long)]
         spin: bool,
         /// Fraction of the period to wait for the control (realtime clock).
@@ -91,12 +79,6 @@ enum Command {
         /// `hold` (the last control) or a control, comma-separated.
         #[arg(long, default_value = "hold", allow_hyphen_values = true)]
         fallback: String,
-        #[arg(long)]
-        episodes: Option<usize>,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        #[arg(long, default_value = "random", allow_hyphen_values = true)]
-        disturbance: String,
         /// Write every step as CSV.
         #[arg(long)]
         trace: Option<PathBuf>,
@@ -252,6 +234,44 @@ impl Common {
     }
 }
 
+/// What the plant runs; `up` forwards it to the plant it starts.
+#[derive(clap::Args, Clone)]
+struct PlantRun {
+    #[arg(long, default_value = "realtime", value_parser = ["realtime", "lockstep"])]
+    clock: String,
+    /// Run N episodes from X0 samples, print the summary and exit (else serve commands).
+    #[arg(long)]
+    episodes: Option<usize>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[arg(long, default_value = "random", allow_hyphen_values = true)]
+    disturbance: String,
+    /// Plant rate override in Hz (the integration step follows).
+    #[arg(long)]
+    rate: Option<f64>,
+}
+
+impl PlantRun {
+    /// The same options on a plant's command line.
+    fn args(&self) -> Vec<String> {
+        let mut v = vec![
+            "--clock".to_string(),
+            self.clock.clone(),
+            "--seed".into(),
+            self.seed.to_string(),
+            "--disturbance".into(),
+            self.disturbance.clone(),
+        ];
+        if let Some(n) = self.episodes {
+            v.extend(["--episodes".into(), n.to_string()]);
+        }
+        if let Some(r) = self.rate {
+            v.extend(["--rate".into(), r.to_string()]);
+        }
+        v
+    }
+}
+
 #[derive(clap::Args, Clone)]
 struct RtArgs {
     /// Pin to this CPU (fails soft).
@@ -321,12 +341,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             common,
             policy,
             weights,
-            clock,
-            episodes,
-            seed,
-            disturbance,
+            run,
             spin,
-            rate,
             rt,
             record,
             record_every,
@@ -334,27 +350,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             plant_args,
         } => {
             let sc = load(&common.config)?;
-            let _: DisturbanceSpec = disturbance.parse()?;
+            let _: DisturbanceSpec = run.disturbance.parse()?;
+            let episodes = run.episodes;
             // Fail here, with the real message, rather than in a restart loop.
             cbfd_daemon::policies::build(&policy, sc.clone(), weights.as_deref(), 1.0)?;
             let mut controller_args = vec!["--policy".to_string(), policy.clone()];
             if let Some(w) = &weights {
                 controller_args.extend(["--weights".into(), w.clone()]);
             }
-            let mut plant = vec![
-                "--clock".to_string(),
-                clock.clone(),
-                "--seed".into(),
-                seed.to_string(),
-                "--disturbance".into(),
-                disturbance.clone(),
-            ];
-            if let Some(n) = episodes {
-                plant.extend(["--episodes".into(), n.to_string()]);
-            }
-            if let Some(r) = rate {
-                plant.extend(["--rate".into(), r.to_string()]);
-            }
+            let mut plant = run.args();
             if spin {
                 controller_args.push("--spin".into());
                 plant.push("--spin".into());
@@ -414,18 +418,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Plant {
             common,
-            clock,
-            rate,
+            run,
             spin,
             deadline,
             timeout_ms,
             fallback,
-            episodes,
-            seed,
-            disturbance,
             trace,
             rt,
         } => {
+            let PlantRun {
+                clock,
+                episodes,
+                seed,
+                disturbance,
+                rate,
+            } = run;
             let sc = load(&common.config)?;
             let fallback = if fallback == "hold" {
                 cbfd_daemon::plant::Fallback::Hold
