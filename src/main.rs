@@ -122,6 +122,10 @@ enum Command {
         /// Override the scenario's iteration count N.
         #[arg(long)]
         iterations: Option<usize>,
+        /// Falsify every network with this many episodes and train on its worst
+        /// cases (overrides dagger.falsify_budget; 0 turns it off).
+        #[arg(long)]
+        falsify: Option<usize>,
         /// Write a Rerun recording (with the daemon: every rollout and the metrics).
         #[arg(long)]
         record: Option<PathBuf>,
@@ -210,6 +214,66 @@ enum Command {
         /// Also write the episodes to a Rerun recording (one policy and disturbance only).
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Start every episode from this state instead of sampling X0 (to replay a case).
+        #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
+        x0: Option<Floats>,
+    },
+    /// The safety matrix: policies x disturbances, as a table, JSON and a PNG heat map.
+    Evaluate {
+        #[arg(long)]
+        config: PathBuf,
+        /// The trained network; adds nn and shielded to the matrix.
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Episodes per cell.
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Repeat to choose (default: qp, exact, nominal-qp, and nn, shielded with --weights).
+        #[arg(long)]
+        policy: Vec<String>,
+        /// Repeat to choose (default: none, constant at both ends of W, random, worst).
+        #[arg(long, allow_hyphen_values = true)]
+        disturbance: Vec<String>,
+        /// Where evaluate.md, evaluate.json and evaluate.png go.
+        #[arg(long, default_value = "runs/evaluate")]
+        out: PathBuf,
+        /// Print the cells as JSON instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Searches initial states and disturbance signals for a policy's worst case.
+    Falsify {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        policy: String,
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Episodes to run in all.
+        #[arg(long, default_value_t = 2000)]
+        budget: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Seconds between the knots of the disturbance signal.
+        #[arg(long, default_value_t = 0.5)]
+        knot_period: f64,
+        /// Bound on |dw/dt| (default: twice the width of W per second).
+        #[arg(long)]
+        lipschitz: Option<f64>,
+        /// How many random candidates are refined.
+        #[arg(long, default_value_t = 4)]
+        elites: usize,
+        /// Search all of X0, also the states outside the safe set C_1 n .. n C_m
+        /// from which the robust CBF guarantees nothing.
+        #[arg(long)]
+        anywhere: bool,
+        /// Write the report, with the replay command, to this JSON file.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -506,6 +570,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             inproc,
             instance,
             iterations,
+            falsify,
             record,
             json,
         } => {
@@ -524,6 +589,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 resume: resuming,
                 instance,
                 iterations,
+                falsify,
                 quiet: json,
                 record,
             })?;
@@ -602,8 +668,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             trace,
             record,
             weights,
+            x0,
         } => {
-            let sc = load(&config)?;
+            let mut sc = load(&config)?;
+            if let Some(x0) = &x0 {
+                sc = Arc::new(sc.with_initial_state(&x0.0)?);
+            }
             let weights = match &weights {
                 Some(w) => Some(cbfd_clients::weights::load(w, &sc)?),
                 None => None,
@@ -665,6 +735,105 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
                 print!("{}", cbfd_clients::simulate::table(&out));
+            }
+        }
+        Command::Evaluate {
+            config,
+            weights,
+            episodes,
+            seed,
+            policy,
+            disturbance,
+            out,
+            json,
+        } => {
+            let sc = load(&config)?;
+            if episodes == 0 {
+                anyhow::bail!("argument `--episodes`: must be >= 1");
+            }
+            let weights = match &weights {
+                Some(w) => Some(cbfd_clients::weights::load(w, &sc)?),
+                None => None,
+            };
+            let policies = if policy.is_empty() {
+                cbfd_clients::evaluate::default_policies(&sc, weights.is_some())
+            } else {
+                policy
+            };
+            let specs: Vec<DisturbanceSpec> = if disturbance.is_empty() {
+                cbfd_clients::evaluate::default_disturbances(&sc)
+            } else {
+                disturbance
+                    .iter()
+                    .map(|d| d.parse())
+                    .collect::<Result<_, _>>()?
+            };
+            let cells = cbfd_clients::evaluate::run(
+                &sc,
+                &policies,
+                &specs,
+                weights.as_ref(),
+                episodes,
+                seed,
+                |s, secs| {
+                    eprintln!(
+                        "{} x {}: {} reached, {} collisions ({secs:.1} s)",
+                        s.policy, s.disturbance, s.reached, s.collisions
+                    )
+                },
+            )?;
+            cbfd_clients::evaluate::write(&out, &cells)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&cells)?);
+            } else {
+                print!("{}", cbfd_clients::simulate::table(&cells));
+                eprintln!("wrote {}/evaluate.{{md,json,png}}", out.display());
+            }
+        }
+        Command::Falsify {
+            config,
+            policy,
+            weights,
+            budget,
+            seed,
+            knot_period,
+            lipschitz,
+            elites,
+            anywhere,
+            out,
+            json,
+        } => {
+            let sc = load(&config)?;
+            let mlp = match &weights {
+                Some(w) => Some(cbfd_clients::weights::load(w, &sc)?),
+                None => None,
+            };
+            let settings = cbfd_core::falsify::FalsifySettings::builder()
+                .budget(budget)
+                .seed(seed)
+                .knot_period(knot_period)
+                .lipschitz(lipschitz)
+                .elites(elites)
+                .anywhere(anywhere)
+                .build();
+            let report = cbfd_clients::falsify::run(&sc, &policy, mlp.as_ref(), &settings)?;
+            let replay = cbfd_clients::falsify::replay_command(
+                &config,
+                &policy,
+                weights.as_deref(),
+                &report.findings[0],
+            );
+            let mut v = serde_json::to_value(&report)?;
+            v["policy"] = policy.clone().into();
+            v["replay"] = replay.clone().into();
+            if let Some(path) = &out {
+                cbfd_clients::files::write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())?;
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                print!("{}", cbfd_clients::falsify::summary(&policy, &report));
+                println!("replay: {replay}");
             }
         }
     }

@@ -30,6 +30,8 @@ pub struct DaggerOptions {
     pub instance: String,
     /// Override of the scenario's iteration count.
     pub iterations: Option<usize>,
+    /// Override `dagger.falsify_budget`.
+    pub falsify: Option<usize>,
     pub quiet: bool,
     /// A Rerun recording: through the daemon's recorder (trajectories of every
     /// iteration and the metrics), or in process (the metrics).
@@ -59,6 +61,14 @@ impl Observer for FileObserver {
         write_atomic(
             &self.dir.join("dataset.safetensors"),
             &state.dataset.to_safetensors()?,
+        )
+        .map_err(io)?;
+        // X0^s grows with the falsifier's counterexamples; --resume needs all of it.
+        write_atomic(
+            &self.dir.join("initial_states.json"),
+            serde_json::to_string(&state.x0s)
+                .unwrap_or_default()
+                .as_bytes(),
         )
         .map_err(io)?;
         write_atomic(
@@ -144,6 +154,8 @@ pub fn table(reports: &[IterationReport]) -> String {
                 r.validation.collisions.to_string(),
                 format!("{:.4}", r.validation.min_h),
                 format!("{:.4}", r.validation.imitation_rmse),
+                r.falsified_min_h
+                    .map_or("-".into(), |h| format!("{h:.4} (+{})", r.counterexample_samples)),
                 format!("{:.1}", r.wall_s),
             ]
         })
@@ -159,6 +171,7 @@ pub fn table(reports: &[IterationReport]) -> String {
             "collisions",
             "min h",
             "imitation RMSE",
+            "falsified min h (+samples)",
             "wall [s]",
         ],
         &rows,
@@ -173,6 +186,12 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
             anyhow::bail!("argument `--iterations`: must be >= 1");
         }
         sc.dagger.iterations = n;
+    }
+    if let Some(b) = opts.falsify {
+        if b == 1 {
+            anyhow::bail!("argument `--falsify`: must be 0 (off) or >= 2");
+        }
+        sc.dagger.falsify_budget = b;
     }
     let sc = Arc::new(sc);
     std::fs::create_dir_all(&opts.out)
@@ -255,8 +274,23 @@ pub fn load_state(dir: &Path, sc: &Arc<Scenario>) -> anyhow::Result<DaggerState>
     if reports.len() > sc.dagger.iterations + 1 {
         anyhow::bail!("--resume: the run already has {} networks", reports.len());
     }
+    let x0s = match std::fs::read(dir.join("initial_states.json")) {
+        Ok(bytes) => {
+            let x0s: Vec<Vec<f64>> =
+                serde_json::from_slice(&bytes).context("--resume: initial_states.json")?;
+            for x0 in &x0s {
+                sc.check_state("--resume: initial_states.json", x0)?;
+            }
+            x0s
+        }
+        // Runs from before the falsifier: X0^s is the scenario's sample.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            sc.sample_initial_states(sc.dagger.initial_states, sc.dagger.seed)
+        }
+        Err(e) => return Err(e).context("--resume: initial_states.json"),
+    };
     Ok(DaggerState {
-        x0s: sc.sample_initial_states(sc.dagger.initial_states, sc.dagger.seed),
+        x0s,
         dataset,
         latest,
         reports,
@@ -424,6 +458,12 @@ impl Env for DaemonEnv {
             DisturbanceSpec::Random => (disturbance_code::RANDOM, vec![]),
             DisturbanceSpec::Worst => (disturbance_code::WORST, vec![]),
             DisturbanceSpec::Constant(v) => (disturbance_code::CONSTANT, v.clone()),
+            DisturbanceSpec::Knots { .. } => {
+                return Err(cbfd_core::Error::argument(
+                    "dagger.disturbance",
+                    "knots signals do not fit on the wire; use --inproc",
+                ))
+            }
         };
         while self.telemetry.receive().ok().flatten().is_some() {}
         while self.episodes.receive().ok().flatten().is_some() {}

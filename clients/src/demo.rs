@@ -103,6 +103,7 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         resume: false,
         instance,
         iterations: None,
+        falsify: None,
         quiet: false,
         record: Some(dir.join("dagger.rrd")),
     })?;

@@ -5,6 +5,8 @@ pub mod bench;
 pub mod dagger;
 pub mod demo;
 pub mod eval;
+pub mod evaluate;
+pub mod falsify;
 pub mod files;
 pub mod plots;
 pub mod record;

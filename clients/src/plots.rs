@@ -1,9 +1,39 @@
-//! PNG figures with plotters (fonts embedded, so no system font is needed).
+//! PNG figures with plotters (fonts embedded, so no system font is needed). Each is
+//! drawn into a temporary beside the target and renamed, like every other output.
 
-use anyhow::anyhow;
+use anyhow::{anyhow, Context};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::Once;
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+
+/// Draws a `size` PNG at `path` atomically (plotters picks the format by extension,
+/// so the temporary keeps `.png`).
+fn render(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&Area) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    fonts();
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("plot");
+    let tmp = dir.join(format!(".{name}.tmp-{}.png", std::process::id()));
+    let result = (|| {
+        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+        draw(&root)?;
+        root.present().map_err(|e| anyhow!("{e}"))?;
+        drop(root);
+        std::fs::rename(&tmp, path).map_err(anyhow::Error::from)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.with_context(|| format!("writing {}", path.display()))
+}
 
 static FONT: Once = Once::new();
 
@@ -30,9 +60,10 @@ const COLORS: [RGBColor; 8] = [
 
 /// Empirical CDFs of latency samples (ns) on a log axis, one curve per series.
 pub fn latency_cdf(path: &Path, title: &str, series: &[(String, Vec<u64>)]) -> anyhow::Result<()> {
-    fonts();
-    let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    render(path, (1000, 600), |root| latency_cdf_on(root, title, series))
+}
+
+fn latency_cdf_on(root: &Area, title: &str, series: &[(String, Vec<u64>)]) -> anyhow::Result<()> {
     let lo = series
         .iter()
         .flat_map(|s| s.1.iter())
@@ -85,7 +116,6 @@ pub fn latency_cdf(path: &Path, title: &str, series: &[(String, Vec<u64>)]) -> a
         .position(SeriesLabelPosition::LowerRight)
         .draw()
         .map_err(|e| anyhow!("{e}"))?;
-    root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())
 }
 
@@ -102,10 +132,16 @@ pub fn trajectories(
     sc: &cbfd_core::Scenario,
     tracks: &[Track],
 ) -> anyhow::Result<()> {
+    render(path, (800, 800), |root| trajectories_on(root, title, sc, tracks))
+}
+
+fn trajectories_on(
+    root: &Area,
+    title: &str,
+    sc: &cbfd_core::Scenario,
+    tracks: &[Track],
+) -> anyhow::Result<()> {
     use cbfd_core::barrier::Shape;
-    fonts();
-    let root = BitMapBackend::new(path, (800, 800)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let (xmin, xmax, ymin, ymax) = (-0.5, 10.5, -0.5, 12.0);
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
@@ -177,6 +213,93 @@ pub fn trajectories(
             ))
             .map_err(|e| anyhow!("{e}"))?;
     }
-    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// One panel of a heat map: a value in [0, 1] per (row, column), `None` when the
+/// cell was not run; `good_high` colours high values green (else red).
+pub struct HeatPanel<'a> {
+    pub title: &'a str,
+    pub values: Vec<Vec<Option<f64>>>,
+    pub good_high: bool,
+}
+
+/// Side-by-side heat maps over the same rows and columns, each cell labelled in %.
+pub fn heat_maps(
+    path: &Path,
+    rows: &[String],
+    columns: &[String],
+    panels: &[HeatPanel],
+) -> anyhow::Result<()> {
+    let (cell_w, cell_h) = (120u32, 48u32);
+    let panel_w = 140 + cell_w * columns.len() as u32;
+    let height = 110 + cell_h * rows.len() as u32;
+    render(
+        path,
+        (panel_w * panels.len().max(1) as u32, height),
+        |root| {
+            let areas = root.split_evenly((1, panels.len().max(1)));
+            for (area, panel) in areas.iter().zip(panels) {
+                heat_panel(area, rows, columns, panel)?;
+            }
+            Ok(())
+        },
+    )
+}
+
+fn heat_panel(area: &Area, rows: &[String], columns: &[String], p: &HeatPanel) -> anyhow::Result<()> {
+    let (nc, nr) = (columns.len() as f64, rows.len() as f64);
+    let mut chart = ChartBuilder::on(area)
+        .caption(p.title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(100)
+        .build_cartesian_2d(0.0..nc, 0.0..nr)
+        .map_err(|e| anyhow!("{e}"))?;
+    let col_label = |v: &f64| columns.get(*v as usize).cloned().unwrap_or_default();
+    let row_label = |v: &f64| {
+        rows.get((nr - 1.0 - v.floor()) as usize)
+            .cloned()
+            .unwrap_or_default()
+    };
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_labels(columns.len() * 2 + 1)
+        .y_labels(rows.len() * 2 + 1)
+        .x_label_formatter(&|v| if v.fract() == 0.5 { col_label(v) } else { String::new() })
+        .y_label_formatter(&|v| if v.fract() == 0.5 { row_label(v) } else { String::new() })
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    for (r, row) in p.values.iter().enumerate() {
+        for (c, v) in row.iter().enumerate() {
+            let y = nr - 1.0 - r as f64;
+            let (fill, text) = match v {
+                None => (RGBColor(235, 235, 235), "-".to_string()),
+                Some(v) => {
+                    let good = if p.good_high { *v } else { 1.0 - v };
+                    let t = good.clamp(0.0, 1.0);
+                    let color = RGBColor(
+                        (230.0 - 170.0 * t) as u8,
+                        (80.0 + 120.0 * t) as u8,
+                        (80.0 - 10.0 * t) as u8,
+                    );
+                    (color, format!("{:.1}%", 100.0 * v))
+                }
+            };
+            let cell = [(c as f64, y), (c as f64 + 1.0, y + 1.0)];
+            chart
+                .draw_series(std::iter::once(Rectangle::new(cell, fill.filled())))
+                .map_err(|e| anyhow!("{e}"))?;
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    text,
+                    (c as f64 + 0.3, y + 0.6),
+                    ("sans-serif", 15).into_font().color(&BLACK),
+                )))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+    }
     Ok(())
 }

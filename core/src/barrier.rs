@@ -435,6 +435,20 @@ impl RobustRow {
         psi
     }
 
+    /// `min_{j < m} min_{w in W} psi_j`: non-negative iff `x` lies in
+    /// `C_1 n .. n C_m` for every `w` in `W`, the set the paper's Theorem (HOCBFD)
+    /// keeps invariant. `psi_1` is linear in `w`, so its minimum is at a vertex.
+    pub fn safe_set_margin(&self, w_box: &BoxSet) -> f64 {
+        let mut margin = self.h;
+        if self.relative_degree == 2 {
+            let worst_w: f64 = (0..self.l)
+                .map(|k| (self.lm_h[k] * w_box.lower[k]).min(self.lm_h[k] * w_box.upper[k]))
+                .sum();
+            margin = margin.min(self.lf_h + worst_w + self.gains[0] * self.h);
+        }
+        margin
+    }
+
     /// `w_opt = argmin_{w in W} P(x, w)` and `P(x, w_opt)`, exactly.
     pub fn worst_case(&self, w_box: &BoxSet) -> ([f64; MAX_DISTURBANCES], f64) {
         minimize_box_quadratic(&self.p_lin, &self.p_quad, w_box)

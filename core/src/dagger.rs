@@ -15,6 +15,7 @@
 
 use crate::disturbance::{Disturbance, DisturbanceSpec};
 use crate::error::{Error, Result};
+use crate::falsify::{falsify, FalsifySettings, Finding};
 use crate::limits::*;
 use crate::nn::{MixPolicy, Mlp, NnPolicy};
 use crate::policy::{ExpertPolicy, Policy};
@@ -174,6 +175,12 @@ pub struct IterationReport {
     pub train_loss: f64,
     pub val_loss: f64,
     pub validation: Validation,
+    /// Samples the falsifier's counterexamples against this network added to `D`.
+    #[serde(default)]
+    pub counterexample_samples: usize,
+    /// The smallest `min_h` the falsifier found against this network (null: not run).
+    #[serde(default)]
+    pub falsified_min_h: Option<f64>,
     pub wall_s: f64,
 }
 
@@ -257,6 +264,17 @@ pub fn run(
         let validation = validate(sc, &mlp_arc, &val_x0, &val_dist, cfg.seed ^ 0xba5e)?;
         mlp.metrics = serde_json::to_string(&validation).unwrap_or_default();
         let mlp_arc = Arc::new(mlp.clone());
+        let (mut counter_samples, mut falsified_min_h) = (0, None);
+        if cfg.falsify_budget > 0 && i < cfg.iterations {
+            observer.on_stage(&format!("iteration {i}: falsifying pi^_{}", i + 1));
+            let found = counterexamples(sc, &mlp_arc, cfg.seed.wrapping_add(i as u64))?;
+            falsified_min_h = found.first().map(|f| f.0.outcome.min_h);
+            for (f, data) in &found {
+                state.x0s.push(f.x0.clone());
+                counter_samples += data.len();
+                state.dataset.extend(data);
+            }
+        }
         state.latest = Some(mlp_arc);
         state.reports.push(IterationReport {
             network: i + 1,
@@ -267,11 +285,51 @@ pub fn run(
             train_loss: rep.train_loss,
             val_loss: rep.val_loss,
             validation,
+            counterexample_samples: counter_samples,
+            falsified_min_h,
             wall_s: t0.elapsed().as_secs_f64(),
         });
         observer.on_network(&state, &mlp)?;
     }
     Ok(state)
+}
+
+/// The falsifier's worst cases against `mlp` (from all of `X0`, like the rollouts),
+/// each with the teacher's labels along the trajectory the network flew in it.
+fn counterexamples(
+    sc: &Arc<Scenario>,
+    mlp: &Arc<Mlp>,
+    seed: u64,
+) -> Result<Vec<(Finding, Dataset)>> {
+    let cfg = &sc.dagger;
+    let settings = FalsifySettings::builder()
+        .budget(cfg.falsify_budget)
+        .elites(cfg.counterexamples)
+        .anywhere(true)
+        .seed(seed)
+        .build();
+    let report = falsify(sc, || Ok(NnPolicy { mlp: mlp.clone() }), &settings)?;
+    let (n, m) = (sc.system.n(), sc.system.m());
+    report
+        .findings
+        .into_par_iter()
+        .map(|f| {
+            let spec: DisturbanceSpec = f.disturbance.parse()?;
+            let d = Disturbance::new(&spec, &sc.system.w_box, 0)?;
+            // beta = 0: the network flies, the teacher labels.
+            let mut p = MixPolicy::new(sc.clone(), Some(mlp.clone()), 0.0)?;
+            let mut data = Dataset::new(n, m);
+            let mut k = 0usize;
+            run_episode(sc, &mut p, d, &f.x0, |r| {
+                if k.is_multiple_of(cfg.subsample) {
+                    let label = r.label.expect("the mixture labels every state");
+                    data.push(&r.x[..n], &label[..m]);
+                }
+                k += 1;
+            });
+            Ok((f, data))
+        })
+        .collect()
 }
 
 /// The index (into `reports`) of the best network.

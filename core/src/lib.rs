@@ -7,12 +7,15 @@
 //! - [`barrier`]: the psi series (eq. series), the robust row (eq. HOCBD2) and the
 //!   worst-case disturbance `w_opt`;
 //! - [`qp`]: the expert (eq. uni-QP), exact for one input and with Clarabel;
-//! - [`simulate`]: the one stepper used by `cbfd simulate` and the plant.
+//! - [`simulate`]: the one stepper used by `cbfd simulate` and the plant;
+//! - [`dagger`]: Algorithm 1; [`falsify`]: the search for counterexamples that the
+//!   paper's conclusion proposes to feed back into it.
 
 pub mod barrier;
 pub mod dagger;
 pub mod disturbance;
 pub mod error;
+pub mod falsify;
 pub mod limits;
 pub mod nn;
 pub mod policy;
@@ -31,6 +34,7 @@ pub mod prelude {
     pub use crate::barrier::{Barrier, RobustRow, Shape};
     pub use crate::disturbance::{Disturbance, DisturbanceSpec};
     pub use crate::error::{Error, Result};
+    pub use crate::falsify::{falsify, FalsifyReport, FalsifySettings};
     pub use crate::limits::*;
     pub use crate::policy::{Control, ExpertKind, ExpertPolicy, Policy};
     pub use crate::qp::{QpStatus, RowSet};

@@ -51,6 +51,12 @@ pub struct DaggerConfig {
     /// Added to every circle's `radius_sq` for the teacher only: the NN imitates a
     /// slightly more cautious expert, so that its imitation error is not a collision.
     pub label_margin: f64,
+    /// Episodes the falsifier may run against each new network (0: off, the paper's
+    /// algorithm). Its worst cases are labelled by the expert and added to `D`, and
+    /// their initial states to `X0^s` (the paper's conclusion proposes this).
+    pub falsify_budget: usize,
+    /// How many worst cases each falsifier run contributes.
+    pub counterexamples: usize,
     pub seed: u64,
 }
 
@@ -65,6 +71,8 @@ impl Default for DaggerConfig {
             subsample: 2,
             disturbance: "none".into(),
             label_margin: 0.0,
+            falsify_budget: 0,
+            counterexamples: 8,
             seed: 11,
         }
     }
@@ -596,8 +604,20 @@ impl Scenario {
         if !(dagger.p > 0.0 && dagger.p < 1.0) {
             return Err(Error::invalid("dagger.p", "must lie in (0, 1)"));
         }
-        if dagger.initial_states == 0 || dagger.validation_states == 0 {
+        if dagger.initial_states == 0 {
             return Err(Error::invalid("dagger.initial_states", "must be >= 1"));
+        }
+        if dagger.validation_states == 0 {
+            return Err(Error::invalid("dagger.validation_states", "must be >= 1"));
+        }
+        if dagger.falsify_budget == 1 {
+            return Err(Error::invalid(
+                "dagger.falsify_budget",
+                "must be 0 (off) or >= 2",
+            ));
+        }
+        if dagger.counterexamples == 0 {
+            return Err(Error::invalid("dagger.counterexamples", "must be >= 1"));
         }
         if dagger.subsample == 0 {
             return Err(Error::invalid("dagger.subsample", "must be >= 1"));
@@ -744,6 +764,16 @@ impl Scenario {
             .0
     }
 
+    /// The smallest [`crate::barrier::RobustRow::safe_set_margin`] over the barriers: `>= 0` iff the
+    /// robust HOCBF guarantees safety from `x` (the paper asks `X0` to lie in this set).
+    pub fn safe_set_margin(&self, x: &[f64]) -> f64 {
+        let at = self.system.at(x);
+        self.barriers
+            .iter()
+            .map(|b| b.row(&self.system, &at, x).safe_set_margin(&self.system.w_box))
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// The teacher's scenario for DAgger: every circle grown by `dagger.label_margin`.
     pub fn with_label_margin(&self) -> Scenario {
         let mut sc = self.clone();
@@ -756,6 +786,16 @@ impl Scenario {
             }
         }
         sc
+    }
+
+    /// This scenario with `X0` pinned to one state (to replay a case). The hash is
+    /// kept: a policy trained for the scenario applies unchanged.
+    pub fn with_initial_state(&self, x0: &[f64]) -> Result<Scenario> {
+        self.check_state("--x0", x0)?;
+        let mut sc = self.clone();
+        sc.initial.lower[..x0.len()].copy_from_slice(x0);
+        sc.initial.upper[..x0.len()].copy_from_slice(x0);
+        Ok(sc)
     }
 
     /// Checks a state given by a user or a peer: length and finiteness.

@@ -1,0 +1,118 @@
+//! `cbfd evaluate`: the safety matrix, policies x disturbances, each cell a
+//! Monte-Carlo of `cbfd simulate` (parallel over the cores), as a table, JSON and
+//! a PNG heat map.
+
+use crate::files::write_atomic;
+use crate::plots::{heat_maps, HeatPanel};
+use cbfd_core::disturbance::DisturbanceSpec;
+use cbfd_core::nn::Mlp;
+use cbfd_core::simulate::Summary;
+use cbfd_core::Scenario;
+use std::path::Path;
+use std::sync::Arc;
+
+/// The matrix's policies for this scenario: the experts that apply, and the NN
+/// policies when there are weights.
+pub fn default_policies(sc: &Scenario, weights: bool) -> Vec<String> {
+    let mut v = vec!["qp".to_string()];
+    if sc.system.m() == 1 {
+        v.push("exact".into());
+    }
+    v.push("nominal-qp".into());
+    if weights {
+        v.extend(["nn".into(), "shielded".into()]);
+    }
+    v
+}
+
+/// none, constant at both ends of `W`, random and worst.
+pub fn default_disturbances(sc: &Scenario) -> Vec<DisturbanceSpec> {
+    let w = &sc.system.w_box;
+    vec![
+        DisturbanceSpec::None,
+        DisturbanceSpec::Constant(w.upper().to_vec()),
+        DisturbanceSpec::Constant(w.lower().to_vec()),
+        DisturbanceSpec::Random,
+        DisturbanceSpec::Worst,
+    ]
+}
+
+/// Runs every cell from the same initial states and disturbance seeds, reporting each.
+pub fn run(
+    sc: &Arc<Scenario>,
+    policies: &[String],
+    disturbances: &[DisturbanceSpec],
+    weights: Option<&Arc<Mlp>>,
+    episodes: usize,
+    seed: u64,
+    mut on_cell: impl FnMut(&Summary, f64),
+) -> anyhow::Result<Vec<Summary>> {
+    let mut out = Vec::with_capacity(policies.len() * disturbances.len());
+    for p in policies {
+        for d in disturbances {
+            let t0 = std::time::Instant::now();
+            let s = crate::simulate::run(sc, p, weights, d, episodes, seed)?;
+            on_cell(&s, t0.elapsed().as_secs_f64());
+            out.push(s);
+        }
+    }
+    Ok(out)
+}
+
+/// Writes `evaluate.md`, `evaluate.json` and `evaluate.png` into `dir`.
+pub fn write(dir: &Path, cells: &[Summary]) -> anyhow::Result<()> {
+    write_atomic(
+        &dir.join("evaluate.md"),
+        crate::simulate::table(cells).as_bytes(),
+    )?;
+    write_atomic(
+        &dir.join("evaluate.json"),
+        serde_json::to_string_pretty(cells)?.as_bytes(),
+    )?;
+    heat_map(&dir.join("evaluate.png"), cells)
+}
+
+/// Collision and reach rates per cell.
+pub fn heat_map(path: &Path, cells: &[Summary]) -> anyhow::Result<()> {
+    let mut rows: Vec<String> = Vec::new();
+    let mut cols: Vec<String> = Vec::new();
+    for c in cells {
+        if !rows.contains(&c.policy) {
+            rows.push(c.policy.clone());
+        }
+        if !cols.contains(&c.disturbance) {
+            cols.push(c.disturbance.clone());
+        }
+    }
+    let rate = |f: fn(&Summary) -> usize| -> Vec<Vec<Option<f64>>> {
+        rows.iter()
+            .map(|r| {
+                cols.iter()
+                    .map(|c| {
+                        cells
+                            .iter()
+                            .find(|s| &s.policy == r && &s.disturbance == c)
+                            .map(|s| f(s) as f64 / s.episodes.max(1) as f64)
+                    })
+                    .collect()
+            })
+            .collect()
+    };
+    heat_maps(
+        path,
+        &rows,
+        &cols,
+        &[
+            HeatPanel {
+                title: "collisions",
+                values: rate(|s| s.collisions),
+                good_high: false,
+            },
+            HeatPanel {
+                title: "reached the goal",
+                values: rate(|s| s.reached),
+                good_high: true,
+            },
+        ],
+    )
+}

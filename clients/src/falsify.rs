@@ -1,0 +1,71 @@
+//! `cbfd falsify`: the falsifier of `cbfd_core::falsify` for a named policy, its
+//! report as text or JSON, and the command that replays the worst case.
+
+use cbfd_core::falsify::{falsify, FalsifyReport, FalsifySettings, Finding};
+use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::Scenario;
+use std::path::Path;
+use std::sync::Arc;
+
+/// Searches for the worst case of `policy` (`nn`, `shielded` need `weights`).
+pub fn run(
+    sc: &Arc<Scenario>,
+    policy: &str,
+    weights: Option<&Arc<Mlp>>,
+    settings: &FalsifySettings,
+) -> anyhow::Result<FalsifyReport> {
+    Ok(falsify(
+        sc,
+        || build_policy(policy, sc.clone(), weights.cloned(), 1.0),
+        settings,
+    )?)
+}
+
+/// The `cbfd simulate` command that steps `finding` again, bit for bit.
+pub fn replay_command(
+    config: &Path,
+    policy: &str,
+    weights: Option<&Path>,
+    finding: &Finding,
+) -> String {
+    let x0: Vec<String> = finding.x0.iter().map(|v| format!("{v:?}")).collect();
+    let mut cmd = format!(
+        "cbfd simulate --config {} --policy {policy}",
+        config.display()
+    );
+    if let Some(w) = weights {
+        cmd.push_str(&format!(" --weights {}", w.display()));
+    }
+    cmd.push_str(&format!(
+        " --episodes 1 --x0 {} --disturbance '{}'",
+        x0.join(","),
+        finding.disturbance
+    ));
+    cmd
+}
+
+/// A few lines for people.
+pub fn summary(policy: &str, r: &FalsifyReport) -> String {
+    let worst = &r.findings[0];
+    let mut s = format!(
+        "{policy}: {} episodes searched from the {}, {} collided, {} violated a robust row\n\
+         worst case: min h {:.5} ({:?} after {} steps), {} steps with a violated row\n\
+         x0 = {:?}\n",
+        r.evaluated,
+        if r.region == "X0" { "whole of X0" } else { "safe set (X0 n C)" },
+        r.collisions,
+        r.with_row_violations,
+        worst.outcome.min_h,
+        worst.outcome.end,
+        worst.outcome.steps,
+        worst.outcome.row_violations,
+        worst.x0,
+    );
+    if let Some(w) = &r.worst_row {
+        s.push_str(&format!(
+            "largest robust-row violation: {:.4} at x0 = {:?}\n",
+            w.outcome.max_row_violation, w.x0
+        ));
+    }
+    s
+}
