@@ -23,16 +23,11 @@ fn small_config(dir: &std::path::Path) -> PathBuf {
     p
 }
 
-fn temp_dir(d: &Domain) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("cbfd-{}", d.prefix));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 #[test]
 fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
     let d = Domain::new("dag");
-    let dir = temp_dir(&d);
+    let dir = d.temp_dir();
     let cfg = small_config(&dir);
     let out = dir.join("run");
     let (code, stdout, err) = Proc::spawn(d.command(&[
@@ -118,7 +113,7 @@ fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
 #[test]
 fn bench_json_has_every_field() {
     let d = Domain::new("bench");
-    let dir = temp_dir(&d);
+    let dir = d.temp_dir();
     let (code, stdout, err) = Proc::spawn(d.command(&[
         "bench",
         "--config",
@@ -169,7 +164,7 @@ fn a_running_controller_refuses_bad_weights_and_keeps_its_policy() {
     use cbfd_daemon::wire::*;
     use std::time::Instant;
     let d = Domain::new("wts");
-    let dir = temp_dir(&d);
+    let dir = d.temp_dir();
     // A real network: one DAgger iteration in process.
     let cfg = small_config(&dir);
     let out = dir.join("run");

@@ -23,8 +23,7 @@ fn up_args<'a>(d: &'a Domain, extra: &[&'a str]) -> Vec<&'a str> {
 #[test]
 fn lockstep_episode_through_two_processes_equals_simulate() {
     let d = Domain::new("lock");
-    let dir = std::env::temp_dir().join(format!("cbfd-{}", d.prefix));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = d.temp_dir();
     let plant_trace = dir.join("plant.csv");
     let sim_trace = dir.join("sim.csv");
     let pt = format!("--plant-arg={}", plant_trace.display());
@@ -323,4 +322,91 @@ fn a_controller_policy_swap_takes_effect_and_a_bad_one_is_refused() {
     drop((cmd, status, ports));
     drop(node);
     stop_controller(ctl, &d, &inst);
+}
+
+#[test]
+fn a_plant_refuses_nan_and_malformed_controls_from_a_rogue_controller() {
+    // The test is the controller: it answers the real plant process with NaN,
+    // infinite, wrong-dimension and valid controls in turn.
+    let d = Domain::new("rogue");
+    let inst = d.instance();
+    let node = inst.node("rogue-controller").unwrap();
+    let states: services::Sub<StateMsg> = services::subscriber(&inst, &node, topic::STATE).unwrap();
+    let controls: services::Pub<ControlMsg> =
+        services::publisher(&inst, &node, topic::CONTROL).unwrap();
+    let notify = services::notifier(&inst, &node, topic::CONTROL_EVENT).unwrap();
+    let dir = d.temp_dir();
+    let trace = dir.join("trace.csv");
+    let plant = Proc::spawn(d.command(&[
+        "plant",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+        "--clock",
+        "lockstep",
+        "--episodes",
+        "1",
+        "--disturbance",
+        "none",
+        "--timeout-ms",
+        "200",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]));
+    let (mut answered, mut k) = (0u64, 0u64);
+    let end = Instant::now() + Duration::from_secs(60);
+    while Instant::now() < end && alive(plant.pid()) {
+        while let Ok(Some(s)) = states.receive() {
+            k += 1;
+            let (u, m) = match k % 4 {
+                0 => (f64::NAN, 1),
+                1 => (f64::INFINITY, 1),
+                2 => (0.5, 7),
+                _ => (0.5, 1),
+            };
+            let mut r = ControlMsg {
+                client: s.client,
+                seq: s.seq,
+                episode: s.episode,
+                state_stamp_ns: s.stamp_ns,
+                stamp_ns: 0,
+                compute_ns: 0,
+                error: 0,
+                policy: PolicyCode::Exact as u32,
+                status: 0,
+                intervened: 0,
+                // A NaN label must not reach DAgger either.
+                has_expert: 1,
+                m,
+                u: [0.0; cbfd_core::limits::MAX_INPUTS],
+                expert_u: [f64::NAN; cbfd_core::limits::MAX_INPUTS],
+            };
+            r.u[0] = u;
+            services::send(&controls, r).unwrap();
+            let _ = notify.notify();
+            answered += 1;
+        }
+        std::thread::sleep(Duration::from_micros(50));
+    }
+    let (code, out, err) = plant.finish(Duration::from_secs(10));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"));
+    let steps = v["steps"].as_u64().unwrap();
+    let refused = v["refused_steps"].as_u64().unwrap();
+    assert!(answered >= steps, "{answered} answers, {steps} steps");
+    // Three of every four answers are malformed and each is refused, not applied.
+    assert!(refused * 4 >= steps * 3 - 4, "{refused} refused of {steps}: {out}");
+    let text = std::fs::read_to_string(&trace).unwrap();
+    for line in text.lines().skip(1) {
+        assert!(
+            !line.contains("NaN") && !line.contains("inf"),
+            "a bad control reached the dynamics: {line}"
+        );
+    }
+    drop((states, controls, notify));
+    drop(node);
+    inst.remove_domain_if_unused();
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+    let _ = std::fs::remove_dir_all(dir);
 }

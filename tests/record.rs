@@ -24,16 +24,11 @@ fn decode(path: &Path) -> BTreeMap<String, usize> {
     rows
 }
 
-fn temp_dir(d: &Domain) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("cbfd-{}", d.prefix));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 #[test]
 fn simulate_writes_a_recording_with_the_scene_and_every_step() {
     let d = Domain::new("rrd");
-    let dir = temp_dir(&d);
+    let dir = d.temp_dir();
     let rrd = dir.join("sim.rrd");
     let args = [
         "simulate",
@@ -84,7 +79,7 @@ fn simulate_writes_a_recording_with_the_scene_and_every_step() {
 #[test]
 fn up_with_a_recorder_records_every_step_or_counts_what_it_dropped() {
     let d = Domain::new("uprec");
-    let dir = temp_dir(&d);
+    let dir = d.temp_dir();
     let rrd = dir.join("up.rrd");
     let (code, out, err) = Proc::spawn(d.command(&[
         "up",
@@ -133,7 +128,7 @@ fn up_with_a_recorder_records_every_step_or_counts_what_it_dropped() {
 #[test]
 fn a_killed_recorder_does_not_slow_the_plant() {
     let d = Domain::new("rkill");
-    let dir = temp_dir(&d);
+    let dir = d.temp_dir();
     let rrd = dir.join("killed.rrd");
     let mut up = Proc::spawn(d.command(&[
         "up",

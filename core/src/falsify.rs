@@ -316,11 +316,8 @@ impl<'a> Space<'a> {
     }
 }
 
-/// A standard normal sample (Box-Muller), enough for search steps.
 fn normal(rng: &mut Xoshiro256PlusPlus) -> f64 {
-    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
-    let u2: f64 = rng.random_range(0.0..1.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    rng.sample(rand_distr::StandardNormal)
 }
 
 /// Runs `policy` from `x0` under `spec` and scores it.

@@ -657,11 +657,17 @@ impl Scenario {
             ));
         }
         positive("nn.learning_rate", nn.learning_rate)?;
-        if nn.batch_size == 0 || nn.epochs == 0 || nn.samples_per_epoch == 0 {
-            return Err(Error::invalid(
-                "nn.batch_size",
-                "batch_size and epochs must be >= 1",
-            ));
+        if !(nn.weight_decay.is_finite() && nn.weight_decay >= 0.0) {
+            return Err(Error::invalid("nn.weight_decay", "must be finite and >= 0"));
+        }
+        for (key, v) in [
+            ("nn.batch_size", nn.batch_size),
+            ("nn.epochs", nn.epochs),
+            ("nn.samples_per_epoch", nn.samples_per_epoch),
+        ] {
+            if v == 0 {
+                return Err(Error::invalid(key, "must be >= 1"));
+            }
         }
 
         let horizon = (horizon_s / dt).round().max(1.0) as usize;

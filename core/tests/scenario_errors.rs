@@ -134,3 +134,136 @@ fn a_wrong_relative_degree_is_refused() {
         "{e}"
     );
 }
+
+/// Every leaf of a parsed scenario, with its path (`barrier[0].class_k[1]`) and the
+/// bare key that an error must name.
+fn leaves(v: &toml::Value, path: String, key: &str, out: &mut Vec<(String, String)>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                leaves(v, p, k, out);
+            }
+        }
+        toml::Value::Array(a) if a.iter().all(|e| e.is_table()) && !a.is_empty() => {
+            for (i, e) in a.iter().enumerate() {
+                leaves(e, format!("{path}[{i}]"), key, out);
+            }
+        }
+        toml::Value::Array(a) => {
+            out.push((path.clone(), key.to_string()));
+            for (i, e) in a.iter().enumerate() {
+                if !e.is_array() {
+                    out.push((format!("{path}[{i}]"), key.to_string()));
+                }
+            }
+        }
+        _ => out.push((path, key.to_string())),
+    }
+}
+
+/// The value at `path` (as [`leaves`] spells it).
+fn at<'a>(root: &'a mut toml::Value, path: &str) -> &'a mut toml::Value {
+    let mut cur = root;
+    for part in path.split('.') {
+        let (name, index) = match part.split_once('[') {
+            Some((n, rest)) => (n, Some(rest.trim_end_matches(']').parse::<usize>().unwrap())),
+            None => (part, None),
+        };
+        cur = cur.get_mut(name).unwrap();
+        if let Some(i) = index {
+            cur = cur.get_mut(i).unwrap();
+        }
+    }
+    cur
+}
+
+/// Sets each leaf in turn to what `bad` makes of it (None: skip), and checks that
+/// the scenario is refused by an error naming the leaf's key. Returns how many.
+fn sweep(text: &str, bad: impl Fn(&str, &toml::Value) -> Option<toml::Value>) -> usize {
+    let root: toml::Value = toml::from_str(text).unwrap();
+    let mut all = Vec::new();
+    leaves(&root, String::new(), "", &mut all);
+    let mut tried = 0;
+    for (path, key) in all {
+        let mut v = root.clone();
+        let Some(new) = bad(&path, at(&mut v, &path)) else {
+            continue;
+        };
+        *at(&mut v, &path) = new.clone();
+        match Scenario::from_toml(&toml::to_string(&v).unwrap()) {
+            Ok(_) => panic!("accepted `{path} = {new}`"),
+            Err(e) => {
+                let e = e.to_string();
+                assert!(e.contains(&key), "`{path} = {new}`: the error does not name `{key}`: {e}");
+            }
+        }
+        tried += 1;
+    }
+    tried
+}
+
+#[test]
+fn every_field_of_the_wrong_type_is_named() {
+    for text in [WATER, include_str!("../../config/double_integrator.toml")] {
+        let tried = sweep(text, |_, cur| {
+            Some(match cur {
+                toml::Value::String(_) => toml::Value::Integer(7),
+                _ => toml::Value::String("seven".into()),
+            })
+        });
+        assert!(tried > 30, "only {tried} fields");
+    }
+}
+
+#[test]
+fn every_number_that_is_not_finite_is_named() {
+    for text in [WATER, include_str!("../../config/double_integrator.toml")] {
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            let tried = sweep(text, |path, cur| {
+                // Integers (counts, seeds, indices) cannot hold NaN in TOML; their
+                // wrong type is the other sweep's.
+                match cur {
+                    toml::Value::Float(_) => {
+                        Some(toml::Value::Float(bad))
+                    }
+                    _ => None,
+                }
+            });
+            assert!(tried >= 10, "only {tried} fields");
+        }
+    }
+}
+
+#[test]
+fn every_count_that_must_be_positive_is_named() {
+    for key in [
+        "dagger.iterations",
+        "dagger.initial_states",
+        "dagger.validation_states",
+        "dagger.subsample",
+        "dagger.counterexamples",
+        "nn.epochs",
+        "nn.batch_size",
+        "nn.samples_per_epoch",
+    ] {
+        let mut v: toml::Value = toml::from_str(WATER).unwrap();
+        let (table, field) = key.split_once('.').unwrap();
+        v[table]
+            .as_table_mut()
+            .unwrap()
+            .insert(field.into(), toml::Value::Integer(0));
+        let e = Scenario::from_toml(&toml::to_string(&v).unwrap()).unwrap_err().to_string();
+        assert!(e.contains(key), "`{key} = 0`: {e}");
+        v[table]
+            .as_table_mut()
+            .unwrap()
+            .insert(field.into(), toml::Value::Integer(-3));
+        let e = Scenario::from_toml(&toml::to_string(&v).unwrap()).unwrap_err().to_string();
+        assert!(e.contains(field), "`{key} = -3`: {e}");
+    }
+}

@@ -342,8 +342,15 @@ impl Ctx<'_> {
             let mut control = Control::default();
             let (mut compute_ns, mut round_trip_ns) = (0, 0);
             let mut expert = None;
+            // A reply is applied only when it is well-formed: a controller that sends
+            // NaN or the wrong dimension gets the fallback, never the dynamics.
+            let well_formed = |r: &ControlMsg| {
+                r.error == ReplyError::None as u32
+                    && r.m as usize == m
+                    && r.u[..m].iter().all(|v| v.is_finite())
+            };
             match reply {
-                Some(r) if r.error == ReplyError::None as u32 => {
+                Some(r) if well_formed(&r) => {
                     u[..m].copy_from_slice(&r.u[..m]);
                     if matches!(self.opts.fallback, Fallback::Hold) {
                         last_u = u;
@@ -354,7 +361,7 @@ impl Ctx<'_> {
                     compute_ns = r.compute_ns;
                     round_trip_ns = now_ns().saturating_sub(r.state_stamp_ns);
                     self.stats.round_trip.saturating_record(round_trip_ns);
-                    if r.has_expert != 0 {
+                    if r.has_expert != 0 && r.expert_u[..m].iter().all(|v| v.is_finite()) {
                         expert = Some(r.expert_u);
                     }
                 }

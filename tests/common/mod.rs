@@ -54,6 +54,13 @@ impl Domain {
         found
     }
 
+    /// A scratch folder of this test's own (the caller removes it when it passes).
+    pub fn temp_dir(&self) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("cbfd-{}", self.prefix));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
     /// Uses the daemon crate in this process with this domain (no environment
     /// variable: tests run in parallel threads).
     pub fn instance(&self) -> cbfd_daemon::services::Instance {
