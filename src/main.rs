@@ -169,9 +169,10 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         every: u64,
     },
-    /// The paper's Figure 1 (PNG) for a run folder of `dagger` or `demo`.
+    /// The paper's Figure 1 (PNG) for a run folder of `dagger` or `demo`; the heat
+    /// map again for a folder of `evaluate`.
     Plot {
-        /// The run folder (holds best.safetensors, or dagger/best.safetensors).
+        /// The run folder (holds best.safetensors, dagger/best.safetensors or evaluate.json).
         run: PathBuf,
         /// The scenario (default: the water vehicle).
         #[arg(long, default_value = "config/water_vehicle.toml")]
@@ -639,6 +640,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cbfd_clients::record::run_process(sc, &common.instance, &sink, every)?;
         }
         Command::Plot { run, config } => {
+            let cells = run.join("evaluate.json");
+            if cells.exists() {
+                let cells: Vec<cbfd_core::simulate::Summary> = serde_json::from_slice(
+                    &std::fs::read(&cells).with_context(|| format!("reading {}", cells.display()))?,
+                )
+                .with_context(|| format!("{}", cells.display()))?;
+                let png = run.join("evaluate.png");
+                cbfd_clients::evaluate::heat_map(&png, &cells)?;
+                println!("{}", png.display());
+                return Ok(());
+            }
             let sc = load(&config)?;
             let weights = [
                 run.join("best.safetensors"),

@@ -14,10 +14,12 @@ fn small_config(dir: &std::path::Path) -> PathBuf {
     let text = text
         .replace("iterations = 12", "iterations = 1")
         .replace("initial_states = 40", "initial_states = 2")
-        .replace("validation_states = 50", "validation_states = 3")
+        .replace("validation_states = 200", "validation_states = 3")
+        .replace("falsify_budget = 1000", "falsify_budget = 8")
         .replace("subsample = 2", "subsample = 5")
         .replace("epochs = 60", "epochs = 4");
     assert!(text.contains("iterations = 1\n") && text.contains("epochs = 4"));
+    assert!(text.contains("validation_states = 3") && text.contains("falsify_budget = 8"));
     let p = dir.join("small.toml");
     std::fs::write(&p, text).unwrap();
     p
@@ -220,4 +222,85 @@ fn a_running_controller_refuses_bad_weights_and_keeps_its_policy() {
     drop(node);
     let _ = std::fs::remove_dir_all(&dir);
     stop_controller(ctl, &d, &inst);
+}
+
+#[test]
+fn dagger_on_a_full_disk_stops_with_an_error_and_what_it_wrote_stays_readable() {
+    use std::os::unix::process::CommandExt;
+    let d = Domain::new("full");
+    let dir = d.temp_dir();
+    let cfg = small_config(&dir);
+    // Two networks' data fit in a file of 200 kB, the third's does not (subsample 1,
+    // no falsifier: about 80 kB per iteration).
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("iterations = 1\n", "iterations = 2\n")
+        .replace("subsample = 5", "subsample = 1")
+        .replace("falsify_budget = 8", "falsify_budget = 0");
+    std::fs::write(&cfg, text).unwrap();
+    let out = dir.join("run");
+    let mut cmd = d.command(&[
+        "dagger",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--inproc",
+        "--json",
+    ]);
+    // SAFETY: between fork and exec only async-signal-safe calls: the disk is "full"
+    // beyond 200 kB per file (EFBIG, with SIGXFSZ ignored so the write fails).
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            let lim = libc::rlimit {
+                rlim_cur: 200_000,
+                rlim_max: 200_000,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let (code, _, err) = Proc::spawn(cmd).finish(Duration::from_secs(300));
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("dataset.safetensors") && err.contains("too large"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // Nothing half-written, and the run up to the last good network is intact.
+    let names: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(!names.iter().any(|n| n.contains(".tmp-")), "{names:?}");
+    let reports: Value =
+        serde_json::from_slice(&std::fs::read(out.join("iterations.json")).unwrap()).unwrap();
+    assert_eq!(reports.as_array().unwrap().len(), 2);
+    let sc = cbfd_core::Scenario::from_file(&cfg).unwrap();
+    for f in ["pi_hat_01.safetensors", "pi_hat_02.safetensors", "best.safetensors"] {
+        cbfd_clients::weights::load(&out.join(f), &sc).unwrap_or_else(|e| panic!("{f}: {e:#}"));
+    }
+    let data = cbfd_core::train::Dataset::from_safetensors(
+        &std::fs::read(out.join("dataset.safetensors")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(data.len() as u64, reports[1]["dataset_size"].as_u64().unwrap());
+    // With room again, --resume finishes the run from there.
+    let (code, stdout, err) = Proc::spawn(d.command(&[
+        "dagger",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--resume",
+        out.to_str().unwrap(),
+        "--inproc",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    let reports: Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(reports.as_array().unwrap().len(), 3);
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -106,12 +106,14 @@ pub fn heat_map(path: &Path, cells: &[Summary]) -> anyhow::Result<()> {
             HeatPanel {
                 title: "collisions",
                 values: rate(|s| s.collisions),
-                good_high: false,
+                good: 0.0,
+                bad: 0.05,
             },
             HeatPanel {
                 title: "reached the goal",
                 values: rate(|s| s.reached),
-                good_high: true,
+                good: 1.0,
+                bad: 0.9,
             },
         ],
     )

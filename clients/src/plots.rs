@@ -217,11 +217,13 @@ fn trajectories_on(
 }
 
 /// One panel of a heat map: a value in [0, 1] per (row, column), `None` when the
-/// cell was not run; `good_high` colours high values green (else red).
+/// cell was not run. Green is `good`, and the colour is fully red at `bad` (a
+/// safety panel wants 0.5 % to show, not to blend into 0 %).
 pub struct HeatPanel<'a> {
     pub title: &'a str,
     pub values: Vec<Vec<Option<f64>>>,
-    pub good_high: bool,
+    pub good: f64,
+    pub bad: f64,
 }
 
 /// Side-by-side heat maps over the same rows and columns, each cell labelled in %.
@@ -278,8 +280,12 @@ fn heat_panel(area: &Area, rows: &[String], columns: &[String], p: &HeatPanel) -
             let (fill, text) = match v {
                 None => (RGBColor(235, 235, 235), "-".to_string()),
                 Some(v) => {
-                    let good = if p.good_high { *v } else { 1.0 - v };
-                    let t = good.clamp(0.0, 1.0);
+                    let t = if *v == p.good {
+                        1.0
+                    } else {
+                        // Anything off the ideal is visibly off it.
+                        (0.75 * (1.0 - (v - p.good) / (p.bad - p.good))).clamp(0.0, 0.75)
+                    };
                     let color = RGBColor(
                         (230.0 - 170.0 * t) as u8,
                         (80.0 + 120.0 * t) as u8,

@@ -141,6 +141,25 @@ fn weights_round_trip_and_bad_files_are_refused() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("non-finite"), "{e}");
+    // another architecture than its tensors: the header claims other hidden widths
+    let key = b"\"hidden\":\"";
+    let at = bytes.windows(key.len()).position(|w| w == key).unwrap() + key.len();
+    let mut other = bytes.clone();
+    other[at] = if other[at] == b'9' { b'8' } else { other[at] + 1 };
+    let e = Mlp::from_safetensors(&other).unwrap_err().to_string();
+    assert!(e.contains("shape"), "{e}");
+    // every truncation is refused, and no flipped byte panics
+    for len in (0..bytes.len()).step_by(53) {
+        assert!(Mlp::from_safetensors(&bytes[..len]).is_err(), "accepted {len} bytes");
+    }
+    for i in (0..bytes.len()).step_by(7) {
+        let mut flipped = bytes.clone();
+        flipped[i] ^= 0x5a;
+        if let Ok(m) = Mlp::from_safetensors(&flipped) {
+            // a flip in the weights is still a network: finite, of the same shape
+            assert_eq!(m.layers.len(), mlp.layers.len());
+        }
+    }
     // the policy factory refuses a mismatched network
     assert!(build_policy("nn", Arc::new(di), Some(Arc::new(mlp)), 1.0).is_err());
 }
@@ -195,11 +214,20 @@ fn a_small_dagger_run_improves_on_behaviour_cloning() {
     sc.dagger.initial_states = 10;
     sc.dagger.validation_states = 12;
     sc.dagger.subsample = 3;
+    sc.dagger.falsify_budget = 48;
+    sc.dagger.counterexamples = 2;
     sc.nn.epochs = 40;
     let sc = Arc::new(sc);
     let mut env = InProcessEnv::new(sc.clone()).unwrap();
     let state = dagger::run(&sc, &mut env, None, &mut Quiet).unwrap();
     assert_eq!(state.reports.len(), 4);
+    // The falsifier ran against every network but the last; its two worst cases
+    // joined D (labelled) and X0^s.
+    for r in &state.reports[..3] {
+        assert!(r.counterexample_samples > 0 && r.falsified_min_h.is_some(), "{r:?}");
+    }
+    assert!(state.reports[3].falsified_min_h.is_none());
+    assert_eq!(state.x0s.len(), 10 + 3 * 2);
     // Aggregation: the dataset grows every iteration.
     for w in state.reports.windows(2) {
         assert!(w[1].dataset_size > w[0].dataset_size);

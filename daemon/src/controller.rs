@@ -184,22 +184,19 @@ fn answer(
         u: [0.0; MAX_INPUTS],
         expert_u: [0.0; MAX_INPUTS],
     };
-    let x = &req.x[..(req.n as usize).min(MAX_STATES)];
-    let error = if req.n as usize != n {
-        ReplyError::BadDimension
-    } else if x.iter().any(|v| !v.is_finite()) {
-        ReplyError::NotFinite
-    } else if x.iter().any(|v| v.abs() > opts.state_limit) {
-        ReplyError::OutOfRange
-    } else if req.episode != 0 && Some(req.episode) != current_episode {
-        // Episode 0 is for ad-hoc queries (bench, tools); others must be the plant's.
-        ReplyError::UnknownEpisode
-    } else if last_seq.get(&req.client).is_some_and(|s| req.seq <= *s) {
-        ReplyError::StaleSequence
-    } else {
-        ReplyError::None
+    let (x, error) = match req.state(n, opts.state_limit) {
+        Err(e) => (&req.x[..0], e),
+        Ok(x) if req.episode != 0 && Some(req.episode) != current_episode => {
+            // Episode 0 is for ad-hoc queries (bench, tools); others must be the plant's.
+            (x, ReplyError::UnknownEpisode)
+        }
+        Ok(x) if last_seq.get(&req.client).is_some_and(|s| req.seq <= *s) => {
+            (x, ReplyError::StaleSequence)
+        }
+        Ok(x) => (x, ReplyError::None),
     };
     if error == ReplyError::None {
+
         last_seq.insert(req.client, req.seq);
         let t0 = now_ns();
         let control = active.policy.control(x, &mut reply.u[..m]);

@@ -184,33 +184,13 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
                     let cmd = *cmd;
                     match cmd.kind {
                         plant_command::SHUTDOWN => signals::request_stop(),
-                        plant_command::RESET => {
-                            let x0 = if cmd.has_x0 != 0 {
-                                cmd.x0[..sc.system.n()].to_vec()
-                            } else {
-                                sc.sample_initial_states(1, cmd.seed).remove(0)
-                            };
-                            if sc.check_state("reset x0", &x0).is_err() {
-                                eprintln!("[plant] refused reset with a bad x0 {x0:?}");
-                                continue;
+                        plant_command::RESET => match cmd.reset(sc, &opts.disturbance) {
+                            Ok((x0, d)) => {
+                                ctx.episode(cmd.episode, &x0, d)?;
+                                started = true;
                             }
-                            let spec = match cmd.disturbance {
-                                disturbance_code::NONE => DisturbanceSpec::None,
-                                disturbance_code::RANDOM => DisturbanceSpec::Random,
-                                disturbance_code::WORST => DisturbanceSpec::Worst,
-                                disturbance_code::CONSTANT => DisturbanceSpec::Constant(
-                                    cmd.constant_w[..sc.system.l()].to_vec(),
-                                ),
-                                _ => opts.disturbance.clone(),
-                            };
-                            match Disturbance::new(&spec, &sc.system.w_box, cmd.seed) {
-                                Ok(d) => {
-                                    ctx.episode(cmd.episode, &x0, d)?;
-                                    started = true;
-                                }
-                                Err(e) => eprintln!("[plant] refused reset: {e}"),
-                            }
-                        }
+                            Err(e) => eprintln!("[plant] refused reset {}: {e}", cmd.episode),
+                        },
                         _ => {}
                     }
                 }
@@ -344,13 +324,8 @@ impl Ctx<'_> {
             let mut expert = None;
             // A reply is applied only when it is well-formed: a controller that sends
             // NaN or the wrong dimension gets the fallback, never the dynamics.
-            let well_formed = |r: &ControlMsg| {
-                r.error == ReplyError::None as u32
-                    && r.m as usize == m
-                    && r.u[..m].iter().all(|v| v.is_finite())
-            };
             match reply {
-                Some(r) if well_formed(&r) => {
+                Some(r) if r.control(m).is_some() => {
                     u[..m].copy_from_slice(&r.u[..m]);
                     if matches!(self.opts.fallback, Fallback::Hold) {
                         last_u = u;
@@ -361,9 +336,7 @@ impl Ctx<'_> {
                     compute_ns = r.compute_ns;
                     round_trip_ns = now_ns().saturating_sub(r.state_stamp_ns);
                     self.stats.round_trip.saturating_record(round_trip_ns);
-                    if r.has_expert != 0 && r.expert_u[..m].iter().all(|v| v.is_finite()) {
-                        expert = Some(r.expert_u);
-                    }
+                    expert = r.label(m);
                 }
                 Some(_) => {
                     refused += 1;

@@ -48,6 +48,23 @@ impl StateMsg {
         m.x[..n].copy_from_slice(&x[..n]);
         m
     }
+
+    /// The state, if it is well-formed for a system of `n` states: the right
+    /// dimension, finite, every entry within `limit` in magnitude. Sequence and
+    /// episode are the controller's to check (they need its memory).
+    pub fn state(&self, n: usize, limit: f64) -> Result<&[f64], ReplyError> {
+        if self.n as usize != n || n > MAX_STATES {
+            return Err(ReplyError::BadDimension);
+        }
+        let x = &self.x[..n];
+        if x.iter().any(|v| !v.is_finite()) {
+            Err(ReplyError::NotFinite)
+        } else if x.iter().any(|v| v.abs() > limit) {
+            Err(ReplyError::OutOfRange)
+        } else {
+            Ok(x)
+        }
+    }
 }
 
 /// Why the controller refused a request (0 = it did not).
@@ -176,6 +193,26 @@ pub struct ControlMsg {
     pub expert_u: [f64; MAX_INPUTS],
 }
 
+impl ControlMsg {
+    /// The control, if the reply is well-formed for `m` inputs: no error, the
+    /// right dimension, finite. The plant applies nothing else.
+    pub fn control(&self, m: usize) -> Option<&[f64]> {
+        let ok = self.error == ReplyError::None as u32
+            && self.m as usize == m
+            && m <= MAX_INPUTS
+            && self.u[..m].iter().all(|v| v.is_finite());
+        ok.then(|| &self.u[..m])
+    }
+
+    /// The expert's label, if the reply carries a finite one for `m` inputs.
+    pub fn label(&self, m: usize) -> Option<[f64; MAX_INPUTS]> {
+        (self.has_expert != 0
+            && m <= MAX_INPUTS
+            && self.expert_u[..m].iter().all(|v| v.is_finite()))
+        .then_some(self.expert_u)
+    }
+}
+
 /// Why a step's flags are set.
 pub mod flags {
     pub const DEADLINE_MISS: u32 = 1;
@@ -270,6 +307,36 @@ pub struct PlantCommand {
     pub _pad: u32,
     pub constant_w: [f64; MAX_DISTURBANCES],
     pub x0: [f64; MAX_STATES],
+}
+
+impl PlantCommand {
+    /// The initial state and disturbance of a `RESET`, checked against the
+    /// scenario: a finite `x0` of its dimension, a known disturbance code, a
+    /// constant inside `W`. `default` is the plant's own disturbance.
+    pub fn reset(
+        &self,
+        sc: &cbfd_core::Scenario,
+        default: &cbfd_core::disturbance::DisturbanceSpec,
+    ) -> Result<(Vec<f64>, cbfd_core::disturbance::Disturbance), String> {
+        use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
+        let (n, l) = (sc.system.n(), sc.system.l());
+        let x0 = if self.has_x0 != 0 {
+            self.x0[..n].to_vec()
+        } else {
+            sc.sample_initial_states(1, self.seed).remove(0)
+        };
+        sc.check_state("reset x0", &x0).map_err(|e| e.to_string())?;
+        let spec = match self.disturbance {
+            disturbance_code::NONE => DisturbanceSpec::None,
+            disturbance_code::RANDOM => DisturbanceSpec::Random,
+            disturbance_code::WORST => DisturbanceSpec::Worst,
+            disturbance_code::CONSTANT => DisturbanceSpec::Constant(self.constant_w[..l].to_vec()),
+            disturbance_code::DEFAULT => default.clone(),
+            c => return Err(format!("unknown disturbance code {c}")),
+        };
+        let d = Disturbance::new(&spec, &sc.system.w_box, self.seed).map_err(|e| e.to_string())?;
+        Ok((x0, d))
+    }
 }
 
 /// Plant -> anyone: an episode started (so the controller knows it) or ended.
