@@ -443,3 +443,77 @@ pub struct DaggerProgress {
     pub reach_rate: f64,
     pub imitation_rmse: f64,
 }
+
+#[cfg(test)]
+mod tests {
+    //! The fuzz target `fuzz/fuzz_targets/wire.rs` in miniature, so every `cargo
+    //! test` also throws random and half-valid bytes at the checks.
+    use super::*;
+    use rand::rngs::Xoshiro256PlusPlus;
+    use rand::{RngExt, SeedableRng};
+
+    fn read<T: Copy>(data: &[u8]) -> T {
+        assert!(data.len() >= std::mem::size_of::<T>());
+        // SAFETY: length checked; the wire types hold only integers and floats.
+        unsafe { std::ptr::read_unaligned(data.as_ptr() as *const T) }
+    }
+
+    /// Mostly-valid messages with a few fields or bytes garbled.
+    fn garbled<T: Copy>(valid: T, rng: &mut Xoshiro256PlusPlus) -> T {
+        let size = std::mem::size_of::<T>();
+        let mut bytes = vec![0u8; size];
+        // SAFETY: T is plain-old-data of `size` bytes.
+        unsafe { std::ptr::copy_nonoverlapping(&valid as *const T as *const u8, bytes.as_mut_ptr(), size) };
+        for _ in 0..rng.random_range(1..4) {
+            let i = rng.random_range(0..size);
+            bytes[i] = match rng.random_range(0..3) {
+                0 => rng.random(),
+                1 => 0xff,
+                _ => 0x7f,
+            };
+        }
+        read(&bytes)
+    }
+
+    #[test]
+    fn random_bytes_never_pass_as_bad_values() {
+        let sc = cbfd_core::Scenario::from_toml(include_str!("../../config/water_vehicle.toml"))
+            .unwrap();
+        let (n, m) = (sc.system.n(), sc.system.m());
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+        let state = StateMsg::new(1, 2, 0, &[8.5, 8.0, 0.3]);
+        let mut control: ControlMsg = read(&[0u8; 512]);
+        control.m = 1;
+        control.u[0] = 0.5;
+        let mut reset: PlantCommand = read(&[0u8; 512]);
+        reset.kind = plant_command::RESET;
+        reset.has_x0 = 1;
+        reset.x0[..3].copy_from_slice(&[8.5, 8.0, 0.3]);
+        let (mut states_ok, mut controls_ok, mut resets_ok) = (0, 0, 0);
+        for k in 0..20_000 {
+            let noise: Vec<u8> = (0..512).map(|_| rng.random()).collect();
+            let (s, c, p) = if k % 2 == 0 {
+                (read::<StateMsg>(&noise), read::<ControlMsg>(&noise), read::<PlantCommand>(&noise))
+            } else {
+                (garbled(state, &mut rng), garbled(control, &mut rng), garbled(reset, &mut rng))
+            };
+            if let Ok(x) = s.state(n, 1e6) {
+                assert!(x.len() == n && x.iter().all(|v| v.is_finite() && v.abs() <= 1e6));
+                states_ok += 1;
+            }
+            if let Some(u) = c.control(m) {
+                assert!(u.len() == m && u.iter().all(|v| v.is_finite()));
+                controls_ok += 1;
+            }
+            if let Some(l) = c.label(m) {
+                assert!(l[..m].iter().all(|v| v.is_finite()));
+            }
+            if let Ok((x0, _)) = p.reset(&sc, &cbfd_core::disturbance::DisturbanceSpec::Random) {
+                assert!(x0.len() == n && x0.iter().all(|v| v.is_finite()));
+                resets_ok += 1;
+            }
+        }
+        // The garbled half keeps some messages valid: the checks are not refusing all.
+        assert!(states_ok > 100 && controls_ok > 100 && resets_ok > 100);
+    }
+}
