@@ -19,15 +19,18 @@ instance="soak$$"
     --record "$out/soak.rrd" --record-every 10 --json \
     > "$out/summary.json" 2> "$out/up.log" &
 up=$!
+# Whatever happens to this script, the daemon it started stops (by its id).
+trap 'kill -INT "$up" 2>/dev/null || true' EXIT
 echo "time_s,pid,role,rss_kb" > "$out/rss.csv"
 start=$(date +%s)
 while kill -0 "$up" 2>/dev/null; do
     now=$(( $(date +%s) - start ))
-    grep -o '\[up\] [a-z]* started (pid [0-9]*)' "$out/up.log" 2>/dev/null | while read -r _ role _ _ pid; do
-        pid=${pid%)}
-        rss=$(awk '/^VmRSS/ {print $2}' "/proc/$pid/status" 2>/dev/null || true)
-        [ -n "$rss" ] && echo "$now,$pid,$role,$rss" >> "$out/rss.csv"
-    done
+    { grep -o '\[up\] [a-z]* started (pid [0-9]*)' "$out/up.log" 2>/dev/null || true; } |
+        while read -r _ role _ _ pid; do
+            pid=${pid%)}
+            rss=$(awk '/^VmRSS/ {print $2}' "/proc/$pid/status" 2>/dev/null || true)
+            if [ -n "$rss" ]; then echo "$now,$pid,$role,$rss" >> "$out/rss.csv"; fi
+        done
     sleep 10
 done
 wait "$up"

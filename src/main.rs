@@ -643,7 +643,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let cells = run.join("evaluate.json");
             if cells.exists() {
                 let cells: Vec<cbfd_core::simulate::Summary> = serde_json::from_slice(
-                    &std::fs::read(&cells).with_context(|| format!("reading {}", cells.display()))?,
+                    &std::fs::read(&cells)
+                        .with_context(|| format!("reading {}", cells.display()))?,
                 )
                 .with_context(|| format!("{}", cells.display()))?;
                 let png = run.join("evaluate.png");
@@ -839,7 +840,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             v["policy"] = policy.clone().into();
             v["replay"] = replay.clone().into();
             if let Some(path) = &out {
-                cbfd_clients::files::write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())?;
+                cbfd_clients::files::write_atomic(
+                    path,
+                    serde_json::to_string_pretty(&v)?.as_bytes(),
+                )?;
             }
             if json {
                 println!("{}", serde_json::to_string_pretty(&v)?);

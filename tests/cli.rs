@@ -88,40 +88,221 @@ fn bad_arguments_fail_cleanly_and_name_what_is_wrong() {
     let cfg = "config/water_vehicle.toml";
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["eval", "--config", cfg, "--state", "1,2"], "--state"),
-        (vec!["eval", "--config", cfg, "--state", "1,nan,2"], "--state"),
+        (
+            vec!["eval", "--config", cfg, "--state", "1,nan,2"],
+            "--state",
+        ),
         (vec!["eval", "--config", cfg, "--state", "1,x,2"], "--state"),
-        (vec!["eval", "--config", cfg, "--state", "8,8,0", "--w", "0,1"], "--w"),
-        (vec!["eval", "--config", "config/nope.toml", "--state", "8,8,0"], "nope.toml"),
-        (vec!["simulate", "--config", cfg, "--policy", "magic"], "magic"),
-        (vec!["simulate", "--config", cfg, "--policy", "exact", "--disturbance", "constant:0.5"], "outside W"),
-        (vec!["simulate", "--config", cfg, "--policy", "exact", "--disturbance", "gusty"], "--disturbance"),
-        (vec!["simulate", "--config", cfg, "--policy", "exact", "--disturbance", "knots:0.5:0.2"], "outside W"),
-        (vec!["simulate", "--config", cfg, "--policy", "exact", "--episodes", "0"], "--episodes"),
-        (vec!["simulate", "--config", cfg, "--policy", "exact", "--episodes=-3"], "--episodes"),
-        (vec!["simulate", "--config", cfg, "--policy", "exact", "--seed", "x"], "--seed"),
-        (vec!["simulate", "--config", cfg, "--policy", "exact", "--x0", "8,8"], "--x0"),
-        (vec!["simulate", "--config", cfg, "--policy", "exact", "--x0", "8,inf,0"], "--x0"),
-        (vec!["simulate", "--config", cfg, "--policy", "nn"], "--weights"),
-        (vec!["simulate", "--config", cfg, "--policy", "nn", "--weights", "config/water_vehicle.toml"], "weights"),
-        (vec!["evaluate", "--config", cfg, "--episodes", "0"], "--episodes"),
-        (vec!["evaluate", "--config", cfg, "--policy", "nn", "--episodes", "1"], "--weights"),
-        (vec!["falsify", "--config", cfg, "--policy", "exact", "--budget", "1"], "--budget"),
-        (vec!["falsify", "--config", cfg, "--policy", "exact", "--knot-period", "0"], "--knot-period"),
-        (vec!["falsify", "--config", cfg, "--policy", "exact", "--lipschitz", "nan"], "--lipschitz"),
-        (vec!["falsify", "--config", cfg, "--policy", "exact", "--elites", "0"], "--elites"),
-        (vec!["falsify", "--config", cfg, "--policy", "teleport"], "teleport"),
+        (
+            vec!["eval", "--config", cfg, "--state", "8,8,0", "--w", "0,1"],
+            "--w",
+        ),
+        (
+            vec!["eval", "--config", "config/nope.toml", "--state", "8,8,0"],
+            "nope.toml",
+        ),
+        (
+            vec!["simulate", "--config", cfg, "--policy", "magic"],
+            "magic",
+        ),
+        (
+            vec![
+                "simulate",
+                "--config",
+                cfg,
+                "--policy",
+                "exact",
+                "--disturbance",
+                "constant:0.5",
+            ],
+            "outside W",
+        ),
+        (
+            vec![
+                "simulate",
+                "--config",
+                cfg,
+                "--policy",
+                "exact",
+                "--disturbance",
+                "gusty",
+            ],
+            "--disturbance",
+        ),
+        (
+            vec![
+                "simulate",
+                "--config",
+                cfg,
+                "--policy",
+                "exact",
+                "--disturbance",
+                "knots:0.5:0.2",
+            ],
+            "outside W",
+        ),
+        (
+            vec![
+                "simulate",
+                "--config",
+                cfg,
+                "--policy",
+                "exact",
+                "--episodes",
+                "0",
+            ],
+            "--episodes",
+        ),
+        (
+            vec![
+                "simulate",
+                "--config",
+                cfg,
+                "--policy",
+                "exact",
+                "--episodes=-3",
+            ],
+            "--episodes",
+        ),
+        (
+            vec![
+                "simulate", "--config", cfg, "--policy", "exact", "--seed", "x",
+            ],
+            "--seed",
+        ),
+        (
+            vec![
+                "simulate", "--config", cfg, "--policy", "exact", "--x0", "8,8",
+            ],
+            "--x0",
+        ),
+        (
+            vec![
+                "simulate", "--config", cfg, "--policy", "exact", "--x0", "8,inf,0",
+            ],
+            "--x0",
+        ),
+        (
+            vec!["simulate", "--config", cfg, "--policy", "nn"],
+            "--weights",
+        ),
+        (
+            vec![
+                "simulate",
+                "--config",
+                cfg,
+                "--policy",
+                "nn",
+                "--weights",
+                "config/water_vehicle.toml",
+            ],
+            "weights",
+        ),
+        (
+            vec!["evaluate", "--config", cfg, "--episodes", "0"],
+            "--episodes",
+        ),
+        (
+            vec![
+                "evaluate",
+                "--config",
+                cfg,
+                "--policy",
+                "nn",
+                "--episodes",
+                "1",
+            ],
+            "--weights",
+        ),
+        (
+            vec![
+                "falsify", "--config", cfg, "--policy", "exact", "--budget", "1",
+            ],
+            "--budget",
+        ),
+        (
+            vec![
+                "falsify",
+                "--config",
+                cfg,
+                "--policy",
+                "exact",
+                "--knot-period",
+                "0",
+            ],
+            "--knot-period",
+        ),
+        (
+            vec![
+                "falsify",
+                "--config",
+                cfg,
+                "--policy",
+                "exact",
+                "--lipschitz",
+                "nan",
+            ],
+            "--lipschitz",
+        ),
+        (
+            vec![
+                "falsify", "--config", cfg, "--policy", "exact", "--elites", "0",
+            ],
+            "--elites",
+        ),
+        (
+            vec!["falsify", "--config", cfg, "--policy", "teleport"],
+            "teleport",
+        ),
         (vec!["dagger", "--config", cfg, "--inproc"], "--out"),
-        (vec!["dagger", "--config", cfg, "--inproc", "--out", "/tmp/x", "--iterations", "0"], "--iterations"),
-        (vec!["dagger", "--config", cfg, "--inproc", "--out", "/tmp/x", "--falsify", "1"], "--falsify"),
+        (
+            vec![
+                "dagger",
+                "--config",
+                cfg,
+                "--inproc",
+                "--out",
+                "/tmp/x",
+                "--iterations",
+                "0",
+            ],
+            "--iterations",
+        ),
+        (
+            vec![
+                "dagger",
+                "--config",
+                cfg,
+                "--inproc",
+                "--out",
+                "/tmp/x",
+                "--falsify",
+                "1",
+            ],
+            "--falsify",
+        ),
         (vec!["up", "--config", cfg, "--clock", "sundial"], "--clock"),
         (vec!["up", "--config", cfg, "--rate", "fast"], "--rate"),
-        (vec!["bench", "--config", cfg, "--policies", "warp", "--no-round-trip"], "warp"),
+        (
+            vec![
+                "bench",
+                "--config",
+                cfg,
+                "--policies",
+                "warp",
+                "--no-round-trip",
+            ],
+            "warp",
+        ),
     ];
     for (args, names) in cases {
         let (code, _, err) = cbfd(&args);
         assert_ne!(code, 0, "{args:?} succeeded");
         assert!(!err.contains("panicked"), "{args:?}: {err}");
-        assert!(err.contains("error") && err.contains(names), "{args:?}: `{names}` not in: {err}");
+        assert!(
+            err.contains("error") && err.contains(names),
+            "{args:?}: `{names}` not in: {err}"
+        );
     }
 }
 
@@ -135,9 +316,33 @@ fn outputs_into_a_place_that_cannot_be_written_fail_cleanly() {
     let (trace, eval_dir, case) = (under("t.csv"), under("eval"), under("case.json"));
     let cfg = "config/water_vehicle.toml";
     for args in [
-        vec!["simulate", "--config", cfg, "--policy", "exact", "--episodes", "1", "--trace", &trace],
-        vec!["evaluate", "--config", cfg, "--episodes", "1", "--policy", "exact", "--disturbance", "none", "--out", &eval_dir],
-        vec!["falsify", "--config", cfg, "--policy", "exact", "--budget", "4", "--out", &case],
+        vec![
+            "simulate",
+            "--config",
+            cfg,
+            "--policy",
+            "exact",
+            "--episodes",
+            "1",
+            "--trace",
+            &trace,
+        ],
+        vec![
+            "evaluate",
+            "--config",
+            cfg,
+            "--episodes",
+            "1",
+            "--policy",
+            "exact",
+            "--disturbance",
+            "none",
+            "--out",
+            &eval_dir,
+        ],
+        vec![
+            "falsify", "--config", cfg, "--policy", "exact", "--budget", "4", "--out", &case,
+        ],
     ] {
         let (code, _, err) = cbfd(&args);
         assert_eq!(code, 2, "{args:?}: {err}");

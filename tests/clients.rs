@@ -25,7 +25,6 @@ fn small_config(dir: &std::path::Path) -> PathBuf {
     p
 }
 
-
 #[test]
 fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
     let d = Domain::new("dag");
@@ -280,14 +279,21 @@ fn dagger_on_a_full_disk_stops_with_an_error_and_what_it_wrote_stays_readable() 
         serde_json::from_slice(&std::fs::read(out.join("iterations.json")).unwrap()).unwrap();
     assert_eq!(reports.as_array().unwrap().len(), 2);
     let sc = cbfd_core::Scenario::from_file(&cfg).unwrap();
-    for f in ["pi_hat_01.safetensors", "pi_hat_02.safetensors", "best.safetensors"] {
+    for f in [
+        "pi_hat_01.safetensors",
+        "pi_hat_02.safetensors",
+        "best.safetensors",
+    ] {
         cbfd_clients::weights::load(&out.join(f), &sc).unwrap_or_else(|e| panic!("{f}: {e:#}"));
     }
     let data = cbfd_core::train::Dataset::from_safetensors(
         &std::fs::read(out.join("dataset.safetensors")).unwrap(),
     )
     .unwrap();
-    assert_eq!(data.len() as u64, reports[1]["dataset_size"].as_u64().unwrap());
+    assert_eq!(
+        data.len() as u64,
+        reports[1]["dataset_size"].as_u64().unwrap()
+    );
     // With room again, --resume finishes the run from there.
     let (code, stdout, err) = Proc::spawn(d.command(&[
         "dagger",

@@ -396,7 +396,10 @@ fn a_plant_refuses_nan_and_malformed_controls_from_a_rogue_controller() {
     let refused = v["refused_steps"].as_u64().unwrap();
     assert!(answered >= steps, "{answered} answers, {steps} steps");
     // Three of every four answers are malformed and each is refused, not applied.
-    assert!(refused * 4 >= steps * 3 - 4, "{refused} refused of {steps}: {out}");
+    assert!(
+        refused * 4 >= steps * 3 - 4,
+        "{refused} refused of {steps}: {out}"
+    );
     let text = std::fs::read_to_string(&trace).unwrap();
     for line in text.lines().skip(1) {
         assert!(

@@ -24,7 +24,6 @@ fn decode(path: &Path) -> BTreeMap<String, usize> {
     rows
 }
 
-
 #[test]
 fn simulate_writes_a_recording_with_the_scene_and_every_step() {
     let d = Domain::new("rrd");

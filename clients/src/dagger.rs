@@ -154,8 +154,9 @@ pub fn table(reports: &[IterationReport]) -> String {
                 r.validation.collisions.to_string(),
                 format!("{:.4}", r.validation.min_h),
                 format!("{:.4}", r.validation.imitation_rmse),
-                r.falsified_min_h
-                    .map_or("-".into(), |h| format!("{h:.4} (+{})", r.counterexample_samples)),
+                r.falsified_min_h.map_or("-".into(), |h| {
+                    format!("{h:.4} (+{})", r.counterexample_samples)
+                }),
                 format!("{:.1}", r.wall_s),
             ]
         })

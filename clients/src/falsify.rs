@@ -52,7 +52,11 @@ pub fn summary(policy: &str, r: &FalsifyReport) -> String {
          worst case: min h {:.5} ({:?} after {} steps), {} steps with a violated row\n\
          x0 = {:?}\n",
         r.evaluated,
-        if r.region == "X0" { "whole of X0" } else { "safe set (X0 n C)" },
+        if r.region == "X0" {
+            "whole of X0"
+        } else {
+            "safe set (X0 n C)"
+        },
         r.collisions,
         r.with_row_violations,
         worst.outcome.min_h,

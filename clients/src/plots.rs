@@ -60,7 +60,9 @@ const COLORS: [RGBColor; 8] = [
 
 /// Empirical CDFs of latency samples (ns) on a log axis, one curve per series.
 pub fn latency_cdf(path: &Path, title: &str, series: &[(String, Vec<u64>)]) -> anyhow::Result<()> {
-    render(path, (1000, 600), |root| latency_cdf_on(root, title, series))
+    render(path, (1000, 600), |root| {
+        latency_cdf_on(root, title, series)
+    })
 }
 
 fn latency_cdf_on(root: &Area, title: &str, series: &[(String, Vec<u64>)]) -> anyhow::Result<()> {
@@ -78,7 +80,7 @@ fn latency_cdf_on(root: &Area, title: &str, series: &[(String, Vec<u64>)]) -> an
         .max()
         .unwrap_or(10)
         .max(2) as f64;
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 24))
         .margin(15)
         .x_label_area_size(45)
@@ -132,7 +134,9 @@ pub fn trajectories(
     sc: &cbfd_core::Scenario,
     tracks: &[Track],
 ) -> anyhow::Result<()> {
-    render(path, (800, 800), |root| trajectories_on(root, title, sc, tracks))
+    render(path, (800, 800), |root| {
+        trajectories_on(root, title, sc, tracks)
+    })
 }
 
 fn trajectories_on(
@@ -143,7 +147,7 @@ fn trajectories_on(
 ) -> anyhow::Result<()> {
     use cbfd_core::barrier::Shape;
     let (xmin, xmax, ymin, ymax) = (-0.5, 10.5, -0.5, 12.0);
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 22))
         .margin(15)
         .x_label_area_size(40)
@@ -249,7 +253,12 @@ pub fn heat_maps(
     )
 }
 
-fn heat_panel(area: &Area, rows: &[String], columns: &[String], p: &HeatPanel) -> anyhow::Result<()> {
+fn heat_panel(
+    area: &Area,
+    rows: &[String],
+    columns: &[String],
+    p: &HeatPanel,
+) -> anyhow::Result<()> {
     let (nc, nr) = (columns.len() as f64, rows.len() as f64);
     let mut chart = ChartBuilder::on(area)
         .caption(p.title, ("sans-serif", 20))
@@ -269,8 +278,20 @@ fn heat_panel(area: &Area, rows: &[String], columns: &[String], p: &HeatPanel) -
         .disable_mesh()
         .x_labels(columns.len() * 2 + 1)
         .y_labels(rows.len() * 2 + 1)
-        .x_label_formatter(&|v| if v.fract() == 0.5 { col_label(v) } else { String::new() })
-        .y_label_formatter(&|v| if v.fract() == 0.5 { row_label(v) } else { String::new() })
+        .x_label_formatter(&|v| {
+            if v.fract() == 0.5 {
+                col_label(v)
+            } else {
+                String::new()
+            }
+        })
+        .y_label_formatter(&|v| {
+            if v.fract() == 0.5 {
+                row_label(v)
+            } else {
+                String::new()
+            }
+        })
         .label_style(("sans-serif", 13))
         .draw()
         .map_err(|e| anyhow!("{e}"))?;

@@ -62,7 +62,9 @@ impl FromStr for DisturbanceSpec {
                         "expected none, constant:<w>[,<w>..], random, worst or knots:<period>:<w>,..",
                     ));
                 };
-                Ok(DisturbanceSpec::Constant(parse_numbers(v).map_err(|m| bad(&m))?))
+                Ok(DisturbanceSpec::Constant(
+                    parse_numbers(v).map_err(|m| bad(&m))?,
+                ))
             }
         }
     }
@@ -205,10 +207,7 @@ impl Disturbance {
             DisturbanceSpec::None => {}
             DisturbanceSpec::Constant(_) => w = self.constant,
             DisturbanceSpec::Worst => w = worst_case(),
-            DisturbanceSpec::Knots {
-                period,
-                ref values,
-            } => {
+            DisturbanceSpec::Knots { period, ref values } => {
                 let s = (t / period).max(0.0);
                 for (wk, ch) in w.iter_mut().zip(values) {
                     let i = s.floor() as usize;
@@ -267,10 +266,15 @@ mod tests {
             ("knots:0.5:0.1;0.1,0.1", "same number"),
         ] {
             let e = text.parse::<DisturbanceSpec>().unwrap_err().to_string();
-            assert!(e.contains(why) && e.contains("--disturbance"), "{text}: {e}");
+            assert!(
+                e.contains(why) && e.contains("--disturbance"),
+                "{text}: {e}"
+            );
         }
         let outside: DisturbanceSpec = "knots:0.5:0.1,0.2".parse().unwrap();
-        let e = Disturbance::new(&outside, &w_box(), 0).unwrap_err().to_string();
+        let e = Disturbance::new(&outside, &w_box(), 0)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("outside W"), "{e}");
         let two: DisturbanceSpec = "knots:0.5:0.1;0.1".parse().unwrap();
         let e = Disturbance::new(&two, &w_box(), 0).unwrap_err().to_string();

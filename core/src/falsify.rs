@@ -258,7 +258,8 @@ impl<'a> Space<'a> {
         let knots = (0..w.dim)
             .map(|k| {
                 let (lo, hi) = (w.lower[k], w.upper[k]);
-                let pick = |rng: &mut Xoshiro256PlusPlus| if rng.random_bool(0.5) { lo } else { hi };
+                let pick =
+                    |rng: &mut Xoshiro256PlusPlus| if rng.random_bool(0.5) { lo } else { hi };
                 let mut ch = vec![0.0; self.knots];
                 match mode {
                     0 => {
@@ -384,9 +385,8 @@ pub fn falsify<P: Policy>(
         .take(settings.elites)
         .map(|&i| (evaluated[i].0.clone(), evaluated[i].1, 0.1))
         .collect();
-    let best_of = |e: &[(Candidate, Outcome, f64)]| {
-        e.iter().map(|e| e.1.min_h).fold(f64::INFINITY, f64::min)
-    };
+    let best_of =
+        |e: &[(Candidate, Outcome, f64)]| e.iter().map(|e| e.1.min_h).fold(f64::INFINITY, f64::min);
     let mut progress = vec![best_of(&elites)];
 
     // Local refinement: every generation, `lambda` children per elite.
@@ -416,7 +416,11 @@ pub fn falsify<P: Policy>(
             }
         }
         for (e, up) in elites.iter_mut().zip(improved) {
-            e.2 = if up { (e.2 * 1.5).min(0.5) } else { (e.2 * 0.7).max(1e-3) };
+            e.2 = if up {
+                (e.2 * 1.5).min(0.5)
+            } else {
+                (e.2 * 0.7).max(1e-3)
+            };
         }
         evaluated.extend(children.into_iter().zip(outs));
         progress.push(best_of(&elites));
@@ -464,7 +468,11 @@ mod tests {
     #[test]
     fn a_finding_replays_to_the_same_outcome() {
         let sc = water();
-        let s = FalsifySettings::builder().budget(24).elites(2).seed(5).build();
+        let s = FalsifySettings::builder()
+            .budget(24)
+            .elites(2)
+            .seed(5)
+            .build();
         let mk = || build_policy("exact", sc.clone(), None, 1.0);
         let r = falsify(&sc, mk, &s).unwrap();
         assert_eq!(r.evaluated, 24);
@@ -475,7 +483,10 @@ mod tests {
         assert_eq!(o.min_h.to_bits(), f.outcome.min_h.to_bits());
         assert_eq!(o.steps, f.outcome.steps);
         // The worst case is no better than any evaluated candidate's.
-        assert!(r.findings.windows(2).all(|w| w[0].outcome.min_h <= w[1].outcome.min_h));
+        assert!(r
+            .findings
+            .windows(2)
+            .all(|w| w[0].outcome.min_h <= w[1].outcome.min_h));
         assert!(r.progress.windows(2).all(|w| w[1] <= w[0]));
     }
 
@@ -495,7 +506,9 @@ mod tests {
             for ch in &c.knots {
                 assert_eq!(ch.len(), space.knots);
                 assert!(ch.iter().all(|v| (-0.1..=0.1).contains(v)));
-                assert!(ch.windows(2).all(|w| (w[1] - w[0]).abs() <= 0.1 * 0.5 + 1e-12));
+                assert!(ch
+                    .windows(2)
+                    .all(|w| (w[1] - w[0]).abs() <= 0.1 * 0.5 + 1e-12));
             }
         }
     }
@@ -506,7 +519,12 @@ mod tests {
         // a collision (or at least a violated robust row) where the robust QP has none.
         let sc = water();
         let s = FalsifySettings::builder().budget(160).seed(2).build();
-        let nominal = falsify(&sc, || build_policy("nominal-qp", sc.clone(), None, 1.0), &s).unwrap();
+        let nominal = falsify(
+            &sc,
+            || build_policy("nominal-qp", sc.clone(), None, 1.0),
+            &s,
+        )
+        .unwrap();
         assert!(nominal.with_row_violations > 0);
         let robust = falsify(&sc, || build_policy("exact", sc.clone(), None, 1.0), &s).unwrap();
         assert_eq!(robust.collisions, 0);

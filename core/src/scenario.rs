@@ -776,7 +776,10 @@ impl Scenario {
         let at = self.system.at(x);
         self.barriers
             .iter()
-            .map(|b| b.row(&self.system, &at, x).safe_set_margin(&self.system.w_box))
+            .map(|b| {
+                b.row(&self.system, &at, x)
+                    .safe_set_margin(&self.system.w_box)
+            })
             .fold(f64::INFINITY, f64::min)
     }
 

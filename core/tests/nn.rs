@@ -145,12 +145,19 @@ fn weights_round_trip_and_bad_files_are_refused() {
     let key = b"\"hidden\":\"";
     let at = bytes.windows(key.len()).position(|w| w == key).unwrap() + key.len();
     let mut other = bytes.clone();
-    other[at] = if other[at] == b'9' { b'8' } else { other[at] + 1 };
+    other[at] = if other[at] == b'9' {
+        b'8'
+    } else {
+        other[at] + 1
+    };
     let e = Mlp::from_safetensors(&other).unwrap_err().to_string();
     assert!(e.contains("shape"), "{e}");
     // every truncation is refused, and no flipped byte panics
     for len in (0..bytes.len()).step_by(53) {
-        assert!(Mlp::from_safetensors(&bytes[..len]).is_err(), "accepted {len} bytes");
+        assert!(
+            Mlp::from_safetensors(&bytes[..len]).is_err(),
+            "accepted {len} bytes"
+        );
     }
     for i in (0..bytes.len()).step_by(7) {
         let mut flipped = bytes.clone();
@@ -224,7 +231,10 @@ fn a_small_dagger_run_improves_on_behaviour_cloning() {
     // The falsifier ran against every network but the last; its two worst cases
     // joined D (labelled) and X0^s.
     for r in &state.reports[..3] {
-        assert!(r.counterexample_samples > 0 && r.falsified_min_h.is_some(), "{r:?}");
+        assert!(
+            r.counterexample_samples > 0 && r.falsified_min_h.is_some(),
+            "{r:?}"
+        );
     }
     assert!(state.reports[3].falsified_min_h.is_none());
     assert_eq!(state.x0s.len(), 10 + 3 * 2);

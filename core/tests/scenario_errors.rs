@@ -171,7 +171,10 @@ fn at<'a>(root: &'a mut toml::Value, path: &str) -> &'a mut toml::Value {
     let mut cur = root;
     for part in path.split('.') {
         let (name, index) = match part.split_once('[') {
-            Some((n, rest)) => (n, Some(rest.trim_end_matches(']').parse::<usize>().unwrap())),
+            Some((n, rest)) => (
+                n,
+                Some(rest.trim_end_matches(']').parse::<usize>().unwrap()),
+            ),
             None => (part, None),
         };
         cur = cur.get_mut(name).unwrap();
@@ -199,7 +202,10 @@ fn sweep(text: &str, bad: impl Fn(&str, &toml::Value) -> Option<toml::Value>) ->
             Ok(_) => panic!("accepted `{path} = {new}`"),
             Err(e) => {
                 let e = e.to_string();
-                assert!(e.contains(&key), "`{path} = {new}`: the error does not name `{key}`: {e}");
+                assert!(
+                    e.contains(&key),
+                    "`{path} = {new}`: the error does not name `{key}`: {e}"
+                );
             }
         }
         tried += 1;
@@ -224,13 +230,11 @@ fn every_field_of_the_wrong_type_is_named() {
 fn every_number_that_is_not_finite_is_named() {
     for text in [WATER, include_str!("../../config/double_integrator.toml")] {
         for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
-            let tried = sweep(text, |path, cur| {
+            let tried = sweep(text, |_, cur| {
                 // Integers (counts, seeds, indices) cannot hold NaN in TOML; their
                 // wrong type is the other sweep's.
                 match cur {
-                    toml::Value::Float(_) => {
-                        Some(toml::Value::Float(bad))
-                    }
+                    toml::Value::Float(_) => Some(toml::Value::Float(bad)),
                     _ => None,
                 }
             });
@@ -257,13 +261,17 @@ fn every_count_that_must_be_positive_is_named() {
             .as_table_mut()
             .unwrap()
             .insert(field.into(), toml::Value::Integer(0));
-        let e = Scenario::from_toml(&toml::to_string(&v).unwrap()).unwrap_err().to_string();
+        let e = Scenario::from_toml(&toml::to_string(&v).unwrap())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains(key), "`{key} = 0`: {e}");
         v[table]
             .as_table_mut()
             .unwrap()
             .insert(field.into(), toml::Value::Integer(-3));
-        let e = Scenario::from_toml(&toml::to_string(&v).unwrap()).unwrap_err().to_string();
+        let e = Scenario::from_toml(&toml::to_string(&v).unwrap())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains(field), "`{key} = -3`: {e}");
     }
 }

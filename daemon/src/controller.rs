@@ -196,7 +196,6 @@ fn answer(
         Ok(x) => (x, ReplyError::None),
     };
     if error == ReplyError::None {
-
         last_seq.insert(req.client, req.seq);
         let t0 = now_ns();
         let control = active.policy.control(x, &mut reply.u[..m]);

@@ -463,7 +463,9 @@ mod tests {
         let size = std::mem::size_of::<T>();
         let mut bytes = vec![0u8; size];
         // SAFETY: T is plain-old-data of `size` bytes.
-        unsafe { std::ptr::copy_nonoverlapping(&valid as *const T as *const u8, bytes.as_mut_ptr(), size) };
+        unsafe {
+            std::ptr::copy_nonoverlapping(&valid as *const T as *const u8, bytes.as_mut_ptr(), size)
+        };
         for _ in 0..rng.random_range(1..4) {
             let i = rng.random_range(0..size);
             bytes[i] = match rng.random_range(0..3) {
@@ -493,9 +495,17 @@ mod tests {
         for k in 0..20_000 {
             let noise: Vec<u8> = (0..512).map(|_| rng.random()).collect();
             let (s, c, p) = if k % 2 == 0 {
-                (read::<StateMsg>(&noise), read::<ControlMsg>(&noise), read::<PlantCommand>(&noise))
+                (
+                    read::<StateMsg>(&noise),
+                    read::<ControlMsg>(&noise),
+                    read::<PlantCommand>(&noise),
+                )
             } else {
-                (garbled(state, &mut rng), garbled(control, &mut rng), garbled(reset, &mut rng))
+                (
+                    garbled(state, &mut rng),
+                    garbled(control, &mut rng),
+                    garbled(reset, &mut rng),
+                )
             };
             if let Ok(x) = s.state(n, 1e6) {
                 assert!(x.len() == n && x.iter().all(|v| v.is_finite() && v.abs() <= 1e6));

@@ -5,8 +5,12 @@ use cbfd_core::disturbance::DisturbanceSpec;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    let Ok(text) = std::str::from_utf8(data) else { return };
-    let Ok(spec) = text.parse::<DisturbanceSpec>() else { return };
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    let Ok(spec) = text.parse::<DisturbanceSpec>() else {
+        return;
+    };
     let again: DisturbanceSpec = spec.to_string().parse().expect("printed specs parse");
     assert_eq!(again, spec);
 });

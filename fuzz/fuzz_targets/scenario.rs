@@ -4,8 +4,12 @@
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    let Ok(text) = std::str::from_utf8(data) else { return };
-    let Ok(sc) = cbfd_core::Scenario::from_toml(text) else { return };
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    let Ok(sc) = cbfd_core::Scenario::from_toml(text) else {
+        return;
+    };
     for x in sc.sample_initial_states(3, 1) {
         let rows = cbfd_core::qp::RowSet::build(&sc, &x, true);
         let _ = rows.violation(&[0.0; cbfd_core::limits::MAX_INPUTS][..sc.system.m()]);
