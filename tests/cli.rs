@@ -85,223 +85,86 @@ fn simulate_json_has_the_interface_fields() {
 
 #[test]
 fn bad_arguments_fail_cleanly_and_name_what_is_wrong() {
-    let cfg = "config/water_vehicle.toml";
-    let cases: Vec<(Vec<&str>, &str)> = vec![
-        (vec!["eval", "--config", cfg, "--state", "1,2"], "--state"),
+    // Each command line (split at spaces; CFG is the water vehicle) and what its
+    // error must name.
+    let cases = [
+        ("eval --config CFG --state 1,2", "--state"),
+        ("eval --config CFG --state 1,nan,2", "--state"),
+        ("eval --config CFG --state 1,x,2", "--state"),
+        ("eval --config CFG --state 8,8,0 --w 0,1", "--w"),
+        ("eval --config config/nope.toml --state 8,8,0", "nope.toml"),
+        ("simulate --config CFG --policy magic", "magic"),
         (
-            vec!["eval", "--config", cfg, "--state", "1,nan,2"],
-            "--state",
-        ),
-        (vec!["eval", "--config", cfg, "--state", "1,x,2"], "--state"),
-        (
-            vec!["eval", "--config", cfg, "--state", "8,8,0", "--w", "0,1"],
-            "--w",
-        ),
-        (
-            vec!["eval", "--config", "config/nope.toml", "--state", "8,8,0"],
-            "nope.toml",
-        ),
-        (
-            vec!["simulate", "--config", cfg, "--policy", "magic"],
-            "magic",
-        ),
-        (
-            vec![
-                "simulate",
-                "--config",
-                cfg,
-                "--policy",
-                "exact",
-                "--disturbance",
-                "constant:0.5",
-            ],
+            "simulate --config CFG --policy exact --disturbance constant:0.5",
             "outside W",
         ),
         (
-            vec![
-                "simulate",
-                "--config",
-                cfg,
-                "--policy",
-                "exact",
-                "--disturbance",
-                "gusty",
-            ],
+            "simulate --config CFG --policy exact --disturbance gusty",
             "--disturbance",
         ),
         (
-            vec![
-                "simulate",
-                "--config",
-                cfg,
-                "--policy",
-                "exact",
-                "--disturbance",
-                "knots:0.5:0.2",
-            ],
+            "simulate --config CFG --policy exact --disturbance knots:0.5:0.2",
             "outside W",
         ),
         (
-            vec![
-                "simulate",
-                "--config",
-                cfg,
-                "--policy",
-                "exact",
-                "--episodes",
-                "0",
-            ],
+            "simulate --config CFG --policy exact --episodes 0",
             "--episodes",
         ),
         (
-            vec![
-                "simulate",
-                "--config",
-                cfg,
-                "--policy",
-                "exact",
-                "--episodes=-3",
-            ],
+            "simulate --config CFG --policy exact --episodes=-3",
             "--episodes",
         ),
+        ("simulate --config CFG --policy exact --seed x", "--seed"),
+        ("simulate --config CFG --policy exact --x0 8,8", "--x0"),
+        ("simulate --config CFG --policy exact --x0 8,inf,0", "--x0"),
+        ("simulate --config CFG --policy nn", "--weights"),
+        ("simulate --config CFG --policy nn --weights CFG", "weights"),
+        ("evaluate --config CFG --episodes 0", "--episodes"),
         (
-            vec![
-                "simulate", "--config", cfg, "--policy", "exact", "--seed", "x",
-            ],
-            "--seed",
-        ),
-        (
-            vec![
-                "simulate", "--config", cfg, "--policy", "exact", "--x0", "8,8",
-            ],
-            "--x0",
-        ),
-        (
-            vec![
-                "simulate", "--config", cfg, "--policy", "exact", "--x0", "8,inf,0",
-            ],
-            "--x0",
-        ),
-        (
-            vec!["simulate", "--config", cfg, "--policy", "nn"],
+            "evaluate --config CFG --policy nn --episodes 1",
             "--weights",
         ),
+        ("falsify --config CFG --policy exact --budget 1", "--budget"),
         (
-            vec![
-                "simulate",
-                "--config",
-                cfg,
-                "--policy",
-                "nn",
-                "--weights",
-                "config/water_vehicle.toml",
-            ],
-            "weights",
-        ),
-        (
-            vec!["evaluate", "--config", cfg, "--episodes", "0"],
-            "--episodes",
-        ),
-        (
-            vec![
-                "evaluate",
-                "--config",
-                cfg,
-                "--policy",
-                "nn",
-                "--episodes",
-                "1",
-            ],
-            "--weights",
-        ),
-        (
-            vec![
-                "falsify", "--config", cfg, "--policy", "exact", "--budget", "1",
-            ],
-            "--budget",
-        ),
-        (
-            vec![
-                "falsify",
-                "--config",
-                cfg,
-                "--policy",
-                "exact",
-                "--knot-period",
-                "0",
-            ],
+            "falsify --config CFG --policy exact --knot-period 0",
             "--knot-period",
         ),
         (
-            vec![
-                "falsify",
-                "--config",
-                cfg,
-                "--policy",
-                "exact",
-                "--lipschitz",
-                "nan",
-            ],
+            "falsify --config CFG --policy exact --lipschitz nan",
             "--lipschitz",
         ),
+        ("falsify --config CFG --policy exact --elites 0", "--elites"),
+        ("falsify --config CFG --policy teleport", "teleport"),
+        ("dagger --config CFG --inproc", "--out"),
         (
-            vec![
-                "falsify", "--config", cfg, "--policy", "exact", "--elites", "0",
-            ],
-            "--elites",
-        ),
-        (
-            vec!["falsify", "--config", cfg, "--policy", "teleport"],
-            "teleport",
-        ),
-        (vec!["dagger", "--config", cfg, "--inproc"], "--out"),
-        (
-            vec![
-                "dagger",
-                "--config",
-                cfg,
-                "--inproc",
-                "--out",
-                "/tmp/x",
-                "--iterations",
-                "0",
-            ],
+            "dagger --config CFG --inproc --out /tmp/x --iterations 0",
             "--iterations",
         ),
         (
-            vec![
-                "dagger",
-                "--config",
-                cfg,
-                "--inproc",
-                "--out",
-                "/tmp/x",
-                "--falsify",
-                "1",
-            ],
+            "dagger --config CFG --inproc --out /tmp/x --falsify 1",
             "--falsify",
         ),
-        (vec!["up", "--config", cfg, "--clock", "sundial"], "--clock"),
-        (vec!["up", "--config", cfg, "--rate", "fast"], "--rate"),
-        (
-            vec![
-                "bench",
-                "--config",
-                cfg,
-                "--policies",
-                "warp",
-                "--no-round-trip",
-            ],
-            "warp",
-        ),
+        ("up --config CFG --clock sundial", "--clock"),
+        ("up --config CFG --rate fast", "--rate"),
+        ("bench --config CFG --policies warp --no-round-trip", "warp"),
     ];
-    for (args, names) in cases {
+    for (line, names) in cases {
+        let args: Vec<&str> = line
+            .split(' ')
+            .map(|a| {
+                if a == "CFG" {
+                    "config/water_vehicle.toml"
+                } else {
+                    a
+                }
+            })
+            .collect();
         let (code, _, err) = cbfd(&args);
-        assert_ne!(code, 0, "{args:?} succeeded");
-        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert_ne!(code, 0, "{line} succeeded");
+        assert!(!err.contains("panicked"), "{line}: {err}");
         assert!(
             err.contains("error") && err.contains(names),
-            "{args:?}: `{names}` not in: {err}"
+            "{line}: `{names}` not in: {err}"
         );
     }
 }

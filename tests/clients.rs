@@ -25,6 +25,22 @@ fn small_config(dir: &std::path::Path) -> PathBuf {
     p
 }
 
+/// `cbfd dagger --resume OUT --inproc`; its reports.
+fn resume_inproc(d: &Domain, cfg: &std::path::Path, out: &std::path::Path) -> Value {
+    let (code, stdout, err) = Proc::spawn(d.command(&[
+        "dagger",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--resume",
+        out.to_str().unwrap(),
+        "--inproc",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    serde_json::from_str(&stdout).unwrap()
+}
+
 #[test]
 fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
     let d = Domain::new("dag");
@@ -93,18 +109,7 @@ fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
         .unwrap()
         .replace("iterations = 1\n", "iterations = 2\n");
     std::fs::write(&cfg, text).unwrap();
-    let (code, stdout, err) = Proc::spawn(d.command(&[
-        "dagger",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--resume",
-        out.to_str().unwrap(),
-        "--inproc",
-        "--json",
-    ]))
-    .finish(Duration::from_secs(300));
-    assert_eq!(code, Some(0), "{err}");
-    let reports: Value = serde_json::from_str(&stdout).unwrap();
+    let reports = resume_inproc(&d, &cfg, &out);
     assert_eq!(reports.as_array().unwrap().len(), 3);
     assert!(out.join("pi_hat_03.safetensors").exists());
     let _ = std::fs::remove_dir_all(&dir);
@@ -295,18 +300,7 @@ fn dagger_on_a_full_disk_stops_with_an_error_and_what_it_wrote_stays_readable() 
         reports[1]["dataset_size"].as_u64().unwrap()
     );
     // With room again, --resume finishes the run from there.
-    let (code, stdout, err) = Proc::spawn(d.command(&[
-        "dagger",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--resume",
-        out.to_str().unwrap(),
-        "--inproc",
-        "--json",
-    ]))
-    .finish(Duration::from_secs(300));
-    assert_eq!(code, Some(0), "{err}");
-    let reports: Value = serde_json::from_str(&stdout).unwrap();
+    let reports = resume_inproc(&d, &cfg, &out);
     assert_eq!(reports.as_array().unwrap().len(), 3);
     let _ = std::fs::remove_dir_all(&dir);
 }

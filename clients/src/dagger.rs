@@ -165,7 +165,7 @@ pub fn table(reports: &[IterationReport]) -> String {
         &[
             "pi^_i",
             "beta of its data",
-            "|D|",
+            "\\|D\\|",
             "epochs",
             "val loss",
             "reached",

@@ -12,6 +12,11 @@
 //!
 //! The paper's loop retrains "pi^_i" at the end of iteration i; here each iteration
 //! trains a new network, so there are N + 1 of them, each validated.
+//!
+//! With `dagger.falsify_budget > 0` (beyond the paper; its conclusion proposes it),
+//! each new network but the last is handed to the [falsifier](crate::falsify): its
+//! worst cases' initial states join `X0^s`, and the states the network flew through
+//! in them, labelled by `pi*`, join `D` before the next iteration.
 
 use crate::disturbance::{Disturbance, DisturbanceSpec};
 use crate::error::{Error, Result};

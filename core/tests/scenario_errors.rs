@@ -96,7 +96,7 @@ fn each_bad_field_is_named() {
         (replaced("gain = 1.0", "gain = 0.0"), "reference.gain"),
         (replaced("p = 0.5", "p = 1.5"), "dagger.p"),
         (
-            replaced("label_margin = 0.4", "label_margin = -1.0"),
+            replaced("label_margin = 0.6", "label_margin = -1.0"),
             "dagger.label_margin",
         ),
         (
