@@ -16,7 +16,7 @@ episodes=$(( minutes * 60 / 11 ))
 instance="soak$$"
 "$cbfd" up --config config/water_vehicle.toml --instance "$instance" --policy "$policy" \
     --clock realtime --rate 1000 --episodes "$episodes" --disturbance random \
-    --record "$out/soak.rrd" --record-every 10 --json \
+    --record "$out/soak.rrd" --record-every 10 --record-no-footer --json \
     > "$out/summary.json" 2> "$out/up.log" &
 up=$!
 # Whatever happens to this script, the daemon it started stops (by its id).

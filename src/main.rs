@@ -56,6 +56,9 @@ enum Command {
         /// The recorder logs time series every N-th step.
         #[arg(long, default_value_t = 1)]
         record_every: u64,
+        /// The recorder leaves out the footer's chunk index (long recordings).
+        #[arg(long)]
+        record_no_footer: bool,
         #[arg(long)]
         json: bool,
         /// Extra plant options, e.g. --plant-arg=--trace --plant-arg=FILE.
@@ -168,6 +171,10 @@ enum Command {
         /// Log time series every N-th step (the trajectory keeps every step).
         #[arg(long, default_value_t = 1)]
         every: u64,
+        /// Leave out the footer's chunk index, which Rerun keeps in memory until the
+        /// file closes: for long recordings (`rerun rrd optimize` adds it later).
+        #[arg(long)]
+        no_footer: bool,
     },
     /// The paper's Figure 1 (PNG) for a run folder of `dagger` or `demo`; the heat
     /// map again for a folder of `evaluate`.
@@ -411,6 +418,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             rt,
             record,
             record_every,
+            record_no_footer,
             json,
             plant_args,
         } => {
@@ -450,6 +458,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                                 "--every".into(),
                                 record_every.to_string(),
                             ],
+                            if record_no_footer {
+                                vec!["--no-footer".to_string()]
+                            } else {
+                                vec![]
+                            },
                         ]
                         .concat()],
                         None => vec![],
@@ -634,9 +647,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             spawn,
             connect,
             every,
+            no_footer,
         } => {
             let sc = load(&common.config)?;
-            let sink = cbfd_clients::record::sink_from(out, spawn, connect)?;
+            let sink = cbfd_clients::record::sink_from(out, spawn, connect, no_footer)?;
             cbfd_clients::record::run_process(sc, &common.instance, &sink, every)?;
         }
         Command::Plot { run, config } => {

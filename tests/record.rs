@@ -77,10 +77,20 @@ fn simulate_writes_a_recording_with_the_scene_and_every_step() {
 
 #[test]
 fn up_with_a_recorder_records_every_step_or_counts_what_it_dropped() {
+    up_with_a_recorder(&[]);
+}
+
+#[test]
+fn a_recording_without_the_footer_holds_the_same_steps() {
+    // The long-recording mode (no chunk manifest kept in memory) is still valid RRD.
+    up_with_a_recorder(&["--record-no-footer"]);
+}
+
+fn up_with_a_recorder(extra: &[&str]) {
     let d = Domain::new("uprec");
     let dir = d.temp_dir();
     let rrd = dir.join("up.rrd");
-    let (code, out, err) = Proc::spawn(d.command(&[
+    let mut args = vec![
         "up",
         "--config",
         "config/water_vehicle.toml",
@@ -95,8 +105,9 @@ fn up_with_a_recorder_records_every_step_or_counts_what_it_dropped() {
         "--record",
         rrd.to_str().unwrap(),
         "--json",
-    ]))
-    .finish(Duration::from_secs(180));
+    ];
+    args.extend_from_slice(extra);
+    let (code, out, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(180));
     assert_eq!(code, Some(0), "{err}");
     let v: Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["deadline_misses"], 0);

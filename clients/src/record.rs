@@ -17,6 +17,11 @@ use std::sync::Arc;
 pub enum Sink {
     /// An `.rrd` file (written completely when the recorder finishes).
     File(PathBuf),
+    /// An `.rrd` file without the footer's chunk manifest, for recordings of any
+    /// length: Rerun's file sink keeps that manifest in memory until the file closes
+    /// (about 30 % of what is written, rerun-io/rerun#12623). The file is valid RRD;
+    /// `rerun rrd optimize` adds the footer afterwards.
+    Stream(PathBuf),
     /// A viewer spawned for it.
     Spawn,
     /// A running viewer at this gRPC address.
@@ -70,6 +75,21 @@ impl Recorder {
                 }
                 builder
                     .save(p)
+                    .with_context(|| format!("recording to {}", p.display()))?
+            }
+            Sink::Stream(p) => {
+                if let Some(d) = p.parent() {
+                    std::fs::create_dir_all(d).ok();
+                }
+                let sink = rerun::sink::FileSink::with_options(
+                    p,
+                    rerun::sink::FileSinkOptions {
+                        write_footer: false,
+                    },
+                )
+                .with_context(|| format!("recording to {}", p.display()))?;
+                builder
+                    .set_sinks((sink,))
                     .with_context(|| format!("recording to {}", p.display()))?
             }
             Sink::Spawn => builder.spawn().context("spawning a Rerun viewer")?,
@@ -429,8 +449,13 @@ pub fn sink_from(
     out: Option<PathBuf>,
     spawn: bool,
     connect: Option<String>,
+    no_footer: bool,
 ) -> anyhow::Result<Sink> {
+    if no_footer && (spawn || connect.is_some()) {
+        anyhow::bail!("argument `--no-footer`: only for a file (--out)");
+    }
     match (out, spawn, connect) {
+        (Some(p), false, None) if no_footer => Ok(Sink::Stream(p)),
         (Some(p), false, None) => Ok(Sink::File(p)),
         (None, true, None) => Ok(Sink::Spawn),
         (None, false, Some(a)) => Ok(Sink::Connect(a)),
