@@ -174,6 +174,26 @@ impl Barrier {
                 b: -row.psi_x - p,
             };
         };
+        if self.relative_degree == 2 && sys.m() == 1 && sys.l() == 1 {
+            self.circle_row_scalar(sys, at, x, states, center, *radius_sq, robust)
+        } else {
+            self.circle_row(sys, at, x, states, center, *radius_sq, robust)
+        }
+    }
+
+    /// [`Barrier::constraint`] for a circle, any relative degree (1, 2), inputs and
+    /// disturbance channels.
+    #[allow(clippy::too_many_arguments)]
+    fn circle_row(
+        &self,
+        sys: &System,
+        at: &SystemAt,
+        x: &[f64],
+        states: &[usize],
+        center: &[f64],
+        radius_sq: f64,
+        robust: bool,
+    ) -> Constraint {
         let (n, m, l) = (sys.n(), sys.m(), sys.l());
         let mm = &sys.disturbance_matrix;
         // h = sum_s d_s^2 - r, grad h = 2 d on the circle's states, hess h = 2 there.
@@ -250,6 +270,69 @@ impl Barrier {
         } else {
             minimize_box_quadratic(&p_lin, &p_quad, &sys.w_box).1
         };
+        c.b = -psi_x - p;
+        c
+    }
+
+    /// [`Barrier::constraint`] for a circle of relative degree 2 with one input and one
+    /// disturbance channel (the water vehicle): the same sums in scalars, with no
+    /// per-state arrays to fill. Tests hold it equal to the general path.
+    #[allow(clippy::too_many_arguments)]
+    fn circle_row_scalar(
+        &self,
+        sys: &System,
+        at: &SystemAt,
+        x: &[f64],
+        states: &[usize],
+        center: &[f64],
+        radius_sq: f64,
+        robust: bool,
+    ) -> Constraint {
+        let mm = &sys.disturbance_matrix;
+        let (mut h, mut lf_h, mut lm_h, mut lg_h) = (-radius_sq, 0.0, 0.0, 0.0);
+        let (mut lf2_from_states, mut p_from_states, mut p_quad) = (0.0, 0.0, 0.0);
+        let (mut a_from_states, mut d) = (0.0, [0.0; MAX_STATES]);
+        for (s, c) in states.iter().zip(center) {
+            let ds = x[*s] - c;
+            d[*s] = ds;
+            h += ds * ds;
+            lf_h += 2.0 * ds * at.f[*s];
+            lm_h += 2.0 * ds * mm[*s][0];
+            lg_h += 2.0 * ds * at.g[*s][0];
+            // The Hessian part of grad(Lf h): 2 f_s on the circle's states.
+            a_from_states += 2.0 * at.f[*s] * at.g[*s][0];
+            lf2_from_states += 2.0 * at.f[*s] * at.f[*s];
+            p_from_states += 2.0 * at.f[*s] * mm[*s][0];
+            p_quad += 2.0 * mm[*s][0] * mm[*s][0];
+        }
+        // The Jacobian part of grad(Lf h)_i = sum_s Jf[s][i] 2 d_s, against g, f and M.
+        let (mut a, mut lf2_h, mut p_lin) = (a_from_states, lf2_from_states, p_from_states);
+        for i in 0..sys.n() {
+            let mut v = 0.0;
+            for s in states {
+                v += 2.0 * d[*s] * at.jf[*s][i];
+            }
+            a += v * at.g[i][0];
+            lf2_h += v * at.f[i];
+            p_lin += v * mm[i][0];
+        }
+        let (k1, k2) = (self.gains[0], self.gains[1]);
+        // c = M' grad(Lf h) + M' H f + (k1 + k2) M' grad h: the last two terms.
+        p_lin += p_from_states + (k1 + k2) * lm_h;
+        let psi_x = lf2_h + (k1 + k2) * lf_h + k1 * k2 * h;
+        let p = if robust {
+            let (lo, hi) = (sys.w_box.lower[0], sys.w_box.upper[0]);
+            let at_w = |w: f64| p_lin * w + p_quad * w * w;
+            if p_quad > 0.0 {
+                at_w((-p_lin / (2.0 * p_quad)).clamp(lo, hi))
+            } else {
+                at_w(lo).min(at_w(hi))
+            }
+        } else {
+            0.0
+        };
+        let mut c = Constraint::default();
+        c.a[0] = a + k1 * lg_h;
         c.b = -psi_x - p;
         c
     }
@@ -579,4 +662,50 @@ fn solve_small(
         x[i] = a[i][n] / a[i][i];
     }
     Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::barrier::Shape;
+    use crate::scenario::Scenario;
+    use rand::rngs::Xoshiro256PlusPlus;
+    use rand::{RngExt, SeedableRng};
+
+    #[test]
+    fn the_scalar_circle_row_equals_the_general_one() {
+        for text in [
+            include_str!("../../config/water_vehicle.toml"),
+            include_str!("../../config/double_integrator.toml"),
+        ] {
+            let sc = Scenario::from_toml(text).unwrap();
+            let n = sc.system.n();
+            let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
+            for _ in 0..500 {
+                let x: Vec<f64> = (0..n).map(|_| rng.random_range(-6.0..10.0)).collect();
+                let at = sc.system.at(&x);
+                for b in &sc.barriers {
+                    let Shape::Circle {
+                        states,
+                        center,
+                        radius_sq,
+                    } = &b.shape
+                    else {
+                        continue;
+                    };
+                    for robust in [true, false] {
+                        let s = b.circle_row_scalar(
+                            &sc.system, &at, &x, states, center, *radius_sq, robust,
+                        );
+                        let g =
+                            b.circle_row(&sc.system, &at, &x, states, center, *radius_sq, robust);
+                        let close = |a: f64, c: f64| (a - c).abs() <= 1e-12 * (1.0 + c.abs());
+                        assert!(
+                            close(s.a[0], g.a[0]) && close(s.b, g.b),
+                            "{x:?}: {s:?} vs {g:?}"
+                        );
+                    }
+                }
+            }
+        }
+    }
 }
