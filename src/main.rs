@@ -654,15 +654,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cbfd_clients::record::run_process(sc, &common.instance, &sink, every)?;
         }
         Command::Plot { run, config } => {
-            let cells = run.join("evaluate.json");
-            if cells.exists() {
-                let cells: Vec<cbfd_core::simulate::Summary> = serde_json::from_slice(
-                    &std::fs::read(&cells)
-                        .with_context(|| format!("reading {}", cells.display()))?,
-                )
-                .with_context(|| format!("{}", cells.display()))?;
-                let png = run.join("evaluate.png");
-                cbfd_clients::evaluate::heat_map(&png, &cells)?;
+            if let Some(png) = cbfd_clients::evaluate::redraw(&run)? {
                 println!("{}", png.display());
                 return Ok(());
             }
@@ -850,9 +842,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 weights.as_deref(),
                 &report.findings[0],
             );
-            let mut v = serde_json::to_value(&report)?;
-            v["policy"] = policy.clone().into();
-            v["replay"] = replay.clone().into();
+            let v = cbfd_clients::falsify::report_json(&policy, &report, &replay)?;
             if let Some(path) = &out {
                 cbfd_clients::files::write_atomic(
                     path,

@@ -218,3 +218,74 @@ fn outputs_into_a_place_that_cannot_be_written_fail_cleanly() {
     }
     std::fs::remove_file(&blocker).unwrap();
 }
+
+#[test]
+fn a_falsified_case_replays_through_simulate_to_the_same_min_h() {
+    let (code, out, err) = cbfd(&[
+        "falsify",
+        "--config",
+        "config/water_vehicle.toml",
+        "--policy",
+        "exact",
+        "--budget",
+        "12",
+        "--elites",
+        "2",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["evaluated"], 12);
+    let worst = v["findings"][0]["min_h"].as_f64().unwrap();
+    // The printed command, as a shell would split it (the one quoted argument has no spaces).
+    let replay = v["replay"].as_str().unwrap();
+    let args: Vec<String> = replay
+        .strip_prefix("cbfd ")
+        .unwrap()
+        .split(' ')
+        .map(|a| a.trim_matches('\'').to_string())
+        .chain(["--json".to_string()])
+        .collect();
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let (code, out, err) = cbfd(&args);
+    assert_eq!(code, 0, "{replay}: {err}");
+    let s: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(s["episodes"], 1);
+    assert_eq!(
+        s["min_h"].as_f64().unwrap().to_bits(),
+        worst.to_bits(),
+        "{replay}"
+    );
+}
+
+#[test]
+fn evaluate_writes_the_table_the_json_and_the_heat_map() {
+    let dir = std::env::temp_dir().join(format!("cbfd-evaluate-{}", std::process::id()));
+    let (code, out, err) = cbfd(&[
+        "evaluate",
+        "--config",
+        "config/water_vehicle.toml",
+        "--episodes",
+        "3",
+        "--policy",
+        "exact",
+        "--policy",
+        "nominal-qp",
+        "--out",
+        dir.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let cells: Value = serde_json::from_str(&out).unwrap();
+    // two policies x the five default disturbances
+    assert_eq!(cells.as_array().unwrap().len(), 10);
+    let on_disk: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("evaluate.json")).unwrap()).unwrap();
+    assert_eq!(on_disk, cells);
+    assert!(std::fs::read_to_string(dir.join("evaluate.md"))
+        .unwrap()
+        .contains("nominal-qp"));
+    let png = std::fs::read(dir.join("evaluate.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

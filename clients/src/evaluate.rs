@@ -72,6 +72,21 @@ pub fn write(dir: &Path, cells: &[Summary]) -> anyhow::Result<()> {
     heat_map(&dir.join("evaluate.png"), cells)
 }
 
+/// Draws `evaluate.png` again from the `evaluate.json` in `dir`, if there is one.
+pub fn redraw(dir: &Path) -> anyhow::Result<Option<std::path::PathBuf>> {
+    use anyhow::Context;
+    let json = dir.join("evaluate.json");
+    if !json.exists() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(&json).with_context(|| format!("reading {}", json.display()))?;
+    let cells: Vec<Summary> =
+        serde_json::from_slice(&bytes).with_context(|| format!("{}", json.display()))?;
+    let png = dir.join("evaluate.png");
+    heat_map(&png, &cells)?;
+    Ok(Some(png))
+}
+
 /// Collision and reach rates per cell.
 pub fn heat_map(path: &Path, cells: &[Summary]) -> anyhow::Result<()> {
     let mut rows: Vec<String> = Vec::new();

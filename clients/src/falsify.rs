@@ -44,6 +44,18 @@ pub fn replay_command(
     cmd
 }
 
+/// The report as `cbfd falsify --json` prints it: with the policy and the replay command.
+pub fn report_json(
+    policy: &str,
+    report: &FalsifyReport,
+    replay: &str,
+) -> anyhow::Result<serde_json::Value> {
+    let mut v = serde_json::to_value(report)?;
+    v["policy"] = policy.into();
+    v["replay"] = replay.into();
+    Ok(v)
+}
+
 /// A few lines for people.
 pub fn summary(policy: &str, r: &FalsifyReport) -> String {
     let worst = &r.findings[0];
