@@ -693,10 +693,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(x0) = &x0 {
                 sc = Arc::new(sc.with_initial_state(&x0.0)?);
             }
-            let weights = match &weights {
-                Some(w) => Some(cbfd_clients::weights::load(w, &sc)?),
-                None => None,
-            };
+            let weights = cbfd_clients::weights::load_opt(weights.as_deref(), &sc)?;
             if episodes == 0 {
                 anyhow::bail!("argument `--episodes`: must be >= 1");
             }
@@ -770,10 +767,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if episodes == 0 {
                 anyhow::bail!("argument `--episodes`: must be >= 1");
             }
-            let weights = match &weights {
-                Some(w) => Some(cbfd_clients::weights::load(w, &sc)?),
-                None => None,
-            };
+            let weights = cbfd_clients::weights::load_opt(weights.as_deref(), &sc)?;
             let policies = if policy.is_empty() {
                 cbfd_clients::evaluate::default_policies(&sc, weights.is_some())
             } else {
@@ -823,10 +817,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             json,
         } => {
             let sc = load(&config)?;
-            let mlp = match &weights {
-                Some(w) => Some(cbfd_clients::weights::load(w, &sc)?),
-                None => None,
-            };
+            let mlp = cbfd_clients::weights::load_opt(weights.as_deref(), &sc)?;
             let settings = cbfd_core::falsify::FalsifySettings::builder()
                 .budget(budget)
                 .seed(seed)

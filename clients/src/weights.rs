@@ -18,6 +18,11 @@ pub fn load(path: &Path, sc: &Scenario) -> anyhow::Result<Arc<Mlp>> {
     Ok(Arc::new(mlp))
 }
 
+/// [`load`] for an optional path (the `--weights` of most commands).
+pub fn load_opt(path: Option<&Path>, sc: &Scenario) -> anyhow::Result<Option<Arc<Mlp>>> {
+    path.map(|p| load(p, sc)).transpose()
+}
+
 pub fn save(path: &Path, mlp: &Mlp) -> anyhow::Result<()> {
     write_atomic(path, &mlp.to_safetensors()?)
 }

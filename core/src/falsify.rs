@@ -210,23 +210,14 @@ impl<'a> Space<'a> {
         self.anywhere || self.sc.safe_set_margin(x0) >= 0.0
     }
 
+    /// A state of `X0` (of the safe set, unless `anywhere`), by rejection.
     fn random_x0(&self, rng: &mut Xoshiro256PlusPlus) -> Vec<f64> {
-        let x0b = &self.sc.initial;
-        let mut x0 = Vec::new();
+        let mut x0 = self.sc.sample_initial_state(rng);
         for _ in 0..100_000 {
-            x0 = (0..self.sc.system.n())
-                .map(|i| {
-                    let (lo, hi) = (x0b.lower[i], x0b.upper[i]);
-                    if lo < hi {
-                        rng.random_range(lo..hi)
-                    } else {
-                        lo
-                    }
-                })
-                .collect();
             if self.admissible(&x0) {
                 break;
             }
+            x0 = self.sc.sample_initial_state(rng);
         }
         x0
     }
@@ -514,9 +505,10 @@ mod tests {
     }
 
     #[test]
-    fn the_nominal_qp_is_driven_into_an_obstacle() {
-        // Ignoring w, the standard HOCBF leaves no margin for it: the search must find
-        // a collision (or at least a violated robust row) where the robust QP has none.
+    fn the_falsifier_erodes_the_nominal_margin_more_than_the_robust_one() {
+        // Ignoring w, the standard HOCBF leaves no margin for it: the same search
+        // brings it much closer to an obstacle, and its controls violate the robust
+        // rows in most episodes, where the robust expert violates them in few.
         let sc = water();
         let s = FalsifySettings::builder().budget(160).seed(2).build();
         let nominal = falsify(
@@ -525,10 +517,14 @@ mod tests {
             &s,
         )
         .unwrap();
-        assert!(nominal.with_row_violations > 0);
         let robust = falsify(&sc, || build_policy("exact", sc.clone(), None, 1.0), &s).unwrap();
         assert_eq!(robust.collisions, 0);
-        assert!(robust.findings[0].outcome.min_h > 0.0);
+        let (hn, hr) = (
+            nominal.findings[0].outcome.min_h,
+            robust.findings[0].outcome.min_h,
+        );
+        assert!(hr > 0.0 && hn < 0.5 * hr, "nominal {hn}, robust {hr}");
+        assert!(nominal.with_row_violations > 4 * robust.with_row_violations.max(1));
     }
 
     #[test]

@@ -731,19 +731,21 @@ impl Scenario {
     /// `count` initial states drawn uniformly from `X0` with `seed`.
     pub fn sample_initial_states(&self, count: usize, seed: u64) -> Vec<Vec<f64>> {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
-        let n = self.system.n();
         (0..count)
-            .map(|_| {
-                (0..n)
-                    .map(|i| {
-                        let (lo, hi) = (self.initial.lower[i], self.initial.upper[i]);
-                        if lo < hi {
-                            rng.random_range(lo..hi)
-                        } else {
-                            lo
-                        }
-                    })
-                    .collect()
+            .map(|_| self.sample_initial_state(&mut rng))
+            .collect()
+    }
+
+    /// One state drawn uniformly from `X0` (a pinned coordinate keeps its value).
+    pub fn sample_initial_state(&self, rng: &mut Xoshiro256PlusPlus) -> Vec<f64> {
+        (0..self.system.n())
+            .map(|i| {
+                let (lo, hi) = (self.initial.lower[i], self.initial.upper[i]);
+                if lo < hi {
+                    rng.random_range(lo..hi)
+                } else {
+                    lo
+                }
             })
             .collect()
     }
