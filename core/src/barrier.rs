@@ -20,13 +20,15 @@
 //! ```
 //!
 //! These come from first and second derivatives of `h` and the Jacobian of `f`:
-//! closed form for the built-in shapes and systems (the fast path), or from
-//! `num-dual` (the general path); tests hold the two equal, and equal to the
-//! formulas the paper prints.
+//! closed form for the built-in shapes and systems, differentiated symbolically at
+//! load for those written in the scenario file ([`crate::symbolic`]), and from
+//! `num-dual` as the reference; tests hold them equal, and equal to the formulas the
+//! paper prints.
 
 use crate::error::{Error, Result};
 use crate::expr::Program;
 use crate::limits::*;
+use crate::symbolic::{Graph, SymbolicError, Tape};
 use crate::system::{BoxSet, System, SystemAt};
 use num_dual::DualNum;
 
@@ -70,8 +72,37 @@ pub enum Shape {
     /// `h = normal . x - offset`: one side of a hyperplane.
     HalfSpace { normal: Vec<f64>, offset: f64 },
     /// `h = program(x) - margin`: written in the scenario file, over the states
-    /// (`margin` is 0 there; DAgger's more cautious teacher raises it).
-    Expr { program: Program, margin: f64 },
+    /// (`margin` is 0 there; DAgger's more cautious teacher raises it). `derivatives`
+    /// is made from `program` by [`Shape::expr`].
+    Expr {
+        program: Program,
+        derivatives: Tape,
+        margin: f64,
+    },
+}
+
+impl Shape {
+    /// A barrier written as an expression over `n` states, its gradient and Hessian
+    /// differentiated symbolically once, here, into one tape (see [`crate::symbolic`]).
+    pub fn expr(program: Program, n: usize) -> std::result::Result<Shape, SymbolicError> {
+        let mut graph = Graph::new();
+        let h = graph.add_program(&program);
+        let mut outputs = vec![h];
+        let grad = (0..n)
+            .map(|i| graph.derivative(h, i))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        outputs.extend(&grad);
+        for k in 0..n {
+            for l in k..n {
+                outputs.push(graph.derivative(grad[k], l)?);
+            }
+        }
+        Ok(Shape::Expr {
+            derivatives: graph.tape(&outputs)?,
+            program,
+            margin: 0.0,
+        })
+    }
 }
 
 /// A barrier of relative degree 1 or 2 with gains `k_i` of `alpha_i(y) = k_i y`.
@@ -115,7 +146,9 @@ impl Barrier {
                 }
                 acc
             }
-            Shape::Expr { program, margin } => program.eval(x) - *margin,
+            Shape::Expr {
+                program, margin, ..
+            } => program.eval(x) - *margin,
         }
     }
 
@@ -148,26 +181,25 @@ impl Barrier {
                     b.grad[i] = *a;
                 }
             }
-            // Hyper-dual numbers, one pass per pair `k <= l`: `h`, `dh/dx_k`, `dh/dx_l`
-            // and `d2h/dx_k dx_l` at once, with no allocation (the real-time path of a
-            // barrier written in the file). Tests hold it equal to `at_autodiff`.
-            Shape::Expr { program, margin } => {
-                use num_dual::HyperDual64;
+            // One pass over the symbolically differentiated tape: `h`, then the
+            // gradient, then the upper triangle of the Hessian row by row. Tests hold
+            // it equal to `at_autodiff`.
+            Shape::Expr {
+                derivatives,
+                margin,
+                ..
+            } => {
                 let n = x.len();
-                let mut seeded = [HyperDual64::from(0.0); MAX_STATES];
+                let mut out = [0.0; 1 + MAX_STATES + MAX_STATES * (MAX_STATES + 1) / 2];
+                derivatives.eval(x, &mut out);
+                b.h = out[0] - margin;
+                b.grad[..n].copy_from_slice(&out[1..=n]);
+                let mut at = 1 + n;
                 for k in 0..n {
                     for l in k..n {
-                        for (s, xi) in seeded.iter_mut().zip(x) {
-                            *s = HyperDual64::from(*xi);
-                        }
-                        seeded[k].eps1 = 1.0;
-                        seeded[l].eps2 = 1.0;
-                        let v = program.eval(&seeded[..n]);
-                        b.h = v.re - margin;
-                        b.grad[k] = v.eps1;
-                        b.grad[l] = v.eps2;
-                        b.hess[k][l] = v.eps1eps2;
-                        b.hess[l][k] = v.eps1eps2;
+                        b.hess[k][l] = out[at];
+                        b.hess[l][k] = out[at];
+                        at += 1;
                     }
                 }
             }

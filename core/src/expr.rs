@@ -207,7 +207,7 @@ impl Program {
     }
 }
 
-fn call1<D: DualNum<Primitive = f64>>(f: Func1, a: &D) -> D {
+pub(crate) fn call1<D: DualNum<Primitive = f64>>(f: Func1, a: &D) -> D {
     match f {
         Func1::Sin => a.sin(),
         Func1::Cos => a.cos(),
@@ -237,7 +237,7 @@ fn call1<D: DualNum<Primitive = f64>>(f: Func1, a: &D) -> D {
     }
 }
 
-fn call2<D: DualNum<Primitive = f64>>(f: Func2, a: &D, b: D) -> D {
+pub(crate) fn call2<D: DualNum<Primitive = f64>>(f: Func2, a: &D, b: D) -> D {
     match f {
         Func2::Atan2 => a.atan2(b),
         Func2::Min => {

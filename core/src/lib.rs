@@ -27,6 +27,7 @@ pub mod qp;
 pub mod reference;
 pub mod scenario;
 pub mod simulate;
+pub mod symbolic;
 pub mod system;
 
 pub use error::{Error, Result};

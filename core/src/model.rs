@@ -124,7 +124,9 @@ impl Model {
                     }
                     num(&mut words, *offset);
                 }
-                Shape::Expr { program, margin } => {
+                Shape::Expr {
+                    program, margin, ..
+                } => {
                     int(&mut words, 3);
                     program.canonical_words(&mut words);
                     num(&mut words, *margin);

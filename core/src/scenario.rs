@@ -913,12 +913,10 @@ fn expr_system(spec: &ExprSystemSpec) -> Result<(Dynamics, ExprNames)> {
             )?);
         }
     }
-    let dynamics = Dynamics::Expr(crate::system::ExprDynamics {
-        states: spec.states.clone(),
-        inputs: spec.inputs.clone(),
-        f,
-        g,
-    });
+    let dynamics = Dynamics::Expr(
+        crate::system::ExprDynamics::new(spec.states.clone(), spec.inputs.clone(), f, g)
+            .map_err(|e| Error::invalid("system.f", e.to_string()))?,
+    );
     Ok((dynamics, names))
 }
 
@@ -1017,10 +1015,8 @@ fn barrier(i: usize, spec: &BarrierSpec, n: usize, exprs: &ExprNames) -> Result<
             class_k,
         }) => {
             let program = exprs.compile(&key("h"), h, Smoothness::Differentiable)?;
-            let shape = Shape::Expr {
-                program,
-                margin: 0.0,
-            };
+            let shape = Shape::expr(program, n)
+                .map_err(|e| Error::invalid(key("h"), e.to_string()))?;
             (name, shape, *relative_degree, class_k)
         }
     };
@@ -1172,7 +1168,9 @@ fn min_h_over_box(b: &Barrier, bx: &BoxSet) -> f64 {
         }
         // Not exact for an expression: the smallest `h` at the box's corners and at
         // 4096 states drawn in it.
-        Shape::Expr { program, margin } => {
+        Shape::Expr {
+            program, margin, ..
+        } => {
             let n = bx.dim;
             let mut rng = Xoshiro256PlusPlus::seed_from_u64(0xb0c5);
             let corners = (0..1usize << n.min(10)).map(|mask| {

@@ -3,11 +3,13 @@
 //!
 //! `f` and `g` are written once, generic over the scalar, so that the Lie
 //! derivatives of [`crate::barrier`] can come from automatic differentiation
-//! (`num-dual`); the hand-derived Jacobian of `f` is the fast path, held equal to
-//! the autodiff one by tests.
+//! (`num-dual`); the hand-derived Jacobian of `f` (built-in systems) and the one
+//! differentiated symbolically at load (systems in the file) are the fast paths,
+//! held equal to the autodiff one by tests.
 
 use crate::expr::Program;
 use crate::limits::*;
+use crate::symbolic::{Graph, NodeId, SymbolicError, Tape};
 use num_dual::DualNum;
 
 /// An axis-aligned box `[lower, upper]` of dimension `dim`.
@@ -63,7 +65,8 @@ pub enum Dynamics {
 }
 
 /// A system written in the scenario file: `f_i(x)` and `g_ij(x)` as programs over
-/// the states; every derivative comes from automatic differentiation.
+/// the states. `df/dx` is differentiated symbolically at load, and `f`, `df/dx` and
+/// `g` are computed together by one tape ([`crate::symbolic`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExprDynamics {
     pub states: Vec<String>,
@@ -72,6 +75,37 @@ pub struct ExprDynamics {
     pub f: Vec<Program>,
     /// `g[i * m + j]`, row-major `n x m`.
     pub g: Vec<Program>,
+    /// Outputs `f` (n), then `df/dx` row-major (n x n), then `g` row-major (n x m).
+    at: Tape,
+}
+
+impl ExprDynamics {
+    pub fn new(
+        states: Vec<String>,
+        inputs: Vec<String>,
+        f: Vec<Program>,
+        g: Vec<Program>,
+    ) -> std::result::Result<Self, SymbolicError> {
+        let n = states.len();
+        let mut graph = Graph::new();
+        let f_nodes: Vec<NodeId> = f.iter().map(|p| graph.add_program(p)).collect();
+        let mut outputs = f_nodes.clone();
+        for fi in &f_nodes {
+            for k in 0..n {
+                outputs.push(graph.derivative(*fi, k)?);
+            }
+        }
+        for p in &g {
+            outputs.push(graph.add_program(p));
+        }
+        Ok(ExprDynamics {
+            at: graph.tape(&outputs)?,
+            states,
+            inputs,
+            f,
+            g,
+        })
+    }
 }
 
 impl Dynamics {
@@ -145,21 +179,13 @@ impl Dynamics {
                 jf[0][..2].copy_from_slice(&[0.0, 1.0]);
                 jf[1][..2].copy_from_slice(&[0.0, 0.0]);
             }
-            // No hand-derived Jacobian: forward-mode autodiff, one state at a time
-            // (allocation-free: `Dual64` is a pair of numbers).
+            // Differentiated symbolically at load.
             Dynamics::Expr(e) => {
-                use num_dual::Dual64;
                 let n = e.states.len();
-                let mut seeded = [Dual64::from(0.0); MAX_STATES];
-                for (s, xi) in seeded.iter_mut().zip(x) {
-                    *s = Dual64::from(*xi);
-                }
-                for k in 0..n {
-                    seeded[k].eps = 1.0;
-                    for (i, p) in e.f.iter().enumerate() {
-                        jf[i][k] = p.eval(&seeded[..n]).eps;
-                    }
-                    seeded[k].eps = 0.0;
+                let mut at = SystemAt::zero();
+                e.fill(x, &mut at);
+                for i in 0..n {
+                    jf[i][..n].copy_from_slice(&at.jf[i][..n]);
                 }
             }
         }
@@ -214,6 +240,31 @@ pub struct SystemAt {
     pub g: [[f64; MAX_INPUTS]; MAX_STATES],
 }
 
+impl SystemAt {
+    fn zero() -> Self {
+        SystemAt {
+            f: [0.0; MAX_STATES],
+            jf: [[0.0; MAX_STATES]; MAX_STATES],
+            g: [[0.0; MAX_INPUTS]; MAX_STATES],
+        }
+    }
+}
+
+impl ExprDynamics {
+    /// `f`, `df/dx` and `g` at `x`, by one pass over the tape.
+    fn fill(&self, x: &[f64], at: &mut SystemAt) {
+        let (n, m) = (self.states.len(), self.inputs.len());
+        let mut out = [0.0; MAX_STATES * (1 + MAX_STATES + MAX_INPUTS)];
+        self.at.eval(x, &mut out);
+        at.f[..n].copy_from_slice(&out[..n]);
+        for i in 0..n {
+            at.jf[i][..n].copy_from_slice(&out[n + i * n..n + (i + 1) * n]);
+            let g = n + n * n + i * m;
+            at.g[i][..m].copy_from_slice(&out[g..g + m]);
+        }
+    }
+}
+
 impl System {
     pub fn n(&self) -> usize {
         self.dynamics.state_dim()
@@ -228,11 +279,7 @@ impl System {
     /// `f(x)`, `df/dx(x)` and `g(x)` by the hand-derived fast path.
     pub fn at(&self, x: &[f64]) -> SystemAt {
         let (n, m) = (self.n(), self.m());
-        let mut at = SystemAt {
-            f: [0.0; MAX_STATES],
-            jf: [[0.0; MAX_STATES]; MAX_STATES],
-            g: [[0.0; MAX_INPUTS]; MAX_STATES],
-        };
+        let mut at = SystemAt::zero();
         if let Dynamics::Unicycle { speed } = self.dynamics {
             // One sin_cos for f and df/dx.
             let (s, c) = x[2].sin_cos();
@@ -241,6 +288,10 @@ impl System {
             at.jf[0][2] = -speed * s;
             at.jf[1][2] = speed * c;
             at.g[2][0] = 1.0;
+            return at;
+        }
+        if let Dynamics::Expr(e) = &self.dynamics {
+            e.fill(x, &mut at);
             return at;
         }
         self.dynamics.drift(x, &mut at.f[..n]);

@@ -252,10 +252,7 @@ fn expression_barrier_derivatives_equal_the_autodiff_hessian() {
     let program = Program::compile(text, &names, Smoothness::Differentiable).unwrap();
     let b = Barrier {
         name: "cross".into(),
-        shape: Shape::Expr {
-            program,
-            margin: 0.0,
-        },
+        shape: Shape::expr(program, 4).unwrap(),
         relative_degree: 2,
         gains: [1.0, 1.0],
     };
