@@ -32,14 +32,11 @@ pub fn eval(scenario: &Arc<Model>, x: &[f64], w: Option<&[f64]>) -> anyhow::Resu
     let mut expert = ExpertPolicy::new(scenario.clone(), PolicyKind::Qp)?;
     let mut u = [0.0; MAX_INPUTS];
     let control = expert.control(x, &mut u[..m]);
-    let at = sys.at(x);
-    let barriers: Vec<Value> = scenario
-        .barriers
-        .iter()
-        .map(|b| {
-            let row = b.row(sys, &at, x);
-            let (w_opt, p_opt) = row.worst_case(&sys.w_box);
-            json!({
+    let mut barriers: Vec<Value> = Vec::new();
+    scenario.for_each_row(x, |i, row| {
+        let b = &scenario.barriers[i];
+        let (w_opt, p_opt) = row.worst_case(&sys.w_box);
+        barriers.push(json!({
                 "name": b.name,
                 "relative_degree": b.relative_degree,
                 "h": row.h,
@@ -49,9 +46,8 @@ pub fn eval(scenario: &Arc<Model>, x: &[f64], w: Option<&[f64]>) -> anyhow::Resu
                 "p_at_w": row.p(&w_at[..l]),
                 "w_opt": &w_opt[..l],
                 "p_opt": p_opt,
-            })
-        })
-        .collect();
+        }));
+    });
     Ok(json!({
         "state": x,
         "u_ref": &u_ref[..m],

@@ -28,8 +28,8 @@
 use crate::error::{Error, Result};
 use crate::expr::Program;
 use crate::limits::*;
-use crate::symbolic::{Graph, SymbolicError, Tape};
-use crate::system::{BoxSet, System, SystemAt};
+use crate::symbolic::{Graph, NodeId, SymbolicError, Tape};
+use crate::system::{BoxSet, ExprDynamics, System, SystemAt};
 use num_dual::DualNum;
 
 /// One linear constraint `a . u >= b`.
@@ -523,6 +523,244 @@ impl RobustRow {
     /// `w_opt = argmin_{w in W} P(x, w)` and `P(x, w_opt)`, exactly.
     pub fn worst_case(&self, w_box: &BoxSet) -> ([f64; MAX_DISTURBANCES], f64) {
         minimize_box_quadratic(&self.p_lin, &self.p_quad, w_box)
+    }
+}
+
+/// Every barrier's robust row as one tape over the state: the psi series of a system
+/// written in the file, differentiated symbolically at load ([`crate::symbolic`]).
+/// With `L_v s = grad s . v`, for relative degree 2 (the module docs' formulas):
+///
+/// ```text
+/// a_j = L_{g_j} Lf h + k1 L_{g_j} h,   Psi = Lf^2 h + (k1 + k2) Lf h + k1 k2 h
+/// c_k = L_{M_k} Lf h + Lf L_{M_k} h + (k1 + k2) L_{M_k} h,   Q_kq = L_{M_q} L_{M_k} h
+/// ```
+///
+/// and the coupling `L_{g_j} L_{M_k} h`; for relative degree 1, `a = Lg h`,
+/// `Psi = Lf h + k1 h`, `c = LM h`. Shared subexpressions (`sin theta`, `x1 - 4`) are
+/// computed once for all barriers. Tests hold it equal to [`RobustRow::new`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct RowsTape {
+    tape: Tape,
+    m: usize,
+    l: usize,
+}
+
+impl RowsTape {
+    /// Outputs per barrier: `h`, `Lf h`, `LM h` (l), `Lg h` (m), `a` (m), `Psi`, `c` (l),
+    /// `Q` (l x l), the coupling (m x l).
+    fn per_barrier(m: usize, l: usize) -> usize {
+        3 + 2 * l + 2 * m + l * l + m * l
+    }
+
+    pub fn new(
+        dynamics: &ExprDynamics,
+        disturbance_matrix: &[[f64; MAX_DISTURBANCES]; MAX_STATES],
+        l: usize,
+        barriers: &[Barrier],
+    ) -> std::result::Result<Self, SymbolicError> {
+        let (n, m) = (dynamics.states.len(), dynamics.inputs.len());
+        let mut g = Graph::new();
+        let f: Vec<NodeId> = dynamics.f.iter().map(|p| g.add_program(p)).collect();
+        let gain: Vec<Vec<NodeId>> = (0..m)
+            .map(|j| {
+                (0..n)
+                    .map(|i| g.add_program(&dynamics.g[i * m + j]))
+                    .collect()
+            })
+            .collect();
+        let channel: Vec<Vec<NodeId>> = (0..l)
+            .map(|k| {
+                (0..n)
+                    .map(|i| g.constant(disturbance_matrix[i][k]))
+                    .collect()
+            })
+            .collect();
+        let lie = |g: &mut Graph,
+                   s: NodeId,
+                   v: &[NodeId]|
+         -> std::result::Result<NodeId, SymbolicError> {
+            let mut acc = g.constant(0.0);
+            for (i, vi) in v.iter().enumerate() {
+                let d = g.derivative(s, i)?;
+                let t = g.mul(d, *vi);
+                acc = g.add(acc, t);
+            }
+            Ok(acc)
+        };
+        let mut outputs = Vec::new();
+        for b in barriers {
+            let h = shape_node(&mut g, &b.shape, n);
+            let (k1, k2) = (g.constant(b.gains[0]), g.constant(b.gains[1]));
+            let lf_h = lie(&mut g, h, &f)?;
+            let lm_h = channel
+                .iter()
+                .map(|c| lie(&mut g, h, c))
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            let lg_h = gain
+                .iter()
+                .map(|c| lie(&mut g, h, c))
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            let zero = g.constant(0.0);
+            let (mut a, psi_x, mut c, mut q, mut coupling);
+            if b.relative_degree == 1 {
+                a = lg_h.clone();
+                let k1h = g.mul(k1, h);
+                psi_x = g.add(lf_h, k1h);
+                c = lm_h.clone();
+                q = vec![zero; l * l];
+                coupling = vec![zero; m * l];
+            } else {
+                let (k12, k1k2) = (g.add(k1, k2), g.mul(k1, k2));
+                a = Vec::with_capacity(m);
+                for (gj, lg_hj) in gain.iter().zip(&lg_h) {
+                    let t = lie(&mut g, lf_h, gj)?;
+                    let k = g.mul(k1, *lg_hj);
+                    a.push(g.add(t, k));
+                }
+                let lf2_h = lie(&mut g, lf_h, &f)?;
+                let (t1, t2) = (g.mul(k12, lf_h), g.mul(k1k2, h));
+                let s = g.add(lf2_h, t1);
+                psi_x = g.add(s, t2);
+                c = Vec::with_capacity(l);
+                q = Vec::with_capacity(l * l);
+                coupling = Vec::with_capacity(m * l);
+                for (ck, lm_hk) in channel.iter().zip(&lm_h) {
+                    let t1 = lie(&mut g, lf_h, ck)?;
+                    let t2 = lie(&mut g, *lm_hk, &f)?;
+                    let t3 = g.mul(k12, *lm_hk);
+                    let s = g.add(t1, t2);
+                    c.push(g.add(s, t3));
+                    for cq in &channel {
+                        q.push(lie(&mut g, *lm_hk, cq)?);
+                    }
+                }
+                for gj in &gain {
+                    for lm_hk in &lm_h {
+                        coupling.push(lie(&mut g, *lm_hk, gj)?);
+                    }
+                }
+            }
+            outputs.extend([h, lf_h]);
+            outputs.extend(&lm_h);
+            outputs.extend(&lg_h);
+            outputs.append(&mut a);
+            outputs.push(psi_x);
+            outputs.append(&mut c);
+            outputs.append(&mut q);
+            outputs.append(&mut coupling);
+        }
+        debug_assert_eq!(outputs.len(), barriers.len() * Self::per_barrier(m, l));
+        Ok(RowsTape {
+            tape: g.tape(&outputs)?,
+            m,
+            l,
+        })
+    }
+
+    /// Instructions in the tape.
+    pub fn len(&self) -> usize {
+        self.tape.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tape.is_empty()
+    }
+
+    /// Hands `visit` the row of every barrier at `x`, in order.
+    pub fn rows(&self, barriers: &[Barrier], x: &[f64], mut visit: impl FnMut(usize, &RobustRow)) {
+        let (m, l) = (self.m, self.l);
+        let per = Self::per_barrier(m, l);
+        self.tape.with_outputs(x, |out| {
+            for (i, b) in barriers.iter().enumerate() {
+                let mut at = i * per;
+                let mut next = || {
+                    at += 1;
+                    out.get(at - 1)
+                };
+                let mut row = RobustRow {
+                    relative_degree: b.relative_degree,
+                    gains: b.gains,
+                    m,
+                    l,
+                    h: next(),
+                    lf_h: next(),
+                    lm_h: [0.0; MAX_DISTURBANCES],
+                    lg_h: [0.0; MAX_INPUTS],
+                    lg_lf_h: [0.0; MAX_INPUTS],
+                    psi_x: 0.0,
+                    p_lin: [0.0; MAX_DISTURBANCES],
+                    p_quad: [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+                    coupling: 0.0,
+                };
+                row.lm_h[..l].iter_mut().for_each(|v| *v = next());
+                row.lg_h[..m].iter_mut().for_each(|v| *v = next());
+                row.lg_lf_h[..m].iter_mut().for_each(|v| *v = next());
+                row.psi_x = next();
+                row.p_lin[..l].iter_mut().for_each(|v| *v = next());
+                for k in 0..l {
+                    row.p_quad[k][..l].iter_mut().for_each(|v| *v = next());
+                }
+                for _ in 0..m * l {
+                    row.coupling = row.coupling.max(next().abs());
+                }
+                visit(i, &row);
+            }
+        })
+    }
+
+    /// The rows as constraints `a . u >= b` (see [`Barrier::constraint`]), into `set`.
+    pub fn constraints(
+        &self,
+        barriers: &[Barrier],
+        x: &[f64],
+        w_box: &BoxSet,
+        robust: bool,
+        set: &mut RowSet,
+    ) {
+        set.len = barriers.len();
+        self.rows(barriers, x, |i, row| {
+            let p = if robust { row.worst_case(w_box).1 } else { 0.0 };
+            set.rows[i] = Constraint {
+                a: row.lg_lf_h,
+                b: -row.psi_x - p,
+            };
+        });
+    }
+}
+
+/// `h` of a shape as a node of `g`.
+fn shape_node(g: &mut Graph, shape: &Shape, n: usize) -> NodeId {
+    match shape {
+        Shape::Circle {
+            states,
+            center,
+            radius_sq,
+        } => {
+            let mut acc = g.constant(-radius_sq);
+            for (s, c) in states.iter().zip(center) {
+                let (x, c) = (g.var(*s), g.constant(*c));
+                let d = g.sub(x, c);
+                let d2 = g.powi(d, 2);
+                acc = g.add(acc, d2);
+            }
+            acc
+        }
+        Shape::HalfSpace { normal, offset } => {
+            let mut acc = g.constant(-offset);
+            for (i, a) in normal.iter().enumerate().take(n) {
+                let (x, a) = (g.var(i), g.constant(*a));
+                let t = g.mul(a, x);
+                acc = g.add(acc, t);
+            }
+            acc
+        }
+        Shape::Expr {
+            program, margin, ..
+        } => {
+            let p = g.add_program(program);
+            let m = g.constant(*margin);
+            g.sub(p, m)
+        }
     }
 }
 

@@ -8,10 +8,11 @@
 //! [`Model::canonical_bytes`] for exactly which numbers, in which order); a weights
 //! file carries it, so that a network is never run on a model it was not trained for.
 
-use crate::barrier::{Barrier, Constraint, RowSet, Shape};
+use crate::barrier::{Barrier, Constraint, RobustRow, RowSet, RowsTape, Shape};
 use crate::error::{Error, Result};
 use crate::limits::*;
 use crate::reference::Reference;
+use crate::symbolic::SymbolicError;
 use crate::system::{BoxSet, Dynamics, System};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -50,6 +51,9 @@ pub struct Model {
     pub dt: f64,
     /// FNV-1a of [`Model::canonical_bytes`].
     pub hash: u64,
+    /// Every row in one tape when the system is written in the file (see
+    /// [`Model::compile_rows`]); the built-in systems use their closed forms.
+    pub(crate) rows_tape: Option<RowsTape>,
 }
 
 impl Model {
@@ -215,11 +219,15 @@ impl Model {
     /// worst `w`) or nominal (`w = 0`, the standard HOCBF).
     pub fn rows(&self, x: &[f64], robust: bool) -> RowSet {
         let sys = &self.system;
-        let at = sys.at(x);
         let mut set = RowSet {
             len: self.barriers.len(),
             rows: [Constraint::default(); MAX_BARRIERS],
         };
+        if let Some(tape) = &self.rows_tape {
+            tape.constraints(&self.barriers, x, &sys.w_box, robust, &mut set);
+            return set;
+        }
+        let at = sys.at(x);
         for (c, barrier) in set.rows.iter_mut().zip(&self.barriers) {
             *c = barrier.constraint(sys, &at, x, robust);
         }
@@ -245,31 +253,58 @@ impl Model {
     /// It does not plan: it pushes whichever row is lowest now, not the trajectory
     /// towards the barrier that is easiest to reach later.
     pub fn worst_disturbance(&self, x: &[f64], u: &[f64]) -> [f64; MAX_DISTURBANCES] {
-        let at = self.system.at(x);
         let mut best = (f64::INFINITY, [0.0; MAX_DISTURBANCES]);
-        for b in &self.barriers {
-            let row = b.row(&self.system, &at, x);
+        self.for_each_row(x, |_, row| {
             let (w, p) = row.worst_case(&self.system.w_box);
             let psi = row.psi_m(u, &[0.0; MAX_DISTURBANCES]) + p;
             if psi < best.0 {
                 best = (psi, w);
             }
-        }
+        });
         best.1
+    }
+
+    /// Hands `visit` each barrier's robust row at `x`, in order: by the rows tape
+    /// when there is one, else by each barrier's fast path.
+    pub fn for_each_row(&self, x: &[f64], mut visit: impl FnMut(usize, &RobustRow)) {
+        if let Some(tape) = &self.rows_tape {
+            return tape.rows(&self.barriers, x, visit);
+        }
+        let at = self.system.at(x);
+        for (i, b) in self.barriers.iter().enumerate() {
+            visit(i, &b.row(&self.system, &at, x));
+        }
+    }
+
+    /// Instructions in the rows tape, if the model has one.
+    pub fn rows_tape_len(&self) -> Option<usize> {
+        self.rows_tape.as_ref().map(|t| t.len())
+    }
+
+    /// Builds the rows tape for a system written in the file (after any change to
+    /// the barriers); refuses derivatives that do not fit a tape.
+    pub fn compile_rows(&mut self) -> std::result::Result<(), SymbolicError> {
+        self.rows_tape = match &self.system.dynamics {
+            Dynamics::Expr(e) => Some(RowsTape::new(
+                e,
+                &self.system.disturbance_matrix,
+                self.system.l(),
+                &self.barriers,
+            )?),
+            _ => None,
+        };
+        Ok(())
     }
 
     /// The smallest [`crate::barrier::RobustRow::safe_set_margin`] over the barriers:
     /// `>= 0` iff the robust HOCBF guarantees safety from `x` (the paper asks `X0` to
     /// lie in this set).
     pub fn safe_set_margin(&self, x: &[f64]) -> f64 {
-        let at = self.system.at(x);
-        self.barriers
-            .iter()
-            .map(|b| {
-                b.row(&self.system, &at, x)
-                    .safe_set_margin(&self.system.w_box)
-            })
-            .fold(f64::INFINITY, f64::min)
+        let mut margin = f64::INFINITY;
+        self.for_each_row(x, |_, row| {
+            margin = margin.min(row.safe_set_margin(&self.system.w_box));
+        });
+        margin
     }
 
     /// `count` initial states drawn uniformly from `X0` with `seed`.
@@ -306,6 +341,9 @@ impl Model {
                     Shape::HalfSpace { .. } => {}
                 }
             }
+            model
+                .compile_rows()
+                .expect("the margin adds a constant to h: the tape has the same size");
         }
         model
     }

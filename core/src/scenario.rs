@@ -762,8 +762,12 @@ impl Scenario {
             initial,
             dt,
             hash: 0,
+            rows_tape: None,
         };
         model.hash = model.compute_hash();
+        model
+            .compile_rows()
+            .map_err(|e| Error::invalid("barrier", format!("the robust rows: {e}")))?;
         if let Err(e) = crate::nn::FeatureMap::configured(&model, run.nn.features.as_deref()) {
             let (key, message) = match e {
                 Error::Argument { what, message } => (format!("nn.{what}"), message),
@@ -1015,8 +1019,8 @@ fn barrier(i: usize, spec: &BarrierSpec, n: usize, exprs: &ExprNames) -> Result<
             class_k,
         }) => {
             let program = exprs.compile(&key("h"), h, Smoothness::Differentiable)?;
-            let shape = Shape::expr(program, n)
-                .map_err(|e| Error::invalid(key("h"), e.to_string()))?;
+            let shape =
+                Shape::expr(program, n).map_err(|e| Error::invalid(key("h"), e.to_string()))?;
             (name, shape, *relative_degree, class_k)
         }
     };

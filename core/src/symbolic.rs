@@ -12,7 +12,6 @@
 //! enclosure type evaluates the same derivatives over a box of states.
 
 use crate::expr::{Func1, Func2, Op, Program};
-use smallvec::SmallVec;
 use std::collections::HashMap;
 use std::fmt;
 
@@ -143,8 +142,8 @@ impl Graph {
     pub fn add(&mut self, a: NodeId, b: NodeId) -> NodeId {
         match (self.constant_of(a), self.constant_of(b)) {
             (Some(x), Some(y)) => self.constant(x + y),
-            (Some(x), _) if x == 0.0 => b,
-            (_, Some(y)) if y == 0.0 => a,
+            (Some(0.0), _) => b,
+            (_, Some(0.0)) => a,
             _ => {
                 if let Node::Neg(nb) = self.node(b) {
                     return self.sub(a, nb);
@@ -158,8 +157,8 @@ impl Graph {
     pub fn sub(&mut self, a: NodeId, b: NodeId) -> NodeId {
         match (self.constant_of(a), self.constant_of(b)) {
             (Some(x), Some(y)) => self.constant(x - y),
-            (Some(x), _) if x == 0.0 => self.neg(b),
-            (_, Some(y)) if y == 0.0 => a,
+            (Some(0.0), _) => self.neg(b),
+            (_, Some(0.0)) => a,
             _ if a == b => self.constant(0.0),
             _ => self.intern(Node::Sub(a, b)),
         }
@@ -170,11 +169,11 @@ impl Graph {
         // that does not depend on a variable is zero, which is what the chain rule means.
         match (self.constant_of(a), self.constant_of(b)) {
             (Some(x), Some(y)) => self.constant(x * y),
-            (Some(x), _) | (_, Some(x)) if x == 0.0 => self.constant(0.0),
-            (Some(x), _) if x == 1.0 => b,
-            (_, Some(y)) if y == 1.0 => a,
-            (Some(x), _) if x == -1.0 => self.neg(b),
-            (_, Some(y)) if y == -1.0 => self.neg(a),
+            (Some(0.0), _) | (_, Some(0.0)) => self.constant(0.0),
+            (Some(1.0), _) => b,
+            (_, Some(1.0)) => a,
+            (Some(-1.0), _) => self.neg(b),
+            (_, Some(-1.0)) => self.neg(a),
             _ => {
                 if a == b {
                     return self.powi(a, 2);
@@ -187,8 +186,8 @@ impl Graph {
     pub fn div(&mut self, a: NodeId, b: NodeId) -> NodeId {
         match (self.constant_of(a), self.constant_of(b)) {
             (Some(x), Some(y)) => self.constant(x / y),
-            (Some(x), _) if x == 0.0 => self.constant(0.0),
-            (_, Some(y)) if y == 1.0 => a,
+            (Some(0.0), _) => self.constant(0.0),
+            (_, Some(1.0)) => a,
             _ => self.intern(Node::Div(a, b)),
         }
     }
@@ -530,14 +529,40 @@ impl Tape {
     }
 
     /// Writes the outputs at `vars` into `out` (in the order given to [`Graph::tape`]).
-    /// Allocation-free: the registers live in a fixed-size array on the stack.
     pub fn eval<S: Scalar>(&self, vars: &[S], out: &mut [S]) {
-        // Uninitialized until written, and never on the heap (`Graph::tape` refuses
-        // tapes longer than MAX_TAPE): no per-call zeroing of unused registers.
-        let mut reg: SmallVec<[S; MAX_TAPE]> = SmallVec::new();
-        for instr in &self.code {
+        self.with_outputs(vars, |outputs| {
+            for (k, o) in out.iter_mut().enumerate().take(self.outputs.len()) {
+                *o = outputs.get(k);
+            }
+        })
+    }
+
+    /// Runs the tape at `vars` and hands its outputs to `read`, without copying them
+    /// out. Allocation-free: the registers live in a fixed-size array on the stack.
+    pub fn with_outputs<S: Scalar, R>(
+        &self,
+        vars: &[S],
+        read: impl FnOnce(Outputs<'_, S>) -> R,
+    ) -> R {
+        // A register file sized to the tape, on the stack (`Graph::tape` refuses
+        // tapes longer than MAX_TAPE): small tapes zero a small array.
+        match self.code.len() {
+            0..=64 => self.run::<S, R, 64>(vars, read),
+            65..=256 => self.run::<S, R, 256>(vars, read),
+            257..=1024 => self.run::<S, R, 1024>(vars, read),
+            _ => self.run::<S, R, MAX_TAPE>(vars, read),
+        }
+    }
+
+    fn run<S: Scalar, R, const N: usize>(
+        &self,
+        vars: &[S],
+        read: impl FnOnce(Outputs<'_, S>) -> R,
+    ) -> R {
+        let mut reg = [S::constant(0.0); N];
+        for (i, instr) in self.code.iter().enumerate() {
             let r = |k: u32| reg[k as usize];
-            let value = match *instr {
+            reg[i] = match *instr {
                 Node::Const(c) => S::constant(c),
                 Node::Var(v) => vars[v as usize],
                 Node::Neg(a) => r(a).neg(),
@@ -551,11 +576,24 @@ impl Tape {
                 Node::Call1(f, a) => r(a).call1(f),
                 Node::Call2(f, a, b) => r(a).call2(f, r(b)),
             };
-            reg.push(value);
         }
-        for (o, s) in out.iter_mut().zip(&self.outputs) {
-            *o = reg[*s as usize];
-        }
+        read(Outputs {
+            registers: &reg,
+            outputs: &self.outputs,
+        })
+    }
+}
+
+/// The outputs of one run of a [`Tape`].
+pub struct Outputs<'a, S> {
+    registers: &'a [S],
+    outputs: &'a [u32],
+}
+
+impl<S: Copy> Outputs<'_, S> {
+    /// Output `k`, in the order given to [`Graph::tape`].
+    pub fn get(&self, k: usize) -> S {
+        self.registers[self.outputs[k] as usize]
     }
 }
 

@@ -51,6 +51,13 @@ fn the_expression_twin_has_the_built_in_rows() {
                 compared += 1;
             }
         }
+        // What the expert uses: the closed form against the twin's rows tape.
+        for robust in [true, false] {
+            let (rb, rt) = (built.rows(&x, robust), twin.rows(&x, robust));
+            for (cb, ct) in rb.rows().iter().zip(rt.rows()) {
+                assert!(close(cb.a[0], ct.a[0]) && close(cb.b, ct.b), "{x:?}");
+            }
+        }
         // The references agree away from the wrap's cut at +-pi.
         let (mut ub, mut ut) = ([0.0], [0.0]);
         built.reference.control(&x, &mut ub);
@@ -67,6 +74,60 @@ fn the_expression_twin_has_the_built_in_rows() {
     assert_eq!(compared, 3000 * 5 * 2);
     // Renaming nothing, rewriting everything: another model, so another hash.
     assert_ne!(built.hash, twin.hash);
+}
+
+/// Every field of the rows tape's rows against the per-barrier rows built from
+/// num-dual's derivatives, on every shipped scenario whose system is written in the
+/// file, with and without DAgger's label margin, at states in and around `X0`.
+#[test]
+fn the_rows_tape_equals_autodiff_on_every_expression_system() {
+    let configs = [
+        TWIN,
+        include_str!("../../config/unicycle_accel.toml"),
+        include_str!("../../config/acc.toml"),
+    ];
+    let near = |a: f64, b: f64| (a - b).abs() <= 1e-10 * (1.0 + a.abs().max(b.abs()));
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(44);
+    for text in configs {
+        let base = Scenario::from_toml(text).unwrap().model;
+        assert!(matches!(base.system.dynamics, Dynamics::Expr(_)));
+        for model in [(*base).clone(), base.with_label_margin(0.3)] {
+            let sys = &model.system;
+            let (m, l) = (sys.m(), sys.l());
+            for _ in 0..2000 {
+                let x: Vec<f64> = (0..sys.n())
+                    .map(|i| {
+                        let (lo, hi) = (model.initial.lower[i], model.initial.upper[i]);
+                        rng.random_range(lo - 2.0..hi + 2.0)
+                    })
+                    .collect();
+                let mut seen = 0;
+                model.for_each_row(&x, |i, fast| {
+                    let auto = model.barriers[i].row_autodiff(sys, &x);
+                    let name = &model.barriers[i].name;
+                    assert!(
+                        near(fast.h, auto.h) && near(fast.lf_h, auto.lf_h),
+                        "{name} {x:?}"
+                    );
+                    assert!(near(fast.psi_x, auto.psi_x), "{name} Psi at {x:?}");
+                    for j in 0..m {
+                        assert!(near(fast.lg_h[j], auto.lg_h[j]), "{name} {x:?}");
+                        assert!(near(fast.lg_lf_h[j], auto.lg_lf_h[j]), "{name} a at {x:?}");
+                    }
+                    for k in 0..l {
+                        assert!(near(fast.lm_h[k], auto.lm_h[k]), "{name} {x:?}");
+                        assert!(near(fast.p_lin[k], auto.p_lin[k]), "{name} c at {x:?}");
+                        for q in 0..l {
+                            assert!(near(fast.p_quad[k][q], auto.p_quad[k][q]), "{name} {x:?}");
+                        }
+                    }
+                    assert!(near(fast.coupling, auto.coupling));
+                    seen += 1;
+                });
+                assert_eq!(seen, model.barriers.len());
+            }
+        }
+    }
 }
 
 #[test]
