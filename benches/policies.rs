@@ -4,46 +4,98 @@
 //! `cargo bench --bench policies`; the NN is benched when `CBFD_WEIGHTS` names a
 //! weights file (e.g. `runs/demo-*/dagger/best.safetensors`).
 
+use cbfd_core::limits::*;
 use cbfd_core::nn::{build_policy, Mlp};
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::{Model, Scenario};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use std::sync::Arc;
 
-fn scenario() -> Arc<Model> {
-    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/water_vehicle.toml");
+fn scenario(name: &str) -> Arc<Model> {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("config/{name}.toml"));
     Scenario::from_file(&p).expect("the shipped scenario").model
 }
 
+/// Every policy on every shipped scenario, per state, rows included.
 fn policies(c: &mut Criterion) {
-    let sc = scenario();
-    let states = sc.sample_initial_states(256, 5);
     let mlp: Option<Arc<Mlp>> = std::env::var("CBFD_WEIGHTS").ok().and_then(|p| {
         let bytes = std::fs::read(p).ok()?;
         Mlp::from_safetensors(&bytes).ok().map(Arc::new)
     });
-    let mut group = c.benchmark_group("policy");
-    for kind in [
-        PolicyKind::Exact,
-        PolicyKind::Qp,
-        PolicyKind::Nn,
-        PolicyKind::Shielded,
+    for name in [
+        "water_vehicle",
+        "water_vehicle_expr",
+        "unicycle_accel",
+        "acc",
+        "robot_team",
     ] {
-        if kind.needs_weights() && mlp.is_none() {
-            continue;
+        let sc = scenario(name);
+        let states = sc.sample_initial_states(256, 5);
+        let mut group = c.benchmark_group(format!("policy/{name}"));
+        for kind in [
+            PolicyKind::Exact,
+            PolicyKind::Qp,
+            PolicyKind::Nn,
+            PolicyKind::Shielded,
+        ] {
+            // The network is benched on the scenario it was trained for.
+            let fits = mlp.as_ref().is_some_and(|m| m.check_against(&sc).is_ok());
+            if kind.needs_weights() && !fits {
+                continue;
+            }
+            let mut p = build_policy(kind, sc.clone(), mlp.clone(), 1.0, 0.0).expect("policy");
+            let (mut i, m) = (0, sc.system.m());
+            group.bench_function(BenchmarkId::from_parameter(kind), |b| {
+                b.iter(|| {
+                    let mut u = [0.0; MAX_INPUTS];
+                    i = (i + 1) % states.len();
+                    p.control(std::hint::black_box(&states[i]), &mut u[..m]);
+                    u
+                })
+            });
         }
-        let mut p = build_policy(kind, sc.clone(), mlp.clone(), 1.0, 0.0).expect("policy");
-        let mut i = 0;
-        group.bench_function(BenchmarkId::from_parameter(kind), |b| {
-            b.iter(|| {
-                let mut u = [0.0];
-                i = (i + 1) % states.len();
-                p.control(std::hint::black_box(&states[i]), &mut u);
-                u
-            })
-        });
+        group.finish();
     }
-    group.finish();
+}
+
+/// The exact solver alone for two inputs and ten rows, in the box `U` of
+/// `unicycle_accel`: 256 random problems, each strictly feasible at `u = 0`, with
+/// `u_ref` anywhere in `[-3, 3]^2`, so that zero, one or two constraints are active.
+fn exact_two_inputs_ten_rows(c: &mut Criterion) {
+    use cbfd_core::barrier::{Constraint, RowSet};
+    use cbfd_core::qp::solve_exact_inputs;
+    use cbfd_core::system::BoxSet;
+    use rand::rngs::Xoshiro256PlusPlus;
+    use rand::{RngExt, SeedableRng};
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(10);
+    let u_box = BoxSet::new(&[-4.0, -2.0], &[4.0, 2.0]);
+    let problems: Vec<([f64; 2], RowSet)> = (0..256)
+        .map(|_| {
+            let mut set = RowSet {
+                len: 10,
+                rows: [Constraint::default(); MAX_BARRIERS],
+            };
+            for row in &mut set.rows[..10] {
+                let t: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                row.a[0] = t.cos();
+                row.a[1] = t.sin();
+                row.b = -rng.random_range(0.2..2.0);
+            }
+            let u_ref = [rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0)];
+            (u_ref, set)
+        })
+        .collect();
+    let mut i = 0;
+    c.bench_function("exact_solver/m2_rows10", |b| {
+        b.iter(|| {
+            i = (i + 1) % problems.len();
+            let (u_ref, rows) = &problems[i];
+            let mut u = [0.0; 2];
+            let status =
+                solve_exact_inputs(u_ref, std::hint::black_box(rows), Some(&u_box), &mut u);
+            (status, u)
+        })
+    });
 }
 
 fn ipc_round_trip(c: &mut Criterion) {
@@ -99,5 +151,5 @@ fn ipc_round_trip(c: &mut Criterion) {
     inst.remove_domain_if_unused();
 }
 
-criterion_group!(benches, policies, ipc_round_trip);
+criterion_group!(benches, policies, exact_two_inputs_ten_rows, ipc_round_trip);
 criterion_main!(benches);

@@ -395,3 +395,42 @@ fn simulate_counts_the_steps_the_safety_filter_changed_for_every_policy() {
         assert_eq!(v["interventions"], 0, "{policy}: {v}");
     }
 }
+
+/// The water vehicle written as expressions flies the built-in's episodes, as other
+/// tools see them: `simulate --json` with every count equal and every number within
+/// 1e-9 (the rows differ by rounding only: closed form against the symbolic tape).
+#[test]
+fn the_expression_twin_prints_the_built_in_simulate_json() {
+    let run = |config: &str, disturbance: &str| -> Value {
+        let (code, out, err) = cbfd(&[
+            "simulate",
+            "--config",
+            config,
+            "--policy",
+            "exact",
+            "--disturbance",
+            disturbance,
+            "--episodes",
+            "4",
+            "--json",
+        ]);
+        assert_eq!(code, 0, "{err}");
+        serde_json::from_str(&out).unwrap()
+    };
+    for disturbance in ["random", "worst"] {
+        let built = run("config/water_vehicle.toml", disturbance);
+        let twin = run("config/water_vehicle_expr.toml", disturbance);
+        let (b, t) = (built.as_object().unwrap(), twin.as_object().unwrap());
+        assert_eq!(b.keys().collect::<Vec<_>>(), t.keys().collect::<Vec<_>>());
+        for (key, bv) in b {
+            let tv = &t[key];
+            match (bv.as_f64(), tv.as_f64()) {
+                (Some(x), Some(y)) if bv.is_f64() || tv.is_f64() => assert!(
+                    (x - y).abs() <= 1e-9 * (1.0 + x.abs()),
+                    "{disturbance} {key}: {x} vs {y}"
+                ),
+                _ => assert_eq!(bv, tv, "{disturbance} {key}"),
+            }
+        }
+    }
+}

@@ -59,8 +59,8 @@ fn simulate_writes_a_recording_with_the_scene_and_every_step() {
         "/world/vehicle/heading",
         "/world/trajectory/1",
         "/world/trajectory/2",
-        "/plots/control/u",
-        "/plots/control/u_ref",
+        "/plots/control/u/u",
+        "/plots/control/u/u_ref",
         "/plots/w",
         "/plots/h/h_min",
         "/plots/h/obstacle_3",
@@ -72,7 +72,7 @@ fn simulate_writes_a_recording_with_the_scene_and_every_step() {
             rows.keys().collect::<Vec<_>>()
         );
     }
-    assert_eq!(rows["/plots/control/u"], steps, "one u per step");
+    assert_eq!(rows["/plots/control/u/u"], steps, "one u per step");
     assert_eq!(rows["/world/vehicle"], steps);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -126,7 +126,7 @@ fn up_with_a_recorder(extra: &[&str]) {
     let (recorded, dropped) = (nums[0], nums[1]);
     assert_eq!(recorded + dropped, steps, "{line}");
     let rows = decode(&rrd);
-    assert_eq!(rows["/plots/control/u"], recorded);
+    assert_eq!(rows["/plots/control/u/u"], recorded);
     for ep in 1..=3 {
         assert!(
             rows.contains_key(&format!("/world/trajectory/{ep}")),
@@ -179,6 +179,59 @@ fn a_killed_recorder_does_not_slow_the_plant() {
     assert_eq!(v["episodes"], 40);
     assert_eq!(v["deadline_misses"], 0, "{v}");
     assert_eq!(v["controller_restarts"], 0);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+/// Four inputs, eight states, two robots and barriers written as expressions, through
+/// real processes: one control plot per input, both robots on the map, and the
+/// boundary of every barrier that reads one robot's position traced on it.
+#[test]
+fn up_on_the_robot_team_records_every_input_and_traces_its_barriers() {
+    let d = Domain::new("uprobots");
+    let dir = d.temp_dir();
+    let rrd = dir.join("robots.rrd");
+    let args = [
+        "up",
+        "--config",
+        "config/robot_team.toml",
+        "--instance",
+        &d.instance,
+        "--policy",
+        "exact",
+        "--clock",
+        "lockstep",
+        "--strict",
+        "--episodes",
+        "1",
+        "--record",
+        rrd.to_str().unwrap(),
+        "--json",
+    ];
+    let (code, out, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(180));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["collisions"], 0, "{out}");
+    let rows = decode(&rrd);
+    let keys = || format!("{:?}", rows.keys().collect::<Vec<_>>());
+    for input in ["a1x", "a1y", "a2x", "a2y"] {
+        for series in ["u", "u_ref"] {
+            let path = format!("/plots/control/{input}/{series}");
+            assert!(rows.contains_key(&path), "{path} missing: {}", keys());
+        }
+    }
+    for b in [
+        "robot1_obstacle_a",
+        "robot1_obstacle_b",
+        "robot2_obstacle_a",
+        "robot2_obstacle_b",
+    ] {
+        let path = format!("/world/barriers/{b}");
+        assert!(rows.contains_key(&path), "{path} missing: {}", keys());
+    }
+    // The pair's separation reads both robots' positions: no single plane shows it.
+    assert!(!rows.contains_key("/world/barriers/separation"));
+    assert!(rows.contains_key("/world/trajectory/1"), "{}", keys());
     let _ = std::fs::remove_dir_all(&dir);
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }

@@ -18,6 +18,15 @@ use std::time::Instant;
 /// The shipped scenarios, embedded so the demo needs no files.
 pub const WATER_VEHICLE: &str = include_str!("../../config/water_vehicle.toml");
 pub const DOUBLE_INTEGRATOR: &str = include_str!("../../config/double_integrator.toml");
+/// Systems written in the scenario file (no Rust), with several inputs.
+pub const WRITTEN_IN_THE_FILE: [(&str, &str); 3] = [
+    (
+        "unicycle_accel",
+        include_str!("../../config/unicycle_accel.toml"),
+    ),
+    ("acc", include_str!("../../config/acc.toml")),
+    ("robot_team", include_str!("../../config/robot_team.toml")),
+];
 
 pub struct DemoOptions {
     pub out_root: PathBuf,
@@ -47,11 +56,11 @@ fn tracks(
         let mut pts = Vec::new();
         let e = run_episode(sc, scenario.run.horizon, &mut p, d, x0, |r| {
             if r.step % 5 == 0 {
-                pts.push((r.x[0], r.x[1]));
+                pts.push(r.x.to_vec());
             }
         });
         out.push(Track {
-            points: pts,
+            states: pts,
             collided: e.end == EpisodeEnd::Collision,
         });
     }
@@ -171,6 +180,33 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
     report += &format!(
         "## Evaluation, {} episodes per row\n\n{}\n",
         opts.episodes,
+        simulate::table(&rows)
+    );
+
+    stage(
+        &t0,
+        "systems written in the scenario file: robust and nominal expert under the worst w",
+    );
+    let mut rows = Vec::new();
+    for (name, text) in WRITTEN_IN_THE_FILE {
+        write_atomic(&dir.join(format!("{name}.toml")), text.as_bytes())?;
+        let other = Scenario::from_toml(text)?;
+        for policy in [PolicyKind::Exact, PolicyKind::NominalQp] {
+            let mut summary = simulate::run(
+                &other,
+                policy,
+                None,
+                &DisturbanceSpec::Worst,
+                opts.episodes / 5,
+                other.run.seed,
+            )?;
+            summary.policy = format!("{name}: {}", summary.policy);
+            rows.push(summary);
+        }
+    }
+    report += &format!(
+        "## Systems written in the scenario file, {} episodes per row, worst w\n\n{}\n",
+        opts.episodes / 5,
         simulate::table(&rows)
     );
 

@@ -8,6 +8,7 @@ pub mod eval;
 pub mod evaluate;
 pub mod falsify;
 pub mod files;
+pub mod map;
 pub mod plots;
 pub mod record;
 pub mod simulate;

@@ -1,6 +1,7 @@
 //! PNG figures with plotters (fonts embedded, so no system font is needed). Each is
 //! drawn into a temporary beside the target and renamed, like every other output.
 
+use crate::map::{Map, Outline};
 use anyhow::{anyhow, Context};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -176,7 +177,8 @@ fn cdf_panel(
 
 /// One trajectory: (x1, x2) points and whether it collided.
 pub struct Track {
-    pub points: Vec<(f64, f64)>,
+    /// The states along the trajectory (projected onto each plane of the map).
+    pub states: Vec<Vec<f64>>,
     pub collided: bool,
 }
 
@@ -198,8 +200,8 @@ fn trajectories_on(
     sc: &cbfd_core::Model,
     tracks: &[Track],
 ) -> anyhow::Result<()> {
-    use cbfd_core::barrier::Shape;
-    let (xmin, xmax, ymin, ymax) = (-0.5, 10.5, -0.5, 12.0);
+    let map = Map::of(sc);
+    let [xmin, xmax, ymin, ymax] = map.bounds;
     let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 22))
         .margin(15)
@@ -207,68 +209,77 @@ fn trajectories_on(
         .y_label_area_size(45)
         .build_cartesian_2d(xmin..xmax, ymin..ymax)
         .map_err(|e| anyhow!("{e}"))?;
+    let axis = |k: usize| -> String {
+        let names: Vec<&str> = map.axis_names.iter().map(|a| a[k].as_str()).collect();
+        names.join(" / ")
+    };
     chart
         .configure_mesh()
-        .x_desc("x1")
-        .y_desc("x2")
+        .x_desc(axis(0))
+        .y_desc(axis(1))
         .draw()
         .map_err(|e| anyhow!("{e}"))?;
-    let circle = |c: (f64, f64), r: f64| -> Vec<(f64, f64)> {
-        (0..=72)
-            .map(|k| {
-                let a = k as f64 / 72.0 * std::f64::consts::TAU;
-                (c.0 + r * a.cos(), c.1 + r * a.sin())
-            })
-            .collect()
-    };
-    for b in &sc.barriers {
-        if let Shape::Circle {
-            center,
-            radius_sq,
-            states,
-        } = &b.shape
-        {
-            if states.len() == 2 {
-                let pts = circle((center[0], center[1]), radius_sq.sqrt());
-                chart
-                    .draw_series(std::iter::once(Polygon::new(
-                        pts,
-                        RGBColor(220, 60, 60).mix(0.5).filled(),
-                    )))
-                    .map_err(|e| anyhow!("{e}"))?;
+    let tuples =
+        |l: Vec<[f64; 2]>| -> Vec<(f64, f64)> { l.into_iter().map(|p| (p[0], p[1])).collect() };
+    let red = RGBColor(220, 60, 60);
+    for b in &map.boundaries {
+        match &b.outline {
+            Outline::Circle { .. } => {
+                for l in b.outline.polylines() {
+                    chart
+                        .draw_series(std::iter::once(Polygon::new(
+                            tuples(l),
+                            red.mix(0.5).filled(),
+                        )))
+                        .map_err(|e| anyhow!("{e}"))?;
+                }
+            }
+            Outline::Traced(_) => {
+                for l in b.outline.polylines() {
+                    chart
+                        .draw_series(LineSeries::new(tuples(l), red.stroke_width(2)))
+                        .map_err(|e| anyhow!("{e}"))?;
+                }
             }
         }
     }
-    if let Some(g) = &sc.goal {
-        if g.center.len() == 2 {
-            let pts = circle((g.center[0], g.center[1]), g.radius_sq.sqrt());
+    for (c, r) in &map.goals {
+        let goal = Outline::Circle {
+            center: *c,
+            radius: *r,
+        };
+        for l in goal.polylines() {
             chart
                 .draw_series(std::iter::once(Polygon::new(
-                    pts,
+                    tuples(l),
                     RGBColor(60, 170, 60).mix(0.5).filled(),
                 )))
                 .map_err(|e| anyhow!("{e}"))?;
         }
     }
-    let x0 = &sc.initial;
-    chart
-        .draw_series(std::iter::once(Rectangle::new(
-            [(x0.lower[0], x0.lower[1]), (x0.upper[0], x0.upper[1])],
-            RGBColor(60, 60, 200).stroke_width(2),
-        )))
-        .map_err(|e| anyhow!("{e}"))?;
+    for (lo, hi) in &map.initial {
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(lo[0], lo[1]), (hi[0], hi[1])],
+                RGBColor(60, 60, 200).stroke_width(2),
+            )))
+            .map_err(|e| anyhow!("{e}"))?;
+    }
     for t in tracks {
         let c = if t.collided {
             RGBColor(200, 0, 0)
         } else {
             RGBColor(30, 30, 30)
         };
-        chart
-            .draw_series(LineSeries::new(
-                t.points.iter().copied(),
-                c.mix(0.7).stroke_width(1),
-            ))
-            .map_err(|e| anyhow!("{e}"))?;
+        for plane in 0..map.planes.len() {
+            let line = t.states.iter().map(|x| {
+                let p = map.points(x)[plane];
+                (p[0], p[1])
+            });
+            chart
+                .draw_series(LineSeries::new(line, c.mix(0.7).stroke_width(1)))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
     }
     Ok(())
 }

@@ -2,8 +2,8 @@
 //! never on the real-time path) and the recorder that `simulate` and `dagger` also
 //! use directly.
 
+use crate::map::{Map, Outline};
 use anyhow::Context;
-use cbfd_core::barrier::Shape;
 use cbfd_core::limits::*;
 use cbfd_core::Model;
 use cbfd_learn::dagger::IterationReport;
@@ -49,7 +49,10 @@ pub struct StepView<'a> {
 pub struct Recorder {
     rec: RecordingStream,
     sc: Arc<Model>,
-    strips: HashMap<u64, Vec<[f32; 2]>>,
+    map: Map,
+    inputs: Vec<String>,
+    /// Per episode, the trajectory in each plane of the map.
+    strips: HashMap<u64, Vec<Vec<[f32; 2]>>>,
     last_step: HashMap<u64, u64>,
     tick: u64,
     /// Steps missing from the telemetry stream (a slow recorder loses the oldest).
@@ -101,6 +104,8 @@ impl Recorder {
         rec.set_log_time_enabled(false);
         let r = Recorder {
             rec,
+            map: Map::of(&sc),
+            inputs: sc.input_names(),
             sc,
             strips: HashMap::new(),
             last_step: HashMap::new(),
@@ -122,19 +127,25 @@ impl Recorder {
         // logged.
         self.rec
             .log_static("world", &rerun::Transform3D::from_scale([1.0, -1.0, 1.0]))?;
-        let mut centers = Vec::new();
-        let mut radii = Vec::new();
-        for b in &sc.barriers {
-            if let Shape::Circle {
-                states,
-                center,
-                radius_sq,
-            } = &b.shape
-            {
-                if states.len() == 2 {
-                    centers.push([center[0] as f32, center[1] as f32]);
-                    radii.push(radius_sq.sqrt() as f32);
+        let map = &self.map;
+        let f32s = |p: [f64; 2]| [p[0] as f32, p[1] as f32];
+        let (mut centers, mut radii) = (Vec::new(), Vec::new());
+        for b in &map.boundaries {
+            match &b.outline {
+                Outline::Circle { center, radius } => {
+                    centers.push(f32s(*center));
+                    radii.push(*radius as f32);
                 }
+                traced => self.rec.log_static(
+                    format!("world/barriers/{}", b.barrier),
+                    &rerun::LineStrips2D::new(
+                        traced
+                            .polylines()
+                            .into_iter()
+                            .map(|l| l.into_iter().map(f32s).collect::<Vec<_>>()),
+                    )
+                    .with_colors([rerun::Color::from_rgb(150, 20, 20)]),
+                )?,
             }
         }
         if !centers.is_empty() {
@@ -153,31 +164,24 @@ impl Recorder {
                 .with_colors([rerun::Color::from_rgb(150, 20, 20)]),
             )?;
         }
-        if let Some(g) = &sc.goal {
-            if g.center.len() == 2 {
-                let r = g.radius_sq.sqrt() as f32;
-                self.rec.log_static(
-                    "world/goal",
-                    &rerun::Points2D::new([[g.center[0] as f32, g.center[1] as f32]])
-                        .with_radii([r])
-                        .with_colors([rerun::Color::from_rgb(70, 180, 70)]),
-                )?;
-            }
-        }
-        let x0 = &sc.initial;
-        if sc.system.n() >= 2 {
+        if !map.goals.is_empty() {
             self.rec.log_static(
-                "world/x0",
-                &rerun::Boxes2D::from_mins_and_sizes(
-                    [[x0.lower[0] as f32, x0.lower[1] as f32]],
-                    [[
-                        (x0.upper[0] - x0.lower[0]) as f32,
-                        (x0.upper[1] - x0.lower[1]) as f32,
-                    ]],
-                )
-                .with_colors([rerun::Color::from_rgb(70, 70, 200)]),
+                "world/goal",
+                &rerun::Points2D::new(map.goals.iter().map(|(c, _)| f32s(*c)))
+                    .with_radii(map.goals.iter().map(|(_, r)| *r as f32))
+                    .with_colors([rerun::Color::from_rgb(70, 180, 70)]),
             )?;
         }
+        self.rec.log_static(
+            "world/x0",
+            &rerun::Boxes2D::from_mins_and_sizes(
+                map.initial.iter().map(|(lo, _)| f32s(*lo)),
+                map.initial
+                    .iter()
+                    .map(|(lo, hi)| [(hi[0] - lo[0]) as f32, (hi[1] - lo[1]) as f32]),
+            )
+            .with_colors([rerun::Color::from_rgb(70, 70, 200)]),
+        )?;
         for b in &sc.barriers {
             self.rec.log_static(
                 format!("plots/h/{}", b.name),
@@ -192,10 +196,17 @@ impl Recorder {
             Blueprint, BlueprintActivation, Horizontal, Spatial2DView, TextLogView, TimeSeriesView,
             Vertical,
         };
-        let plots = Vertical::new([
-            TimeSeriesView::new("control: u, expert u")
-                .with_origin("plots/control")
-                .into(),
+        // One plot per input, then the barriers, the disturbance, the latency.
+        let mut views: Vec<_> = self
+            .inputs
+            .iter()
+            .map(|name| {
+                TimeSeriesView::new(format!("control {name}: u, u_ref, expert u"))
+                    .with_origin(format!("plots/control/{name}"))
+                    .into()
+            })
+            .collect();
+        views.extend([
             TimeSeriesView::new("barriers: h_min and each h")
                 .with_origin("plots/h")
                 .into(),
@@ -207,6 +218,7 @@ impl Recorder {
                 .into(),
             TextLogView::new("events").with_origin("events").into(),
         ]);
+        let plots = Vertical::new(views);
         let bp = Blueprint::new(
             Horizontal::new([
                 Spatial2DView::new("map")
@@ -242,8 +254,19 @@ impl Recorder {
         self.last_step.insert(s.episode, s.step);
         self.tick += 1;
         self.steps += 1;
-        let (x1, x2) = (s.x[0] as f32, s.x.get(1).copied().unwrap_or(0.0) as f32);
-        self.strips.entry(s.episode).or_default().push([x1, x2]);
+        let points: Vec<[f32; 2]> = self
+            .map
+            .points(s.x)
+            .into_iter()
+            .map(|p| [p[0] as f32, p[1] as f32])
+            .collect();
+        let strips = self
+            .strips
+            .entry(s.episode)
+            .or_insert_with(|| vec![Vec::new(); points.len()]);
+        for (strip, p) in strips.iter_mut().zip(&points) {
+            strip.push(*p);
+        }
         if !s.step.is_multiple_of(self.every) && !s.deadline_miss {
             return Ok(());
         }
@@ -251,36 +274,41 @@ impl Recorder {
         rec.set_duration_secs("sim_time", s.t);
         rec.log(
             "world/vehicle",
-            &rerun::Points2D::new([[x1, x2]]).with_radii([0.08]),
+            &rerun::Points2D::new(points.clone()).with_radii([0.08]),
         )?;
         if let cbfd_core::system::Dynamics::Unicycle { .. } = self.sc.system.dynamics {
             let th = s.x[2];
             rec.log(
                 "world/vehicle/heading",
                 &rerun::Arrows2D::from_vectors([[0.4 * th.cos() as f32, 0.4 * th.sin() as f32]])
-                    .with_origins([[x1, x2]]),
+                    .with_origins([points[0]]),
             )?;
         }
         if s.step.is_multiple_of(STRIP_EVERY * self.every) {
-            if let Some(strip) = self.strips.get(&s.episode) {
+            if let Some(strips) = self.strips.get(&s.episode) {
                 rec.log(
                     format!("world/trajectory/{}", s.episode),
-                    &rerun::LineStrips2D::new([strip.clone()]),
+                    &rerun::LineStrips2D::new(strips.clone()),
                 )?;
             }
         }
         let mut u_ref = [0.0; MAX_INPUTS];
         self.sc.reference.control(s.x, &mut u_ref);
-        rec.log("plots/control/u", &rerun::Scalars::new(s.u.iter().copied()))?;
-        rec.log(
-            "plots/control/u_ref",
-            &rerun::Scalars::new(u_ref[..s.u.len()].iter().copied()),
-        )?;
-        if let Some(e) = s.expert_u {
+        for (j, name) in self.inputs.iter().enumerate() {
             rec.log(
-                "plots/control/expert_u",
-                &rerun::Scalars::new(e.iter().copied()),
+                format!("plots/control/{name}/u"),
+                &rerun::Scalars::single(s.u[j]),
             )?;
+            rec.log(
+                format!("plots/control/{name}/u_ref"),
+                &rerun::Scalars::single(u_ref[j]),
+            )?;
+            if let Some(e) = s.expert_u {
+                rec.log(
+                    format!("plots/control/{name}/expert_u"),
+                    &rerun::Scalars::single(e[j]),
+                )?;
+            }
         }
         rec.log("plots/w", &rerun::Scalars::new(s.w.iter().copied()))?;
         let (h_min, _) = self.sc.min_h(s.x);
@@ -315,10 +343,10 @@ impl Recorder {
 
     /// Logs the episode's whole trajectory and how it ended.
     pub fn episode_end(&mut self, episode: u64, how: &str) -> anyhow::Result<()> {
-        if let Some(strip) = self.strips.remove(&episode) {
+        if let Some(strips) = self.strips.remove(&episode) {
             self.rec.log(
                 format!("world/trajectory/{episode}"),
-                &rerun::LineStrips2D::new([strip]),
+                &rerun::LineStrips2D::new(strips),
             )?;
         }
         self.last_step.remove(&episode);

@@ -141,6 +141,21 @@ impl Program {
         &self.ops
     }
 
+    /// The variables the program reads, ascending.
+    pub fn variables(&self) -> Vec<usize> {
+        let mut v: Vec<usize> = self
+            .ops
+            .iter()
+            .filter_map(|o| match o {
+                Op::Var(i) => Some(*i),
+                _ => None,
+            })
+            .collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
     /// Whether the value depends on the variables at all (`"0"` does not).
     pub fn uses_variables(&self) -> bool {
         self.ops.iter().any(|o| matches!(o, Op::Var(_)))

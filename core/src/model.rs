@@ -54,6 +54,9 @@ pub struct Model {
     /// Every row in one tape when the system is written in the file (see
     /// [`Model::compile_rows`]); the built-in systems use their closed forms.
     pub(crate) rows_tape: Option<RowsTape>,
+    /// Pairs of states drawn as positions on the map (`[map] positions`; default the
+    /// first two states). For pictures only: not in the hash.
+    pub map_positions: Vec<[usize; 2]>,
 }
 
 impl Model {
@@ -63,7 +66,7 @@ impl Model {
     /// row; `W`; `U` (a presence flag, then its bounds); each barrier (kind code,
     /// its states and numbers, relative degree, gains); the reference (kind code,
     /// indices, gains, target); the goal (presence, states, centre, radius); `X0`;
-    /// `dt`. Names are left out: renaming changes no control.
+    /// `dt`. Names and the map are left out: they change no control.
     pub fn canonical_bytes(&self) -> Vec<u8> {
         let mut words: Vec<u64> = Vec::new();
         let num = |w: &mut Vec<u64>, v: f64| w.push(v.to_bits());
@@ -202,6 +205,14 @@ impl Model {
         match &self.system.dynamics {
             Dynamics::Expr(e) => e.states.clone(),
             _ => (1..=self.system.n()).map(|i| format!("x{i}")).collect(),
+        }
+    }
+
+    /// The inputs' names (`u` for a built-in system).
+    pub fn input_names(&self) -> Vec<String> {
+        match &self.system.dynamics {
+            Dynamics::Expr(e) => e.inputs.clone(),
+            _ => vec!["u".to_string()],
         }
     }
 

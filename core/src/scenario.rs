@@ -168,10 +168,18 @@ struct ScenarioFile {
     initial: BoxSpec,
     #[serde(rename = "barrier")]
     barriers: Vec<BarrierSpec>,
+    map: Option<MapSpec>,
     #[serde(default)]
     dagger: DaggerConfig,
     #[serde(default)]
     nn: NnConfig,
+}
+
+/// `[map]`: which pairs of states are positions in the plane, for the pictures.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MapSpec {
+    positions: Vec<[String; 2]>,
 }
 
 /// `[system]`, by its `kind`.
@@ -763,7 +771,9 @@ impl Scenario {
             dt,
             hash: 0,
             rows_tape: None,
+            map_positions: Vec::new(),
         };
+        model.map_positions = map_positions(raw.map.as_ref(), &model.state_names())?;
         model.hash = model.compute_hash();
         model
             .compile_rows()
@@ -922,6 +932,36 @@ fn expr_system(spec: &ExprSystemSpec) -> Result<(Dynamics, ExprNames)> {
             .map_err(|e| Error::invalid("system.f", e.to_string()))?,
     );
     Ok((dynamics, names))
+}
+
+/// The map's position pairs by state name; default the first two states.
+fn map_positions(spec: Option<&MapSpec>, names: &[String]) -> Result<Vec<[usize; 2]>> {
+    let Some(spec) = spec else {
+        return Ok(vec![[0, 1.min(names.len() - 1)]]);
+    };
+    if spec.positions.is_empty() {
+        return Err(Error::invalid(
+            "map.positions",
+            "needs at least one pair of states",
+        ));
+    }
+    let mut pairs = Vec::new();
+    for (i, pair) in spec.positions.iter().enumerate() {
+        let mut ids = [0; 2];
+        for (k, name) in pair.iter().enumerate() {
+            ids[k] = names.iter().position(|s| s == name).ok_or_else(|| {
+                Error::invalid(
+                    format!("map.positions[{i}][{k}]"),
+                    format!(
+                        "unknown state \"{name}\" (the states: {})",
+                        names.join(", ")
+                    ),
+                )
+            })?;
+        }
+        pairs.push(ids);
+    }
+    Ok(pairs)
 }
 
 /// 64 states drawn in `X0` (a pinned coordinate keeps its value), for the checks.
