@@ -7,7 +7,7 @@ use crate::expr::{Names, Program, Smoothness};
 use crate::limits::*;
 use crate::model::Model;
 use crate::policy::{Control, ExpertPolicy, Policy, PolicyKind};
-use crate::qp::{solve_exact, ClarabelQp};
+use crate::qp::{solve_exact, solve_exact_inputs, ClarabelQp};
 use crate::system::Dynamics;
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -588,7 +588,8 @@ impl Policy for NnPolicy {
 }
 
 /// The NN checked against the robust rows and `U`, and projected onto them when it
-/// violates: `min |u - u_nn|^2` s.t. the rows (the expert QP with `u_ref = u_nn`).
+/// violates: `min |u - u_nn|^2` s.t. the rows and `U` (the expert QP with
+/// `u_ref = u_nn`), solved exactly for any `m`.
 pub struct ShieldedPolicy {
     pub mlp: Arc<Mlp>,
     model: Arc<Model>,
@@ -624,13 +625,20 @@ impl Policy for ShieldedPolicy {
             u[..m].copy_from_slice(&proposed[..m]);
             return Control::default();
         }
+        // The expert's exact solvers with `u_ref = u_nn`; Clarabel only for the relaxed
+        // problem (no `u` satisfies the rows).
+        let u_box = sc.system.u_box.as_ref();
         let status = if m == 1 {
-            let (v, s) = solve_exact(proposed[0], &rows, sc.system.u_box.as_ref());
+            let (v, s) = solve_exact(proposed[0], &rows, u_box);
             u[0] = v;
             s
         } else {
-            self.clarabel
-                .solve(&proposed[..m], &rows, sc.system.u_box.as_ref(), &mut u[..m])
+            match solve_exact_inputs(&proposed[..m], &rows, u_box, &mut u[..m]) {
+                Some(s) => s,
+                None => self
+                    .clarabel
+                    .solve(&proposed[..m], &rows, u_box, &mut u[..m]),
+            }
         };
         Control {
             status,

@@ -84,8 +84,9 @@ const MAX_ACTIVE_CANDIDATES: usize = MAX_BARRIERS + 2 * MAX_INPUTS;
 /// unique KKT point, and at it some set `S` of at most `m` linearly independent
 /// constraints (rows, faces of `U`) is active with `u = u_ref + A_S' nu`,
 /// `nu = (A_S A_S')^{-1} (b_S - A_S u_ref) >= 0`, every other constraint satisfied.
-/// The sets are tried smallest first, each a `|S| x |S|` solve; the first that passes
-/// is certified optimal by those conditions. Allocation-free. `None` when no set
+/// The sets are tried smallest first, each a `|S| x |S|` solve, skipping those with no
+/// constraint that `u_ref` violates (the optimum's set always has one); the first that
+/// passes is certified optimal by those conditions. Allocation-free. `None` when no set
 /// passes: the rows admit no `u` in `U`, and the relaxed problem is Clarabel's.
 pub fn solve_exact_inputs(
     u_ref: &[f64],
@@ -117,6 +118,14 @@ pub fn solve_exact_inputs(
         }
     }
     let tol = |bi: f64| 1e-9 * (1.0 + bi.abs());
+    // At the optimum `u = u_ref + A_S' nu` with `nu > 0` on `S`, so
+    // `sum_S nu_i (a_i . u_ref - b_i) = -|A_S' nu|^2 < 0`: some member of `S` is
+    // violated by `u_ref`. Sets without one are skipped unsolved.
+    let mut violated = [false; MAX_ACTIVE_CANDIDATES];
+    for i in 0..k {
+        let au: f64 = (0..m).map(|j| a[i][j] * u_ref[j]).sum();
+        violated[i] = au < b[i];
+    }
     let mut set = [0usize; MAX_INPUTS];
     for size in 0..=m.min(k) {
         // Subsets of `0..k` of this size, in lexicographic order.
@@ -124,7 +133,11 @@ pub fn solve_exact_inputs(
             *s = i;
         }
         loop {
-            if let Some(candidate) = kkt_point(u_ref, &a, &b, &set[..size], m) {
+            let worth_solving = size == 0 || set[..size].iter().any(|i| violated[*i]);
+            if let Some(candidate) = worth_solving
+                .then(|| kkt_point(u_ref, &a, &b, &set[..size], m))
+                .flatten()
+            {
                 let feasible = (0..k).all(|i| {
                     let au: f64 = (0..m).map(|j| a[i][j] * candidate[j]).sum();
                     au >= b[i] - tol(b[i])

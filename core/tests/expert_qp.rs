@@ -247,6 +247,67 @@ fn exact_equals_clarabel_for_two_inputs() {
     assert!(on_a_face > 200, "{on_a_face} of {compared} on a constraint");
 }
 
+/// Four inputs (the robot team): exact against Clarabel within 1e-6 at 3000 states
+/// clear of every barrier, positions anywhere in the field and speeds within the limit.
+#[test]
+fn exact_equals_clarabel_for_four_inputs() {
+    use cbfd_core::qp::solve_exact_inputs;
+    let sc = model("robot_team.toml");
+    assert_eq!((sc.system.n(), sc.system.m(), sc.system.l()), (8, 4, 2));
+    let clarabel = ClarabelQp::new();
+    let u_box = sc.system.u_box.as_ref();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(18);
+    let (mut compared, mut on_a_face, mut relaxed) = (0, 0, 0);
+    for _ in 0..3000 {
+        let x = loop {
+            let mut x = [0.0; 8];
+            for robot in 0..2 {
+                let (speed, dir) = (
+                    rng.random_range(0.0..1.0f64),
+                    rng.random_range(-3.2..3.2f64),
+                );
+                x[4 * robot] = rng.random_range(0.0..10.0);
+                x[4 * robot + 1] = rng.random_range(0.0..10.0);
+                x[4 * robot + 2] = speed * dir.cos();
+                x[4 * robot + 3] = speed * dir.sin();
+            }
+            if sc.min_h(&x).0 > 0.0 {
+                break x;
+            }
+        };
+        let rows = sc.rows(&x, true);
+        let mut u_ref = [0.0; 4];
+        sc.reference.control(&x, &mut u_ref);
+        let (mut ue, mut uc) = ([0.0; 4], [0.0; 4]);
+        let exact = solve_exact_inputs(&u_ref, &rows, u_box, &mut ue);
+        let sq = clarabel.solve(&u_ref, &rows, u_box, &mut uc);
+        match exact {
+            Some(s) => {
+                assert_eq!(s, QpStatus::Solved);
+                assert_eq!(sq, QpStatus::Solved, "Clarabel finds no u at {x:?}");
+                let d: f64 = (0..4).map(|j| (ue[j] - uc[j]).powi(2)).sum::<f64>().sqrt();
+                assert!(d <= 1e-6, "exact {ue:?} vs Clarabel {uc:?} at {x:?}");
+                assert!(
+                    rows.violation(&ue) <= 1e-9 * (1.0 + ue.iter().map(|v| v.abs()).sum::<f64>())
+                );
+                assert!(u_box.unwrap().contains(&ue));
+                on_a_face += (ue != u_ref) as usize;
+                compared += 1;
+            }
+            None => {
+                assert_eq!(
+                    sq,
+                    QpStatus::Relaxed,
+                    "exact found no u, Clarabel did at {x:?}"
+                );
+                relaxed += 1;
+            }
+        }
+    }
+    assert!(compared > 2500, "{compared} compared, {relaxed} relaxed");
+    assert!(on_a_face > 200, "{on_a_face} of {compared} on a constraint");
+}
+
 /// The robust expert with two inputs keeps the vehicle out of every obstacle and
 /// reaches the goal, under every disturbance of `W`. (Reaching needs the scenario's
 /// speed floor: without it the expert brakes through zero near an obstacle and
