@@ -362,11 +362,9 @@ fn dagger_on_the_robot_team_through_the_daemon_equals_in_process() {
         .replace("initial_states = 40", "initial_states = 2")
         .replace("validation_states = 100", "validation_states = 2")
         .replace("epochs = 40", "epochs = 3")
-        .replace(
-            "seed = 11",
-            "seed = 11\ndisturbance = \"random\"\nhorizon_s = 15.0",
-        );
+        .replace("seed = 11\n", "seed = 11\nhorizon_s = 15.0\n");
     assert!(text.contains("iterations = 1\n") && text.contains("epochs = 3"));
+    assert!(text.contains("disturbance = \"random\""));
     assert!(text.contains("validation_states = 2") && text.contains("horizon_s = 15.0"));
     let cfg = dir.join("robots.toml");
     std::fs::write(&cfg, text).unwrap();
