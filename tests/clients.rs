@@ -349,58 +349,85 @@ fn dagger_on_a_full_disk_stops_with_an_error_and_what_it_wrote_stays_readable() 
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Eight states, four inputs and two disturbance channels across the wire: DAgger on
-/// the robot team through the daemon (strict lockstep) gives the in-process table and
-/// dataset, number for number and byte for byte.
+/// A config of `name` for a quick DAgger: one iteration from two initial states, two
+/// validation states, three epochs, random wind and a 15 s horizon of DAgger's own.
+fn quick_dagger_config(name: &str, dir: &std::path::Path) -> PathBuf {
+    let text = std::fs::read_to_string(root().join(format!("config/{name}.toml"))).unwrap();
+    let mut lines = Vec::new();
+    for line in text.lines() {
+        let key = line.split('=').next().unwrap_or("").trim();
+        let line = match key {
+            "iterations" => "iterations = 1".to_string(),
+            "initial_states" => "initial_states = 2".to_string(),
+            "validation_states" => "validation_states = 2".to_string(),
+            "epochs" => "epochs = 3".to_string(),
+            // `[dagger] disturbance`, set below for every scenario.
+            "disturbance" => continue,
+            _ => line.to_string(),
+        };
+        lines.push(line);
+        if lines.last().is_some_and(|l| l.trim() == "[dagger]") {
+            lines.push("disturbance = \"random\"".into());
+            lines.push("horizon_s = 15.0".into());
+        }
+    }
+    let text = lines.join("\n");
+    for needle in ["iterations = 1", "epochs = 3", "horizon_s = 15.0"] {
+        assert!(text.contains(needle), "{name}: {needle}");
+    }
+    let p = dir.join(format!("{name}.toml"));
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Up to eight states, four inputs and two disturbance channels across the wire: DAgger
+/// on every scenario written in the file through the daemon (strict lockstep) gives the
+/// in-process table and dataset, number for number and byte for byte.
 #[test]
-fn dagger_on_the_robot_team_through_the_daemon_equals_in_process() {
-    let d = Domain::new("dagrob");
+fn dagger_on_every_scenario_written_in_the_file_through_the_daemon_equals_in_process() {
+    let d = Domain::new("dagwritten");
     let dir = d.temp_dir();
-    let text = std::fs::read_to_string(root().join("config/robot_team.toml"))
-        .unwrap()
-        .replace("iterations = 8", "iterations = 1")
-        .replace("initial_states = 40", "initial_states = 2")
-        .replace("validation_states = 100", "validation_states = 2")
-        .replace("epochs = 40", "epochs = 3")
-        .replace("seed = 11\n", "seed = 11\nhorizon_s = 15.0\n");
-    assert!(text.contains("iterations = 1\n") && text.contains("epochs = 3"));
-    assert!(text.contains("disturbance = \"random\""));
-    assert!(text.contains("validation_states = 2") && text.contains("horizon_s = 15.0"));
-    let cfg = dir.join("robots.toml");
-    std::fs::write(&cfg, text).unwrap();
-    let run = |out: &std::path::Path, daemon: bool| -> Value {
-        let mut args = vec![
-            "dagger",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--json",
-        ];
-        if daemon {
-            args.extend(["--instance", &d.instance]);
-        } else {
-            args.push("--inproc");
-        }
-        let (code, stdout, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(300));
-        assert_eq!(code, Some(0), "{err}");
-        let mut v: Value = serde_json::from_str(&stdout).unwrap();
-        for r in v.as_array_mut().unwrap() {
-            r.as_object_mut().unwrap().remove("wall_s");
-        }
-        v
-    };
-    let (daemon, inproc) = (dir.join("daemon"), dir.join("inproc"));
-    let via_daemon = run(&daemon, true);
-    assert!(
-        via_daemon[0]["dataset_size"].as_u64().unwrap() > 50,
-        "{via_daemon}"
-    );
-    assert_eq!(via_daemon, run(&inproc, false));
-    assert_eq!(
-        std::fs::read(daemon.join("dataset.safetensors")).unwrap(),
-        std::fs::read(inproc.join("dataset.safetensors")).unwrap()
-    );
+    for name in ["unicycle_accel", "acc", "robot_team"] {
+        let cfg = quick_dagger_config(name, &dir);
+        let run = |out: &std::path::Path, daemon: bool| -> Value {
+            let mut args = vec![
+                "dagger",
+                "--config",
+                cfg.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--json",
+            ];
+            if daemon {
+                args.extend(["--instance", &d.instance]);
+            } else {
+                args.push("--inproc");
+            }
+            let (code, stdout, err) =
+                Proc::spawn(d.command(&args)).finish(Duration::from_secs(300));
+            assert_eq!(code, Some(0), "{name}: {err}");
+            let mut v: Value = serde_json::from_str(&stdout).unwrap();
+            for r in v.as_array_mut().unwrap() {
+                r.as_object_mut().unwrap().remove("wall_s");
+            }
+            v
+        };
+        let (daemon, inproc) = (
+            dir.join(format!("{name}-daemon")),
+            dir.join(format!("{name}-inproc")),
+        );
+        let via_daemon = run(&daemon, true);
+        assert!(
+            via_daemon[0]["dataset_size"].as_u64().unwrap() > 50,
+            "{name}: {via_daemon}"
+        );
+        assert_eq!(via_daemon, run(&inproc, false), "{name}");
+        assert_eq!(
+            std::fs::read(daemon.join("dataset.safetensors")).unwrap(),
+            std::fs::read(inproc.join("dataset.safetensors")).unwrap(),
+            "{name}"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }

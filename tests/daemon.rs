@@ -511,3 +511,98 @@ fn the_examples_serve_a_real_plant_and_ask_a_real_controller() {
     assert_eq!(v["u"][0].as_f64(), Some(u[0]));
     stop_controller(ctl, &d, &d.instance());
 }
+
+/// Every scenario written in the file (no Rust) through the commands other tools call:
+/// `eval`, `simulate`, `evaluate`, `bench` (with its round trips through controller
+/// processes) and `up` (plant and controller processes, strict lockstep), each with the
+/// right number of inputs and no collision for the robust expert.
+#[test]
+fn every_scenario_written_in_the_file_runs_through_every_command() {
+    let d = Domain::new("written");
+    let dir = d.temp_dir();
+    let run = |args: &[&str]| -> Value {
+        let (code, out, err) = Proc::spawn(d.command(args)).finish(Duration::from_secs(180));
+        assert_eq!(code, Some(0), "{args:?}: {err}");
+        serde_json::from_str(&out).unwrap_or_else(|e| panic!("{args:?}: {e}: {out}"))
+    };
+    for (name, state, m) in [
+        ("unicycle_accel", "8.5,8,0.3,1", 2),
+        ("acc", "20,100", 1),
+        ("robot_team", "1,5,0,0,5,1,0,0", 4),
+    ] {
+        let config = format!("config/{name}.toml");
+        let v = run(&["eval", "--config", &config, "--state", state, "--json"]);
+        assert_eq!(v["u_qp"].as_array().unwrap().len(), m, "{name}: {v}");
+        assert_eq!(v["status"], "solved", "{name}: {v}");
+        let v = run(&[
+            "simulate",
+            "--config",
+            &config,
+            "--policy",
+            "exact",
+            "--disturbance",
+            "worst",
+            "--episodes",
+            "2",
+            "--json",
+        ]);
+        assert_eq!(v["collisions"], 0, "{name}: {v}");
+        assert!(v["steps"].as_u64().unwrap() > 100, "{name}: {v}");
+        let out_dir = dir.join(name);
+        let cells = run(&[
+            "evaluate",
+            "--config",
+            &config,
+            "--policy",
+            "exact",
+            "--policy",
+            "nominal-qp",
+            "--disturbance",
+            "worst",
+            "--episodes",
+            "2",
+            "--out",
+            out_dir.to_str().unwrap(),
+            "--json",
+        ]);
+        assert_eq!(cells.as_array().unwrap().len(), 2, "{name}: {cells}");
+        assert!(out_dir.join("evaluate.png").exists());
+        let v = run(&[
+            "bench",
+            "--config",
+            &config,
+            "--policies",
+            "exact,qp",
+            "--samples",
+            "300",
+            "--json",
+        ]);
+        assert!(v["compute_ns"]["exact"]["p50"].as_u64().unwrap() > 0, "{v}");
+        assert!(
+            v["round_trip_ns"].as_object().unwrap().len() >= 2,
+            "{name}: {v}"
+        );
+        let v = run(&[
+            "up",
+            "--config",
+            &config,
+            "--instance",
+            &d.instance,
+            "--policy",
+            "exact",
+            "--clock",
+            "lockstep",
+            "--strict",
+            "--disturbance",
+            "worst",
+            "--episodes",
+            "1",
+            "--json",
+        ]);
+        assert_eq!(v["collisions"], 0, "{name}: {v}");
+        assert_eq!(v["deadline_misses"], 0, "{name}: {v}");
+        assert!(v["steps"].as_u64().unwrap() > 100, "{name}: {v}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
