@@ -46,6 +46,7 @@ pub fn eval(scenario: &Arc<Model>, x: &[f64], w: Option<&[f64]>) -> anyhow::Resu
                 "p_at_w": row.p(&w_at[..l]),
                 "w_opt": &w_opt[..l],
                 "p_opt": p_opt,
+                "rate_term": row.rate_term,
         }));
     });
     Ok(json!({

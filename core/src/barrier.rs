@@ -19,6 +19,13 @@
 //! Psi = Lf^2 h + (k1 + k2) Lf h + k1 k2 h
 //! ```
 //!
+//! With a rate bound (`disturbance.rate_bound = [L_1, ..]`, `|dw_k/dt| <= L_k`) the
+//! derivative of `psi_1(x, w) = Lf h + LM h . w + k1 h` also takes `LM h . dw/dt`, whose
+//! minimum over the rates is `-sum_k L_k |L_{M_k} h|`, independent of `w`; so the row
+//! of relative degree 2 becomes
+//! `Lg Lf h . u >= -Psi(x) - P(x, w_opt) + sum_k L_k |L_{M_k} h|`, still exact
+//! (`psi_0 = h` is free of `w`, so rows of relative degree 1 are unchanged).
+//!
 //! These come from first and second derivatives of `h` and the Jacobian of `f`:
 //! closed form for the built-in shapes and systems, differentiated symbolically at
 //! load for those written in the scenario file ([`crate::symbolic`]), and from
@@ -264,7 +271,7 @@ impl Barrier {
         };
         Constraint {
             a: row.lg_lf_h,
-            b: -row.psi_x - p,
+            b: -row.psi_x - p + row.rate_term,
         }
     }
 
@@ -321,7 +328,7 @@ impl Barrier {
         };
         let mut c = Constraint::default();
         c.a[0] = a + k1 * lg_h;
-        c.b = -psi_x - p;
+        c.b = -psi_x - p + sys.rate_bound[0] * lm_h.abs();
         c
     }
 
@@ -389,6 +396,10 @@ pub struct RobustRow {
     pub p_quad: [[f64; MAX_DISTURBANCES]; MAX_DISTURBANCES],
     /// `max |d2 psi_m / du_j dw_k|`; must be zero for the row to be valid.
     pub coupling: f64,
+    /// `sum_k L_k |L_{M_k} h|`: what the worst `dw/dt` within the rate bound takes from
+    /// `psi_2` (zero for relative degree 1, whose `psi_0 = h` is free of `w`, and for
+    /// the paper's constant `w`).
+    pub rate_term: f64,
 }
 
 impl RobustRow {
@@ -427,9 +438,13 @@ impl RobustRow {
             p_lin: [0.0; MAX_DISTURBANCES],
             p_quad: [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES],
             coupling: 0.0,
+            rate_term: 0.0,
         };
         for k in 0..l {
             row.lm_h[k] = dot(&b.grad, &col_m(k));
+        }
+        if barrier.relative_degree == 2 {
+            row.rate_term = rate_term(&row.lm_h, &sys.rate_bound, l);
         }
         for j in 0..m {
             row.lg_h[j] = dot(&b.grad, &col_g(j));
@@ -543,6 +558,7 @@ pub struct RowsTape {
     tape: Tape,
     m: usize,
     l: usize,
+    rate_bound: [f64; MAX_DISTURBANCES],
 }
 
 impl RowsTape {
@@ -556,6 +572,7 @@ impl RowsTape {
         dynamics: &ExprDynamics,
         disturbance_matrix: &[[f64; MAX_DISTURBANCES]; MAX_STATES],
         l: usize,
+        rate_bound: &[f64; MAX_DISTURBANCES],
         barriers: &[Barrier],
     ) -> std::result::Result<Self, SymbolicError> {
         let (n, m) = (dynamics.states.len(), dynamics.inputs.len());
@@ -654,6 +671,7 @@ impl RowsTape {
             tape: g.tape(&outputs)?,
             m,
             l,
+            rate_bound: *rate_bound,
         })
     }
 
@@ -691,8 +709,12 @@ impl RowsTape {
                     p_lin: [0.0; MAX_DISTURBANCES],
                     p_quad: [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES],
                     coupling: 0.0,
+                    rate_term: 0.0,
                 };
                 row.lm_h[..l].iter_mut().for_each(|v| *v = next());
+                if b.relative_degree == 2 {
+                    row.rate_term = rate_term(&row.lm_h, &self.rate_bound, l);
+                }
                 row.lg_h[..m].iter_mut().for_each(|v| *v = next());
                 row.lg_lf_h[..m].iter_mut().for_each(|v| *v = next());
                 row.psi_x = next();
@@ -722,10 +744,21 @@ impl RowsTape {
             let p = if robust { row.worst_case(w_box).1 } else { 0.0 };
             set.rows[i] = Constraint {
                 a: row.lg_lf_h,
-                b: -row.psi_x - p,
+                b: -row.psi_x - p + row.rate_term,
             };
         });
     }
+}
+
+/// `sum_k L_k |L_{M_k} h|`: with `w` varying at `|dw_k/dt| <= L_k`, the derivative of
+/// `psi_1(x, w) = Lf h + L_M h . w + k1 h` gains `L_M h . dw/dt`, whose minimum over the
+/// rates is minus this; it is separate from the worst `w` (the rate is free of `w`).
+pub fn rate_term(
+    lm_h: &[f64; MAX_DISTURBANCES],
+    rate_bound: &[f64; MAX_DISTURBANCES],
+    l: usize,
+) -> f64 {
+    (0..l).map(|k| rate_bound[k] * lm_h[k].abs()).sum()
 }
 
 /// `h` of a shape as a node of `g`.

@@ -30,7 +30,8 @@ pub struct FalsifySettings {
     pub budget: usize,
     /// Seconds between the knots of the disturbance signal.
     pub knot_period: f64,
-    /// Bound on `|dw/dt|` per channel; `None`: twice the width of `W` per second.
+    /// Bound on `|dw/dt|` per channel; `None`: the scenario's `disturbance.rate_bound`
+    /// where it sets one, else twice the width of `W` per second.
     pub lipschitz: Option<f64>,
     /// How many of the random candidates are refined (and reported).
     pub elites: usize,
@@ -195,7 +196,11 @@ impl<'a> Space<'a> {
         let mut step = [0.0; MAX_DISTURBANCES];
         for k in 0..w.dim {
             let width = w.upper[k] - w.lower[k];
-            step[k] = s.lipschitz.unwrap_or(2.0 * width) * s.knot_period;
+            // The scenario's own rate bound when it sets one: the signals its rows
+            // are robust to.
+            let rate = sc.system.rate_bound[k];
+            let default = if rate > 0.0 { rate } else { 2.0 * width };
+            step[k] = s.lipschitz.unwrap_or(default) * s.knot_period;
         }
         let space = Space {
             sc,

@@ -63,7 +63,8 @@ impl Model {
     /// The numbers that decide what a policy should do, in a fixed order, each `f64`
     /// as its 8 little-endian bytes and each count or index as a `u64`: a version
     /// tag; the dynamics (a kind code and its parameters); `n`, `m`, `l`; `M` row by
-    /// row; `W`; `U` (a presence flag, then its bounds); each barrier (kind code,
+    /// row; `W`; the rate bound of `w` when one is set (a tag, then its bounds); `U` (a presence
+    /// flag, then its bounds); each barrier (kind code,
     /// its states and numbers, relative degree, gains); the reference (kind code,
     /// indices, gains, target); the goal (presence, states, centre, radius); `X0`;
     /// `dt`. Names and the map are left out: they change no control.
@@ -97,6 +98,13 @@ impl Model {
         }
         for v in sys.w_box.lower().iter().chain(sys.w_box.upper()) {
             num(&mut words, *v);
+        }
+        // The rate bound only when set, so that the paper's models keep their hashes.
+        if sys.rate_bound[..l].iter().any(|r| *r != 0.0) {
+            int(&mut words, 0x7261_7465); // "rate"
+            for r in &sys.rate_bound[..l] {
+                num(&mut words, *r);
+            }
         }
         match &sys.u_box {
             Some(b) => {
@@ -300,6 +308,7 @@ impl Model {
                 e,
                 &self.system.disturbance_matrix,
                 self.system.l(),
+                &self.system.rate_bound,
                 &self.barriers,
             )?),
             _ => None,

@@ -219,6 +219,7 @@ struct DisturbanceSetSpec {
     matrix: Vec<Vec<f64>>,
     lower: Vec<f64>,
     upper: Vec<f64>,
+    rate_bound: Option<Vec<f64>>,
 }
 
 #[derive(Deserialize)]
@@ -579,11 +580,30 @@ impl Scenario {
             Some(b) => Some(parse_box("input", &b.lower, &b.upper, m, "one per input")?),
             None => None,
         };
+        let mut rate_bound = [0.0; MAX_DISTURBANCES];
+        if let Some(r) = &d.rate_bound {
+            if r.len() != l {
+                return Err(Error::invalid(
+                    "disturbance.rate_bound",
+                    format!("must have {l} entries (one per channel), got {}", r.len()),
+                ));
+            }
+            for (k, v) in r.iter().enumerate() {
+                if !(v.is_finite() && *v >= 0.0) {
+                    return Err(Error::invalid(
+                        format!("disturbance.rate_bound[{k}]"),
+                        format!("must be a finite number >= 0, got {v}"),
+                    ));
+                }
+            }
+            rate_bound[..l].copy_from_slice(r);
+        }
         let system = System {
             dynamics,
             disturbance_matrix,
             w_box,
             u_box,
+            rate_bound,
         };
 
         let goal = match &raw.goal {

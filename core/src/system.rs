@@ -229,6 +229,9 @@ pub struct System {
     pub disturbance_matrix: [[f64; MAX_DISTURBANCES]; MAX_STATES],
     pub w_box: BoxSet,
     pub u_box: Option<BoxSet>,
+    /// `L_k` of `|dw_k/dt| <= L_k` (`disturbance.rate_bound`); all zero for the paper's
+    /// constant `w`.
+    pub rate_bound: [f64; MAX_DISTURBANCES],
 }
 
 /// `f`, `df/dx` and `g` at one state: shared by every barrier's row at that state.

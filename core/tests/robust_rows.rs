@@ -517,3 +517,129 @@ fn worst_minimizes_the_smallest_psi_m_over_all_barriers() {
     // The old rule (the smallest h's barrier) is beaten somewhere in the field.
     assert!(differs_from_smallest_h > 0);
 }
+
+/// A shipped scenario with `disturbance.rate_bound` set: the line goes right after the
+/// `[disturbance]` header.
+fn with_rate_bound(name: &str, rates: &str) -> Model {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../config")
+            .join(name),
+    )
+    .unwrap();
+    let mut out = String::new();
+    for line in text.lines() {
+        out.push_str(line);
+        out.push('\n');
+        if line.starts_with("[disturbance]") {
+            out.push_str(&format!("rate_bound = {rates}\n"));
+        }
+    }
+    (*Scenario::from_toml(&out).expect("loads").model).clone()
+}
+
+/// With `|dw_k/dt| <= L_k`, the row of relative degree 2 is the exact worst case of
+/// `psi_2 = d/dt psi_1(x(t), w(t)) + k2 psi_1` over `w` in `W` and the rates. The
+/// derivative is a central difference along the flow `x' = f + g u + M w` with `w`
+/// moving at `r` (every vertex of the rate box, and random rates inside it): it equals
+/// `a . u + Psi + P(x, w) + L_M h . r`, is never below the row's bound, and meets it at
+/// `w_opt` with `r_k = -L_k sign(L_{M_k} h)`. On the built-in water vehicle (the scalar
+/// circle path) and on `unicycle_accel` (two channels, the rows tape).
+#[test]
+fn rate_bounded_rows_are_the_worst_case_along_varying_disturbances() {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
+    for (name, rates) in [
+        ("water_vehicle.toml", "[0.05]"),
+        ("unicycle_accel.toml", "[0.05, 0.2]"),
+    ] {
+        let sc = with_rate_bound(name, rates);
+        let plain = scenario(name);
+        assert_ne!(sc.hash, plain.hash, "the rate bound is part of the model");
+        let sys = &sc.system;
+        let (n, m, l) = (sys.n(), sys.m(), sys.l());
+        let mut checked = 0;
+        for _ in 0..400 {
+            let x: Vec<f64> = (0..n)
+                .map(|i| rng.random_range(sc.initial.lower[i] - 6.0..sc.initial.upper[i] + 1.0))
+                .collect();
+            let u: Vec<f64> = (0..m).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let rows = sc.rows(&x, true);
+            let plain_rows = plain.rows(&x, true);
+            sc.for_each_row(&x, |i, row| {
+                if row.relative_degree != 2 {
+                    assert_eq!(row.rate_term, 0.0);
+                    return;
+                }
+                let psi1 = |y: &[f64], w: &[f64]| -> f64 {
+                    let mut r = None;
+                    sc.for_each_row(y, |j, row| {
+                        if j == i {
+                            r = Some(row.psi_series(w)[1]);
+                        }
+                    });
+                    r.unwrap()
+                };
+                let c = rows.rows()[i];
+                let au: f64 = (0..m).map(|j| c.a[j] * u[j]).sum();
+                let bound = au - c.b;
+                // The rate term is exactly what the bound loses against constant `w`.
+                let lost = rows.rows()[i].b - plain_rows.rows()[i].b;
+                assert!(
+                    close(lost, row.rate_term, 1e-12),
+                    "{name}: {lost} vs {}",
+                    row.rate_term
+                );
+                let (w_opt, _) = row.worst_case(&sys.w_box);
+                let mut tries: Vec<([f64; MAX_DISTURBANCES], [f64; MAX_DISTURBANCES])> = Vec::new();
+                for corner in 0..(1usize << l) {
+                    let mut w = [0.0; MAX_DISTURBANCES];
+                    let mut r = [0.0; MAX_DISTURBANCES];
+                    for k in 0..l {
+                        w[k] = rng.random_range(sys.w_box.lower[k]..=sys.w_box.upper[k]);
+                        let sign = if corner >> k & 1 == 1 { 1.0 } else { -1.0 };
+                        r[k] = sign * sys.rate_bound[k];
+                    }
+                    tries.push((w, r));
+                }
+                let mut worst_r = [0.0; MAX_DISTURBANCES];
+                for k in 0..l {
+                    worst_r[k] = -sys.rate_bound[k] * row.lm_h[k].signum();
+                }
+                tries.push((w_opt, worst_r));
+                for (w, r) in &tries {
+                    let mut dx = vec![0.0; n];
+                    sys.vector_field(&x, &u, &w[..l], &mut dx);
+                    let eps = 1e-5;
+                    let shift = |s: f64| -> (Vec<f64>, Vec<f64>) {
+                        (
+                            (0..n).map(|i| x[i] + s * eps * dx[i]).collect(),
+                            (0..l).map(|k| w[k] + s * eps * r[k]).collect(),
+                        )
+                    };
+                    let ((xp, wp), (xm, wm)) = (shift(1.0), shift(-1.0));
+                    let d = (psi1(&xp, &wp) - psi1(&xm, &wm)) / (2.0 * eps);
+                    let psi2 = d + row.gains[1] * psi1(&x, &w[..l]);
+                    let lm_r: f64 = (0..l).map(|k| row.lm_h[k] * r[k]).sum();
+                    let predicted = au + row.psi_x + row.p(&w[..l]) + lm_r;
+                    assert!(
+                        close(psi2, predicted, 1e-5),
+                        "{name} {x:?}: finite differences {psi2} vs {predicted}"
+                    );
+                    assert!(
+                        psi2 >= bound - 1e-5 * (1.0 + bound.abs()),
+                        "{name}: {psi2} < {bound}"
+                    );
+                    checked += 1;
+                }
+                // The worst pair attains the bound.
+                let lm_r: f64 = (0..l).map(|k| row.lm_h[k] * worst_r[k]).sum();
+                let at_worst = au + row.psi_x + row.p(&w_opt[..l]) + lm_r;
+                assert!(
+                    close(at_worst, bound, 1e-9),
+                    "{name}: {at_worst} vs {bound}"
+                );
+            });
+        }
+        assert!(checked > 1000, "{name}: {checked}");
+    }
+}
