@@ -303,3 +303,16 @@ fn every_count_that_must_be_positive_is_named() {
         assert!(e.contains(&format!("`{key}`")), "`{key} = -3`: {e}");
     }
 }
+
+#[test]
+fn a_bad_rate_bound_names_its_key() {
+    let text = include_str!("../../config/water_vehicle.toml");
+    for (line, key) in [
+        ("rate_bound = [0.1, 0.2]", "disturbance.rate_bound"),
+        ("rate_bound = [-0.1]", "disturbance.rate_bound[0]"),
+    ] {
+        let bad = text.replacen("[disturbance]", &format!("[disturbance]\n{line}"), 1);
+        let err = Scenario::from_toml(&bad).unwrap_err().to_string();
+        assert!(err.contains(key), "{line}: {err}");
+    }
+}
