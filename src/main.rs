@@ -258,6 +258,30 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Proves (or refutes) the network's robust CBF condition over a region, box by box.
+    Certify {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        weights: PathBuf,
+        /// The region, LOWER..UPPER with comma-separated bounds (default: X0 widened to
+        /// the obstacle field and the goal).
+        #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
+        region: Option<Region>,
+        /// Boxes to evaluate at most.
+        #[arg(long, default_value_t = 20_000)]
+        max_boxes: usize,
+        /// States drawn per box (a witness, the box's share of the safe set).
+        #[arg(long, default_value_t = 16)]
+        samples_per_box: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Where certify.json, certify.md and certify.png go.
+        #[arg(long, default_value = "runs/certify")]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Searches initial states and disturbance signals for a policy's worst case.
     Falsify {
         #[arg(long)]
@@ -274,7 +298,8 @@ enum Command {
         /// Seconds between the knots of the disturbance signal.
         #[arg(long, default_value_t = 0.5)]
         knot_period: f64,
-        /// Bound on |dw/dt| (default: twice the width of W per second).
+        /// Bound on |dw/dt| (default: the scenario's disturbance.rate_bound, else twice
+        /// the width of W per second).
         #[arg(long)]
         lipschitz: Option<f64>,
         /// How many random candidates are refined.
@@ -390,6 +415,32 @@ fn parse_list(s: &str) -> Result<Floats, String> {
         .map(Floats)
 }
 
+#[derive(Clone, Debug)]
+struct Region(Vec<f64>, Vec<f64>);
+
+fn parse_region(s: &str) -> Result<Region, String> {
+    let (lo, hi) = s
+        .split_once("..")
+        .ok_or_else(|| format!("`{s}` is not LOWER..UPPER"))?;
+    let (lo, hi) = (parse_list(lo)?.0, parse_list(hi)?.0);
+    if lo.len() != hi.len() {
+        return Err(format!("{} lower bounds, {} upper", lo.len(), hi.len()));
+    }
+    if lo.len() > cbfd_core::limits::MAX_STATES {
+        return Err(format!("at most {} states", cbfd_core::limits::MAX_STATES));
+    }
+    // NaN bounds are refused too: only finite `lo <= hi` passes.
+    if let Some(i) =
+        (0..lo.len()).find(|i| !(lo[*i].is_finite() && hi[*i].is_finite()) || lo[*i] > hi[*i])
+    {
+        return Err(format!(
+            "bound {i}: {} .. {} is not a finite range",
+            lo[i], hi[i]
+        ));
+    }
+    Ok(Region(lo, hi))
+}
+
 fn load(path: &Path) -> anyhow::Result<Scenario> {
     Scenario::from_file(path).with_context(|| format!("loading {}", path.display()))
 }
@@ -402,6 +453,7 @@ const FLAGS: &[(&str, &str)] = &[
     ("lipschitz", "--lipschitz"),
     ("elites", "--elites"),
     ("region", "--anywhere"),
+    ("certify region", "--region"),
     ("x0", "--x0"),
     ("state", "--state"),
     ("weights", "--weights"),
@@ -826,6 +878,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 print!("{}", cbfd_clients::simulate::table(&cells));
                 eprintln!("wrote {}/evaluate.{{md,json,png}}", out.display());
+            }
+        }
+        Command::Certify {
+            config,
+            weights,
+            region,
+            max_boxes,
+            samples_per_box,
+            seed,
+            out,
+            json,
+        } => {
+            let sc = load(&config)?;
+            let mlp = cbfd_clients::weights::load(&weights, &sc.model)?;
+            let region = region.map(|Region(lo, hi)| cbfd_core::system::BoxSet::new(&lo, &hi));
+            let settings = cbfd_core::certify::CertifySettings {
+                max_boxes,
+                samples_per_box,
+                seed,
+                ..Default::default()
+            };
+            let (report, v) =
+                cbfd_clients::certify::run(&config, &sc, &mlp, region, &settings, &out)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                print!("{}", cbfd_clients::certify::summary(&config, &report));
+                println!("\nwrote {}/certify.{{json,md,png}}", out.display());
             }
         }
         Command::Falsify {

@@ -434,3 +434,83 @@ fn the_expression_twin_prints_the_built_in_simulate_json() {
         }
     }
 }
+
+/// `cbfd certify` as a user runs it: a weights file written by `Mlp::to_safetensors`
+/// (the double integrator's constant network `u = 1`, certified by hand in
+/// `core/tests/certify.rs`), the JSON report, the three files, and bad regions refused
+/// with the flag named.
+#[test]
+fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
+    use cbfd_core::nn::{Activation, FeatureMap, Layer, Mlp};
+    let sc = cbfd_core::Scenario::from_file(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/double_integrator.toml"
+    )))
+    .unwrap();
+    let model = &sc.model;
+    let mlp = Mlp {
+        features: FeatureMap::for_model(model),
+        activation: Activation::Relu,
+        in_mean: vec![0.0; 2],
+        in_std: vec![1.0; 2],
+        out_mean: vec![0.0],
+        out_std: vec![1.0],
+        layers: vec![
+            Layer::new(2, 1, vec![0.0, 0.0], vec![0.0]),
+            Layer::new(1, 1, vec![0.0], vec![1.0]),
+        ],
+        u_lower: Some(vec![-20.0]),
+        u_upper: Some(vec![20.0]),
+        scenario_name: model.name.clone(),
+        scenario_hash: model.hash,
+        iteration: 0,
+        metrics: String::new(),
+    };
+    let dir = std::env::temp_dir().join(format!("cbfd-certify-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let weights = dir.join("constant.safetensors");
+    std::fs::write(&weights, mlp.to_safetensors().unwrap()).unwrap();
+    let out = dir.join("out");
+    let (code, stdout, err) = cbfd(&[
+        "certify",
+        "--config",
+        "config/double_integrator.toml",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--region",
+        "2,0..3,1",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(v["verified"], 1.0, "{v}");
+    assert_eq!(v["falsified"], 0.0, "{v}");
+    assert!(v["worst_certified_bound"].as_f64().unwrap() > 5.39, "{v}");
+    for f in ["certify.json", "certify.md", "certify.png"] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    for (region, needle) in [
+        ("2,0..3", "--region"),
+        ("3,0..2,1", "--region"),
+        ("2,0,0..3,1,1", "--region"),
+        ("nan,0..3,1", "--region"),
+    ] {
+        let (code, _, err) = cbfd(&[
+            "certify",
+            "--config",
+            "config/double_integrator.toml",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--region",
+            region,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(code, 2, "{region}: {err}");
+        assert!(err.contains(needle), "{region}: {err}");
+        assert!(!err.contains("panicked"), "{region}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -2,6 +2,7 @@
 //! `simulate`) and the clients of the running daemon.
 
 pub mod bench;
+pub mod certify;
 pub mod dagger;
 pub mod demo;
 pub mod eval;

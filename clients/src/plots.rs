@@ -3,6 +3,7 @@
 
 use crate::map::{Map, Outline};
 use anyhow::{anyhow, Context};
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
@@ -194,13 +195,15 @@ pub fn trajectories(
     })
 }
 
-fn trajectories_on(
-    root: &Area,
+type MapChart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A chart of the map: its axes, every drawable barrier, the goal and `X0`.
+fn map_chart<'a, 'b>(
+    root: &'a Area<'b>,
     title: &str,
-    sc: &cbfd_core::Model,
-    tracks: &[Track],
-) -> anyhow::Result<()> {
-    let map = Map::of(sc);
+    map: &Map,
+) -> anyhow::Result<MapChart<'a, 'b>> {
     let [xmin, xmax, ymin, ymax] = map.bounds;
     let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 22))
@@ -265,6 +268,17 @@ fn trajectories_on(
             )))
             .map_err(|e| anyhow!("{e}"))?;
     }
+    Ok(chart)
+}
+
+fn trajectories_on(
+    root: &Area,
+    title: &str,
+    sc: &cbfd_core::Model,
+    tracks: &[Track],
+) -> anyhow::Result<()> {
+    let map = Map::of(sc);
+    let mut chart = map_chart(root, title, &map)?;
     for t in tracks {
         let c = if t.collided {
             RGBColor(200, 0, 0)
@@ -282,6 +296,37 @@ fn trajectories_on(
         }
     }
     Ok(())
+}
+
+/// The certificate on the map: each box of `cbfd certify` projected onto the map's
+/// first plane, green where verified, grey where undecided, red where falsified (drawn
+/// in that order, translucent: a region's colour mixes the boxes above it).
+pub fn certificate(
+    path: &Path,
+    title: &str,
+    sc: &cbfd_core::Model,
+    leaves: &[cbfd_core::certify::Leaf],
+) -> anyhow::Result<()> {
+    use cbfd_core::certify::Verdict;
+    render(path, (800, 800), |root| {
+        let map = Map::of(sc);
+        let mut chart = map_chart(root, title, &map)?;
+        let [a, b] = map.planes[0];
+        for (verdict, colour, alpha) in [
+            (Verdict::Verified, RGBColor(40, 170, 60), 0.25),
+            (Verdict::Undecided, RGBColor(120, 120, 120), 0.25),
+            (Verdict::Falsified, RGBColor(210, 0, 0), 0.7),
+        ] {
+            let boxes = leaves.iter().filter(|l| l.verdict == verdict).map(|l| {
+                Rectangle::new(
+                    [(l.lower[a], l.lower[b]), (l.upper[a], l.upper[b])],
+                    colour.mix(alpha).filled(),
+                )
+            });
+            chart.draw_series(boxes).map_err(|e| anyhow!("{e}"))?;
+        }
+        Ok(())
+    })
 }
 
 /// One panel of a heat map: a value in [0, 1] per (row, column), `None` when the

@@ -33,10 +33,13 @@
 //! paper prints.
 
 use crate::error::{Error, Result};
+use crate::expr::Func1;
 use crate::expr::Program;
+use crate::interval::Interval;
 use crate::limits::*;
+use crate::symbolic::Scalar;
 use crate::symbolic::{Graph, NodeId, SymbolicError, Tape};
-use crate::system::{BoxSet, ExprDynamics, System, SystemAt};
+use crate::system::{BoxSet, Dynamics, System, SystemAt};
 use num_dual::DualNum;
 
 /// One linear constraint `a . u >= b`.
@@ -568,27 +571,14 @@ impl RowsTape {
         3 + 2 * l + 2 * m + l * l + m * l
     }
 
-    pub fn new(
-        dynamics: &ExprDynamics,
-        disturbance_matrix: &[[f64; MAX_DISTURBANCES]; MAX_STATES],
-        l: usize,
-        rate_bound: &[f64; MAX_DISTURBANCES],
-        barriers: &[Barrier],
-    ) -> std::result::Result<Self, SymbolicError> {
-        let (n, m) = (dynamics.states.len(), dynamics.inputs.len());
+    pub fn new(system: &System, barriers: &[Barrier]) -> std::result::Result<Self, SymbolicError> {
+        let (n, m, l) = (system.n(), system.m(), system.l());
         let mut g = Graph::new();
-        let f: Vec<NodeId> = dynamics.f.iter().map(|p| g.add_program(p)).collect();
-        let gain: Vec<Vec<NodeId>> = (0..m)
-            .map(|j| {
-                (0..n)
-                    .map(|i| g.add_program(&dynamics.g[i * m + j]))
-                    .collect()
-            })
-            .collect();
+        let (f, gain) = system_nodes(&mut g, &system.dynamics);
         let channel: Vec<Vec<NodeId>> = (0..l)
             .map(|k| {
                 (0..n)
-                    .map(|i| g.constant(disturbance_matrix[i][k]))
+                    .map(|i| g.constant(system.disturbance_matrix[i][k]))
                     .collect()
             })
             .collect();
@@ -671,7 +661,7 @@ impl RowsTape {
             tape: g.tape(&outputs)?,
             m,
             l,
-            rate_bound: *rate_bound,
+            rate_bound: system.rate_bound,
         })
     }
 
@@ -730,6 +720,54 @@ impl RowsTape {
         })
     }
 
+    /// Enclosures of every barrier's row over the box `x` (one interval per state):
+    /// `visit(i, e)` with `e` holding `h`, `Lf h`, `LM h`, `a`, `Psi` and the coefficients
+    /// of `P`, each containing its value at every state of the box.
+    pub fn enclose(
+        &self,
+        barriers: &[Barrier],
+        x: &[Interval],
+        mut visit: impl FnMut(usize, &RowEnclosure),
+    ) {
+        let (m, l) = (self.m, self.l);
+        let per = Self::per_barrier(m, l);
+        self.tape.with_outputs(x, |out| {
+            for (i, b) in barriers.iter().enumerate() {
+                let mut at = i * per;
+                let mut next = || {
+                    at += 1;
+                    out.get(at - 1)
+                };
+                let zero = Interval::point(0.0);
+                let mut e = RowEnclosure {
+                    relative_degree: b.relative_degree,
+                    gains: b.gains,
+                    m,
+                    l,
+                    h: next(),
+                    lf_h: next(),
+                    lm_h: [zero; MAX_DISTURBANCES],
+                    a: [zero; MAX_INPUTS],
+                    psi_x: zero,
+                    p_lin: [zero; MAX_DISTURBANCES],
+                    p_quad: [[zero; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+                    rate_bound: self.rate_bound,
+                };
+                e.lm_h[..l].iter_mut().for_each(|v| *v = next());
+                for _ in 0..m {
+                    next(); // Lg h
+                }
+                e.a[..m].iter_mut().for_each(|v| *v = next());
+                e.psi_x = next();
+                e.p_lin[..l].iter_mut().for_each(|v| *v = next());
+                for k in 0..l {
+                    e.p_quad[k][..l].iter_mut().for_each(|v| *v = next());
+                }
+                visit(i, &e);
+            }
+        })
+    }
+
     /// The rows as constraints `a . u >= b` (see [`Barrier::constraint`]), into `set`.
     pub fn constraints(
         &self,
@@ -750,6 +788,33 @@ impl RowsTape {
     }
 }
 
+/// `f` (n nodes) and the columns of `g` (m x n nodes) of a system, in `g`.
+fn system_nodes(g: &mut Graph, dynamics: &Dynamics) -> (Vec<NodeId>, Vec<Vec<NodeId>>) {
+    match dynamics {
+        Dynamics::Expr(e) => {
+            let (n, m) = (e.states.len(), e.inputs.len());
+            let f = e.f.iter().map(|p| g.add_program(p)).collect();
+            let gain = (0..m)
+                .map(|j| (0..n).map(|i| g.add_program(&e.g[i * m + j])).collect())
+                .collect();
+            (f, gain)
+        }
+        Dynamics::Unicycle { speed } => {
+            let (v, theta) = (g.constant(*speed), g.var(2));
+            let (c, s) = (g.call1(Func1::Cos, theta), g.call1(Func1::Sin, theta));
+            let (zero, one) = (g.constant(0.0), g.constant(1.0));
+            (
+                vec![g.mul(v, c), g.mul(v, s), zero],
+                vec![vec![zero, zero, one]],
+            )
+        }
+        Dynamics::DoubleIntegrator => {
+            let (zero, one) = (g.constant(0.0), g.constant(1.0));
+            (vec![g.var(1), zero], vec![vec![zero, one]])
+        }
+    }
+}
+
 /// `sum_k L_k |L_{M_k} h|`: with `w` varying at `|dw_k/dt| <= L_k`, the derivative of
 /// `psi_1(x, w) = Lf h + L_M h . w + k1 h` gains `L_M h . dw/dt`, whose minimum over the
 /// rates is minus this; it is separate from the worst `w` (the rate is free of `w`).
@@ -759,6 +824,76 @@ pub fn rate_term(
     l: usize,
 ) -> f64 {
     (0..l).map(|k| rate_bound[k] * lm_h[k].abs()).sum()
+}
+
+/// A robust row's pieces over a box of states ([`RowsTape::enclose`]).
+#[derive(Clone, Debug)]
+pub struct RowEnclosure {
+    pub relative_degree: usize,
+    pub gains: [f64; 2],
+    pub m: usize,
+    pub l: usize,
+    pub h: Interval,
+    pub lf_h: Interval,
+    pub lm_h: [Interval; MAX_DISTURBANCES],
+    pub a: [Interval; MAX_INPUTS],
+    pub psi_x: Interval,
+    pub p_lin: [Interval; MAX_DISTURBANCES],
+    pub p_quad: [[Interval; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+    pub rate_bound: [f64; MAX_DISTURBANCES],
+}
+
+impl RowEnclosure {
+    /// A lower bound, over the box, of `min_{w in W} P(x, w) - sum_k L_k |L_{M_k} h|`:
+    /// `P` by interval arithmetic over `W` (sound, not tight).
+    pub fn worst_disturbance_lower(&self, w_box: &BoxSet) -> f64 {
+        let w: Vec<Interval> = (0..self.l)
+            .map(|k| Interval::new(w_box.lower[k], w_box.upper[k]))
+            .collect();
+        let mut p = Interval::point(0.0);
+        for k in 0..self.l {
+            p = p.add(self.p_lin[k].mul(w[k]));
+            for q in 0..self.l {
+                let ww = if k == q { w[k].powi(2) } else { w[k].mul(w[q]) };
+                p = p.add(self.p_quad[k][q].mul(ww));
+            }
+        }
+        if self.relative_degree == 2 {
+            for k in 0..self.l {
+                p = p.sub(self.lm_h[k].abs().mul(Interval::point(self.rate_bound[k])));
+            }
+        }
+        p.lo
+    }
+
+    /// A lower bound, over the box, of the row at a control in the boxes `u`:
+    /// `a(x) . u + Psi(x) + min_W P(x, w) - rate term`.
+    pub fn row_lower(&self, u: &[Interval], w_box: &BoxSet) -> f64 {
+        let mut v = self.psi_x;
+        for j in 0..self.m {
+            v = v.add(self.a[j].mul(u[j]));
+        }
+        let lower = v.lo + self.worst_disturbance_lower(w_box);
+        // One more rounding step, downward, for the sum of the two bounds.
+        lower.next_down()
+    }
+
+    /// An upper bound of `min_{j < m} min_{w in W} psi_j` over the box: below zero, the
+    /// whole box lies outside the robust safe set.
+    pub fn safe_set_margin_upper(&self, w_box: &BoxSet) -> f64 {
+        let mut upper = self.h.hi;
+        if self.relative_degree == 2 {
+            // min_w psi_1 = Lf h + k1 h + sum_k min(LM_k h lo_k, LM_k h hi_k)
+            let mut v = self.lf_h.add(self.h.mul(Interval::point(self.gains[0])));
+            for k in 0..self.l {
+                let lo = self.lm_h[k].mul(Interval::point(w_box.lower[k]));
+                let hi = self.lm_h[k].mul(Interval::point(w_box.upper[k]));
+                v = v.add(lo.min(&hi));
+            }
+            upper = upper.min(v.hi);
+        }
+        upper
+    }
 }
 
 /// `h` of a shape as a node of `g`.

@@ -15,10 +15,12 @@
 //!   proposes to feed back into Algorithm 1 (which lives in `cbfd-learn`).
 
 pub mod barrier;
+pub mod certify;
 pub mod disturbance;
 pub mod error;
 pub mod expr;
 pub mod falsify;
+pub mod interval;
 pub mod limits;
 pub mod model;
 pub mod nn;

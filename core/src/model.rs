@@ -304,13 +304,7 @@ impl Model {
     /// the barriers); refuses derivatives that do not fit a tape.
     pub fn compile_rows(&mut self) -> std::result::Result<(), SymbolicError> {
         self.rows_tape = match &self.system.dynamics {
-            Dynamics::Expr(e) => Some(RowsTape::new(
-                e,
-                &self.system.disturbance_matrix,
-                self.system.l(),
-                &self.system.rate_bound,
-                &self.barriers,
-            )?),
+            Dynamics::Expr(_) => Some(RowsTape::new(&self.system, &self.barriers)?),
             _ => None,
         };
         Ok(())

@@ -4,10 +4,12 @@
 
 use crate::error::{Error, Result};
 use crate::expr::{Names, Program, Smoothness};
+use crate::interval::Interval;
 use crate::limits::*;
 use crate::model::Model;
 use crate::policy::{Control, ExpertPolicy, Policy, PolicyKind};
 use crate::qp::{solve_exact, solve_exact_inputs, ClarabelQp};
+use crate::symbolic::Scalar;
 use crate::system::Dynamics;
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -572,6 +574,128 @@ fn activate(a: Activation, v: &mut [f32]) {
     match a {
         Activation::Relu => v.iter_mut().for_each(|x| *x = x.max(0.0)),
         Activation::Tanh => v.iter_mut().for_each(|x| *x = x.tanh()),
+    }
+}
+
+/// Unit roundoff of `f32`.
+const F32_U: f64 = 1.0 / 16_777_216.0;
+
+/// `gamma_k = k u / (1 - k u)`: the relative bound on a sum of `k` rounded `f32` terms
+/// (Higham, *Accuracy and Stability of Numerical Algorithms*, 2002, eq. 3.4), any order
+/// and with or without fused multiply-adds.
+fn gamma(k: usize) -> f64 {
+    let ku = k as f64 * F32_U;
+    ku / (1.0 - ku)
+}
+
+/// `v` widened by `rel` of its magnitude and the smallest `f32` subnormal: what one or
+/// a few `f32` roundings of a value in `v` can add.
+fn widen_f32(v: Interval, rel: f64) -> Interval {
+    v.widen(rel * v.mag() + f32::from_bits(1) as f64)
+}
+
+/// Interval bounds of the features over a box (see [`Mlp::output_bounds`]).
+pub struct FeatureBounds {
+    tapes: Vec<crate::symbolic::Tape>,
+}
+
+impl FeatureMap {
+    /// What bounding the features over a box needs, built once: the expression
+    /// features as tapes (any smooth or not function evaluates over intervals).
+    pub fn bounds(&self) -> Result<FeatureBounds> {
+        let mut tapes = Vec::new();
+        if let FeatureMap::Expr { programs, .. } = self {
+            for p in programs {
+                let mut g = crate::symbolic::Graph::new();
+                let id = g.add_program(p);
+                tapes.push(
+                    g.tape(&[id])
+                        .map_err(|e| Error::argument("features", e.to_string()))?,
+                );
+            }
+        }
+        Ok(FeatureBounds { tapes })
+    }
+
+    /// Contains the `f32` features the kernel computes at every state of the box `x`.
+    pub fn enclose(&self, b: &FeatureBounds, x: &[Interval], out: &mut [Interval]) {
+        use crate::expr::Func1;
+        match self {
+            FeatureMap::Unicycle => {
+                out[0] = x[0];
+                out[1] = x[1];
+                out[2] = x[2].call1(Func1::Sin);
+                out[3] = x[2].call1(Func1::Cos);
+            }
+            FeatureMap::Identity { n } => out[..*n].copy_from_slice(&x[..*n]),
+            FeatureMap::Expr { .. } => {
+                for (o, t) in out.iter_mut().zip(&b.tapes) {
+                    let mut v = [Interval::point(0.0)];
+                    t.eval(x, &mut v);
+                    *o = v[0];
+                }
+            }
+        }
+        // The kernel rounds each feature to f32.
+        for o in out.iter_mut().take(self.dim()) {
+            *o = widen_f32(*o, F32_U);
+        }
+    }
+}
+
+impl Mlp {
+    /// Contains the control the deployed `f32` kernel ([`Mlp::forward`]) computes at
+    /// every state of the box `x`: interval bound propagation through the layers in
+    /// `f64` with outward rounding, each `f32` operation's rounding covered by a bound
+    /// derived for it (the features and the normalization: a few units of roundoff;
+    /// each dense layer: `gamma_{inp + 1} (|b_j| + sum_i |w_ji| |a_i|)`; `tanh`: 4
+    /// units), not assumed away.
+    pub fn output_bounds(&self, fb: &FeatureBounds, x: &[Interval], u: &mut [Interval]) {
+        let d = self.features.dim();
+        let mut a = vec![Interval::point(0.0); d];
+        self.features.enclose(fb, x, &mut a);
+        for i in 0..d {
+            let v = a[i]
+                .sub(Interval::point(self.in_mean[i] as f64))
+                .div(Interval::point(self.in_std[i] as f64));
+            a[i] = widen_f32(v, 3.0 * F32_U);
+        }
+        let last = self.layers.len() - 1;
+        for (k, layer) in self.layers.iter().enumerate() {
+            let mut next = Vec::with_capacity(layer.out);
+            for j in 0..layer.out {
+                let bj = layer.b[j] as f64;
+                let mut y = Interval::point(bj);
+                let mut magnitude = bj.abs();
+                for (i, ai) in a.iter().enumerate() {
+                    let w = layer.w[j * layer.inp + i] as f64;
+                    y = y.add(Interval::point(w).mul(*ai));
+                    magnitude += w.abs() * ai.mag();
+                }
+                let y = y.widen(gamma(layer.inp + 1) * magnitude * (1.0 + 4.0 * F32_U));
+                next.push(if k == last {
+                    y
+                } else {
+                    match self.activation {
+                        Activation::Relu => Interval::new(y.lo.max(0.0), y.hi.max(0.0)),
+                        Activation::Tanh => {
+                            widen_f32(y.call1(crate::expr::Func1::Tanh), 4.0 * F32_U)
+                        }
+                    }
+                });
+            }
+            a = next;
+        }
+        for j in 0..self.outputs() {
+            let mut v = a[j]
+                .mul(Interval::point(self.out_std[j] as f64))
+                .add(Interval::point(self.out_mean[j] as f64));
+            v = widen_f32(v, 3.0 * F32_U);
+            if let (Some(lo), Some(hi)) = (&self.u_lower, &self.u_upper) {
+                v = v.clamp(lo[j] as f64, hi[j] as f64);
+            }
+            u[j] = v;
+        }
     }
 }
 

@@ -1,0 +1,91 @@
+//! `cbfd certify`: the certificate of `cbfd_core::certify` for a weights file, as a
+//! table or JSON, with `certify.{json,md,png}` in the output folder.
+
+use crate::files::write_atomic;
+use crate::plots::certificate;
+use cbfd_core::certify::{certify, default_region, CertifyReport, CertifySettings};
+use cbfd_core::nn::Mlp;
+use cbfd_core::system::BoxSet;
+use cbfd_core::Scenario;
+use std::path::Path;
+
+/// Certifies `mlp` over `region` (default: `X0` widened to the obstacle field) and
+/// writes the report and the picture into `out`.
+pub fn run(
+    config: &Path,
+    sc: &Scenario,
+    mlp: &Mlp,
+    region: Option<BoxSet>,
+    settings: &CertifySettings,
+    out: &Path,
+) -> anyhow::Result<(CertifyReport, serde_json::Value)> {
+    let region = region.unwrap_or_else(|| default_region(&sc.model));
+    let report = certify(&sc.model, mlp, &region, settings)?;
+    let mut v = serde_json::to_value(&report)?;
+    let witnesses: Vec<String> = report
+        .witnesses
+        .iter()
+        .map(|w| eval_command(config, &w.state))
+        .collect();
+    v["witness_commands"] = witnesses.into();
+    std::fs::create_dir_all(out)?;
+    write_atomic(
+        &out.join("certify.json"),
+        serde_json::to_string_pretty(&v)?.as_bytes(),
+    )?;
+    write_atomic(&out.join("certify.md"), summary(config, &report).as_bytes())?;
+    certificate(
+        &out.join("certify.png"),
+        &format!(
+            "certificate: verified {:.1}%, falsified {:.1}%, undecided {:.1}%",
+            100.0 * report.verified,
+            100.0 * report.falsified,
+            100.0 * report.undecided
+        ),
+        &sc.model,
+        &report.leaves,
+    )?;
+    Ok((report, v))
+}
+
+/// The `cbfd eval` command that shows the rows at a witness state.
+pub fn eval_command(config: &Path, state: &[f64]) -> String {
+    let x: Vec<String> = state.iter().map(|v| format!("{v:?}")).collect();
+    format!(
+        "cbfd eval --config {} --state {}",
+        config.display(),
+        x.join(",")
+    )
+}
+
+/// The report for people.
+pub fn summary(config: &Path, r: &CertifyReport) -> String {
+    let mut s = format!(
+        "| verified | falsified | undecided | worst certified bound | boxes | outside the safe set | time [s] | boxes/s |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- |\n\
+         | {:.2}% | {:.2}% | {:.2}% | {} | {} | {} | {:.1} | {:.0} |\n",
+        100.0 * r.verified,
+        100.0 * r.falsified,
+        100.0 * r.undecided,
+        r.worst_certified_bound
+            .map_or("-".to_string(), |b| format!("{b:.4}")),
+        r.boxes,
+        r.dropped_outside_safe_set,
+        r.seconds,
+        r.boxes_per_second,
+    );
+    s += &format!(
+        "\n(shares of the robust safe volume of the region {:?} .. {:?})\n",
+        r.region_lower, r.region_upper
+    );
+    for w in &r.witnesses {
+        s += &format!(
+            "\nwitness: {} violated by {:.3e} at the network's control {:?}: {}\n",
+            w.barrier,
+            w.row_value,
+            w.control,
+            eval_command(config, &w.state)
+        );
+    }
+    s
+}

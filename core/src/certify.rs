@@ -1,0 +1,311 @@
+//! A certificate for a trained network against its robust CBF condition: branch and
+//! bound over boxes of states. In each box, for each barrier, a sound lower bound of
+//! the robust row at the network's control,
+//! `Lg Lf^{m-1} h(x) . pi(x) + Psi(x) + min_W P(x, w) - rate term`, from interval
+//! enclosures of the row's pieces (the rows tape over [`Interval`]s) and of the
+//! deployed `f32` kernel's output ([`Mlp::output_bounds`]). A box is
+//! - dropped when it provably lies outside the robust safe set
+//!   `{min_j min_W psi_j >= 0}` (no condition is asked there);
+//! - *verified* when every bound is `>= 0`: the network satisfies every robust row at
+//!   every state of the box, so (the paper's theorem) it keeps the safe set invariant
+//!   there;
+//! - *falsified* when one of a few states drawn in it lies in the safe set and the
+//!   kernel's control violates a row there (the witness), once the box is small (a
+//!   larger box with a witness is split, to localize it);
+//! - otherwise split along its widest side (relative to the region), until the budget
+//!   of boxes is spent (*undecided*).
+//!
+//! Volumes are of the safe set: each decided or undecided box counts the share of its
+//! volume in the robust safe set, estimated from states drawn in it.
+
+use crate::barrier::{RowEnclosure, RowsTape};
+use crate::error::{Error, Result};
+use crate::interval::Interval;
+use crate::limits::*;
+use crate::model::Model;
+use crate::nn::Mlp;
+use crate::system::BoxSet;
+use rand::rngs::Xoshiro256PlusPlus;
+use rand::{RngExt, SeedableRng};
+use std::time::Instant;
+
+/// What a box came to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Verdict {
+    Verified,
+    Falsified,
+    Undecided,
+}
+
+/// A decided or undecided box.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Leaf {
+    pub lower: Vec<f64>,
+    pub upper: Vec<f64>,
+    pub verdict: Verdict,
+    /// The smallest certified lower bound over the barriers (verified boxes: `>= 0`).
+    pub bound: f64,
+    /// The estimated share of the box in the robust safe set.
+    pub safe_share: f64,
+}
+
+/// A state where the network violates a robust row.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Witness {
+    pub state: Vec<f64>,
+    pub barrier: String,
+    /// `a . pi(x) - b` of the violated row (negative).
+    pub row_value: f64,
+    pub control: Vec<f64>,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct CertifyReport {
+    pub region_lower: Vec<f64>,
+    pub region_upper: Vec<f64>,
+    /// Shares of the region's robust safe volume.
+    pub verified: f64,
+    pub falsified: f64,
+    pub undecided: f64,
+    /// The smallest lower bound among verified boxes (`None`: none verified).
+    pub worst_certified_bound: Option<f64>,
+    pub boxes: usize,
+    pub dropped_outside_safe_set: usize,
+    pub seconds: f64,
+    pub boxes_per_second: f64,
+    pub witnesses: Vec<Witness>,
+    #[serde(skip)]
+    pub leaves: Vec<Leaf>,
+}
+
+/// Settings of [`certify`].
+#[derive(Clone, Debug)]
+pub struct CertifySettings {
+    /// Boxes to evaluate at most (each split counts its two halves).
+    pub max_boxes: usize,
+    /// States drawn per box to look for a witness and to estimate its safe share.
+    pub samples_per_box: usize,
+    pub seed: u64,
+    /// A box with a witness is falsified once every side is at most this share of the
+    /// region's; a larger one is split.
+    pub falsified_width: f64,
+}
+
+impl Default for CertifySettings {
+    fn default() -> Self {
+        CertifySettings {
+            max_boxes: 20_000,
+            samples_per_box: 16,
+            seed: 1,
+            falsified_width: 1.0 / 32.0,
+        }
+    }
+}
+
+/// The default region: `X0` widened to hold every circle barrier (its disc and a
+/// margin of its radius) and the goal, in the states they constrain.
+pub fn default_region(model: &Model) -> BoxSet {
+    use crate::barrier::Shape;
+    let n = model.system.n();
+    let mut lo = model.initial.lower;
+    let mut hi = model.initial.upper;
+    let mut grow = |s: usize, a: f64, b: f64| {
+        lo[s] = lo[s].min(a);
+        hi[s] = hi[s].max(b);
+    };
+    for b in &model.barriers {
+        if let Shape::Circle {
+            states,
+            center,
+            radius_sq,
+        } = &b.shape
+        {
+            let r = radius_sq.sqrt();
+            for (s, c) in states.iter().zip(center) {
+                grow(*s, c - 2.0 * r, c + 2.0 * r);
+            }
+        }
+    }
+    if let Some(g) = &model.goal {
+        let r = g.radius_sq.sqrt();
+        for (s, c) in g.states.iter().zip(&g.center) {
+            grow(*s, c - r, c + r);
+        }
+    }
+    BoxSet::new(&lo[..n], &hi[..n])
+}
+
+/// Branch and bound over `region` (see the module docs).
+pub fn certify(
+    model: &Model,
+    mlp: &Mlp,
+    region: &BoxSet,
+    settings: &CertifySettings,
+) -> Result<CertifyReport> {
+    mlp.check_against(model)?;
+    let n = model.system.n();
+    let m = model.system.m();
+    if region.dim != n {
+        return Err(Error::argument(
+            "certify region",
+            format!("expected {n} bounds per side, got {}", region.dim),
+        ));
+    }
+    let tape = RowsTape::new(&model.system, &model.barriers)
+        .map_err(|e| Error::argument("config", format!("the rows over intervals: {e}")))?;
+    let features = mlp.features.bounds()?;
+    let w_box = &model.system.w_box;
+    let width: Vec<f64> = (0..n)
+        .map(|i| (region.upper[i] - region.lower[i]).max(1e-12))
+        .collect();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(settings.seed);
+    let start = Instant::now();
+    let mut queue: Vec<(Vec<f64>, Vec<f64>)> =
+        vec![(region.lower[..n].to_vec(), region.upper[..n].to_vec())];
+    let (mut boxes, mut dropped) = (0usize, 0usize);
+    let mut leaves = Vec::new();
+    let mut witnesses: Vec<Witness> = Vec::new();
+    let mut enclosures: Vec<RowEnclosure> = Vec::with_capacity(model.barriers.len());
+    while let Some((lo, hi)) = queue.pop() {
+        boxes += 1;
+        let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
+        enclosures.clear();
+        tape.enclose(&model.barriers, &x, |_, e| enclosures.push(e.clone()));
+        // Only a number below zero drops a box (NaN proves nothing).
+        if enclosures
+            .iter()
+            .any(|e| e.safe_set_margin_upper(w_box) < 0.0)
+        {
+            dropped += 1;
+            continue;
+        }
+        let mut u = [Interval::point(0.0); MAX_INPUTS];
+        mlp.output_bounds(&features, &x, &mut u[..m]);
+        let bound =
+            enclosures
+                .iter()
+                .map(|e| e.row_lower(&u[..m], w_box))
+                .fold(f64::INFINITY, |a, b| {
+                    if b.is_nan() {
+                        f64::NEG_INFINITY
+                    } else {
+                        a.min(b)
+                    }
+                });
+        // States drawn in the box: the safe share, and a witness if there is one.
+        let mut safe = 0usize;
+        let mut witness = None;
+        for k in 0..settings.samples_per_box {
+            let s: Vec<f64> = (0..n)
+                .map(|i| {
+                    if k == 0 {
+                        0.5 * (lo[i] + hi[i])
+                    } else if lo[i] < hi[i] {
+                        rng.random_range(lo[i]..hi[i])
+                    } else {
+                        lo[i]
+                    }
+                })
+                .collect();
+            if model.safe_set_margin(&s) < 0.0 {
+                continue;
+            }
+            safe += 1;
+            if bound >= 0.0 || witness.is_some() {
+                continue;
+            }
+            let mut control = vec![0.0; m];
+            mlp.forward(&s, &mut control);
+            let rows = model.rows(&s, true);
+            for (i, c) in rows.rows().iter().enumerate() {
+                let au: f64 = (0..m).map(|j| c.a[j] * control[j]).sum();
+                let value = au - c.b;
+                if value < -1e-9 * (1.0 + c.b.abs()) {
+                    witness = Some(Witness {
+                        state: s.clone(),
+                        barrier: model.barriers[i].name.clone(),
+                        row_value: value,
+                        control: control.clone(),
+                    });
+                    break;
+                }
+            }
+        }
+        let safe_share = safe as f64 / settings.samples_per_box.max(1) as f64;
+        // A witness decides a small box; a large one is split further, so that the
+        // falsified volume is where the witnesses are, not the box they were found in.
+        let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
+        let budget_left = boxes + queue.len() + 2 <= settings.max_boxes;
+        let verdict = if bound >= 0.0 {
+            Verdict::Verified
+        } else if witness.is_some() && (small || !budget_left) {
+            witnesses.push(witness.expect("checked"));
+            Verdict::Falsified
+        } else if budget_left {
+            // Split along the widest side, relative to the region.
+            let i = (0..n)
+                .max_by(|a, b| {
+                    ((hi[*a] - lo[*a]) / width[*a]).total_cmp(&((hi[*b] - lo[*b]) / width[*b]))
+                })
+                .unwrap_or(0);
+            let mid = 0.5 * (lo[i] + hi[i]);
+            let (mut hi_left, mut lo_right) = (hi.clone(), lo.clone());
+            hi_left[i] = mid;
+            lo_right[i] = mid;
+            queue.push((lo.clone(), hi_left));
+            queue.push((lo_right, hi.clone()));
+            continue;
+        } else {
+            Verdict::Undecided
+        };
+        leaves.push(Leaf {
+            lower: lo,
+            upper: hi,
+            verdict,
+            bound,
+            safe_share,
+        });
+    }
+    let volume = |l: &Leaf| -> f64 {
+        (0..n)
+            .map(|i| (l.upper[i] - l.lower[i]) / width[i])
+            .product::<f64>()
+            * l.safe_share
+    };
+    let total: f64 = leaves.iter().map(volume).sum();
+    let share = |v: Verdict| -> f64 {
+        if total <= 0.0 {
+            return 0.0;
+        }
+        leaves
+            .iter()
+            .filter(|l| l.verdict == v)
+            .map(volume)
+            .sum::<f64>()
+            / total
+            // An empty sum is -0.0.
+            + 0.0
+    };
+    let seconds = start.elapsed().as_secs_f64();
+    witnesses.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
+    witnesses.truncate(10);
+    Ok(CertifyReport {
+        region_lower: region.lower[..n].to_vec(),
+        region_upper: region.upper[..n].to_vec(),
+        verified: share(Verdict::Verified),
+        falsified: share(Verdict::Falsified),
+        undecided: share(Verdict::Undecided),
+        worst_certified_bound: leaves
+            .iter()
+            .filter(|l| l.verdict == Verdict::Verified)
+            .map(|l| l.bound)
+            .reduce(f64::min),
+        boxes,
+        dropped_outside_safe_set: dropped,
+        seconds,
+        boxes_per_second: boxes as f64 / seconds.max(1e-9),
+        witnesses,
+        leaves,
+    })
+}

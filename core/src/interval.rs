@@ -1,0 +1,407 @@
+//! Closed intervals with outward rounding: every operation returns an interval that
+//! contains the exact result for every point of its operands. The endpoints of `+ - *
+//! /` are rounded to nearest and then moved one ulp outward (a correctly rounded result
+//! is within half an ulp of the exact one); the library functions (`sin`, `exp`, ..),
+//! which are not correctly rounded, are moved out by a few ulps and a tiny absolute
+//! amount. Used to bound the robust rows and the network over a box of states
+//! ([`crate::certify`]); a [`crate::symbolic::Tape`] evaluates over it unchanged.
+
+use crate::expr::{Func1, Func2};
+use crate::symbolic::Scalar;
+use std::f64::consts::{FRAC_PI_2, PI, TAU};
+
+/// `[lo, hi]`; `lo <= hi`, or both NaN when an operation has no meaning (then every
+/// test on it fails, which callers read as "not proven").
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Interval {
+    pub lo: f64,
+    pub hi: f64,
+}
+
+/// Ulps a library function may be off (glibc's are within 1 or 2).
+const LIBM_ULPS: usize = 4;
+
+fn down(v: f64, ulps: usize) -> f64 {
+    let mut v = v;
+    for _ in 0..ulps {
+        v = v.next_down();
+    }
+    v
+}
+
+fn up(v: f64, ulps: usize) -> f64 {
+    let mut v = v;
+    for _ in 0..ulps {
+        v = v.next_up();
+    }
+    v
+}
+
+impl Interval {
+    pub const ENTIRE: Interval = Interval {
+        lo: f64::NEG_INFINITY,
+        hi: f64::INFINITY,
+    };
+
+    pub fn new(lo: f64, hi: f64) -> Interval {
+        debug_assert!(lo <= hi || lo.is_nan() || hi.is_nan());
+        Interval { lo, hi }
+    }
+
+    pub fn point(v: f64) -> Interval {
+        Interval { lo: v, hi: v }
+    }
+
+    pub fn contains(&self, v: f64) -> bool {
+        self.lo <= v && v <= self.hi
+    }
+
+    pub fn width(&self) -> f64 {
+        self.hi - self.lo
+    }
+
+    pub fn mid(&self) -> f64 {
+        0.5 * (self.lo + self.hi)
+    }
+
+    /// The largest magnitude in the interval.
+    pub fn mag(&self) -> f64 {
+        self.lo.abs().max(self.hi.abs())
+    }
+
+    fn outward(lo: f64, hi: f64, ulps: usize) -> Interval {
+        if lo.is_nan() || hi.is_nan() {
+            return Interval {
+                lo: f64::NAN,
+                hi: f64::NAN,
+            };
+        }
+        Interval {
+            lo: down(lo, ulps),
+            hi: up(hi, ulps),
+        }
+    }
+
+    /// Widened by `r` on both sides (rounded outward).
+    pub fn widen(&self, r: f64) -> Interval {
+        Interval::outward(self.lo - r, self.hi + r, 1)
+    }
+
+    pub fn hull(&self, o: &Interval) -> Interval {
+        Interval {
+            lo: self.lo.min(o.lo),
+            hi: self.hi.max(o.hi),
+        }
+    }
+
+    pub fn abs(&self) -> Interval {
+        if self.lo >= 0.0 {
+            *self
+        } else if self.hi <= 0.0 {
+            Interval::new(-self.hi, -self.lo)
+        } else {
+            Interval::new(0.0, self.mag())
+        }
+    }
+
+    pub fn min(&self, o: &Interval) -> Interval {
+        Interval::new(self.lo.min(o.lo), self.hi.min(o.hi))
+    }
+
+    pub fn max(&self, o: &Interval) -> Interval {
+        Interval::new(self.lo.max(o.lo), self.hi.max(o.hi))
+    }
+
+    pub fn clamp(&self, lo: f64, hi: f64) -> Interval {
+        Interval::new(self.lo.clamp(lo, hi), self.hi.clamp(lo, hi))
+    }
+
+    /// A monotone library function: its values at the ends, moved out.
+    fn monotone(&self, f: impl Fn(f64) -> f64, increasing: bool) -> Interval {
+        let (a, b) = (f(self.lo), f(self.hi));
+        let (lo, hi) = if increasing { (a, b) } else { (b, a) };
+        Interval::outward(lo, hi, LIBM_ULPS).widen(f64::MIN_POSITIVE)
+    }
+
+    /// `sin` over the interval: the ends, and +-1 where a crest or trough lies inside.
+    fn sin_of(&self) -> Interval {
+        if !(self.lo.is_finite() && self.hi.is_finite()) || self.width() >= TAU {
+            return Interval::new(-1.0, 1.0);
+        }
+        let (a, b) = (self.lo.sin(), self.hi.sin());
+        let (mut lo, mut hi) = (a.min(b), a.max(b));
+        // Crests at pi/2 + 2 k pi, troughs at -pi/2 + 2 k pi.
+        let has = |phase: f64| {
+            let k = ((self.lo - phase) / TAU).ceil();
+            phase + k * TAU <= self.hi
+        };
+        if has(FRAC_PI_2) {
+            hi = 1.0;
+        }
+        if has(-FRAC_PI_2) {
+            lo = -1.0;
+        }
+        // Absolute slack: `cos` comes here shifted by a rounded pi/2.
+        Interval::outward(lo, hi, LIBM_ULPS)
+            .widen(1e-15)
+            .clamp(-1.0, 1.0)
+    }
+}
+
+impl Scalar for Interval {
+    fn constant(c: f64) -> Self {
+        Interval::point(c)
+    }
+    fn neg(self) -> Self {
+        Interval::new(-self.hi, -self.lo)
+    }
+    fn add(self, b: Self) -> Self {
+        Interval::outward(self.lo + b.lo, self.hi + b.hi, 1)
+    }
+    fn sub(self, b: Self) -> Self {
+        Interval::outward(self.lo - b.hi, self.hi - b.lo, 1)
+    }
+    fn mul(self, b: Self) -> Self {
+        // 0 * inf is taken as 0: the exact product of a zero and any finite number.
+        let p = |x: f64, y: f64| if x == 0.0 || y == 0.0 { 0.0 } else { x * y };
+        let c = [
+            p(self.lo, b.lo),
+            p(self.lo, b.hi),
+            p(self.hi, b.lo),
+            p(self.hi, b.hi),
+        ];
+        let lo = c.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = c.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        Interval::outward(lo, hi, 1)
+    }
+    fn div(self, b: Self) -> Self {
+        if b.lo <= 0.0 && b.hi >= 0.0 {
+            return Interval::ENTIRE;
+        }
+        let c = [
+            self.lo / b.lo,
+            self.lo / b.hi,
+            self.hi / b.lo,
+            self.hi / b.hi,
+        ];
+        let lo = c.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = c.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        Interval::outward(lo, hi, 1)
+    }
+    fn powi(self, n: i32) -> Self {
+        if n == 0 {
+            return Interval::point(1.0);
+        }
+        if n < 0 {
+            return Interval::point(1.0).div(self.powi(-n));
+        }
+        // Repeated multiplication (each step rounded outward); for even powers of an
+        // interval around 0 the lower end is 0.
+        let base = if n % 2 == 0 { self.abs() } else { self };
+        let mut acc = base;
+        for _ in 1..n {
+            acc = acc.mul(base);
+        }
+        if n % 2 == 0 {
+            acc.lo = acc.lo.max(0.0);
+        }
+        acc
+    }
+    fn powf(self, c: f64) -> Self {
+        // a^c = exp(c ln a), defined for a > 0.
+        if self.lo <= 0.0 {
+            if c > 0.0 && self.hi >= 0.0 && self.lo >= 0.0 {
+                let hi = Interval::point(self.hi).ln().mul(Interval::point(c)).exp();
+                return Interval::new(0.0, hi.hi);
+            }
+            return Interval::ENTIRE;
+        }
+        self.ln().mul(Interval::point(c)).exp()
+    }
+    fn pow(self, b: Self) -> Self {
+        if self.lo <= 0.0 {
+            return Interval::ENTIRE;
+        }
+        self.ln().mul(b).exp()
+    }
+    fn call1(self, f: Func1) -> Self {
+        match f {
+            Func1::Sin => self.sin_of(),
+            Func1::Cos => Interval::outward(self.lo + FRAC_PI_2, self.hi + FRAC_PI_2, 2).sin_of(),
+            Func1::Tan => {
+                // Continuous between poles at pi/2 + k pi.
+                let k = ((self.lo - FRAC_PI_2) / PI).ceil();
+                if FRAC_PI_2 + k * PI <= self.hi || !self.width().is_finite() {
+                    Interval::ENTIRE
+                } else {
+                    self.monotone(f64::tan, true)
+                }
+            }
+            Func1::Exp => {
+                let r = self.monotone(f64::exp, true);
+                Interval::new(r.lo.max(0.0), r.hi)
+            }
+            Func1::Ln => {
+                if self.hi <= 0.0 {
+                    Interval {
+                        lo: f64::NAN,
+                        hi: f64::NAN,
+                    }
+                } else if self.lo <= 0.0 {
+                    Interval::new(f64::NEG_INFINITY, self.monotone(f64::ln, true).hi)
+                } else {
+                    self.monotone(f64::ln, true)
+                }
+            }
+            Func1::Sqrt => {
+                let s = self.max(&Interval::point(0.0));
+                if self.hi < 0.0 {
+                    return Interval {
+                        lo: f64::NAN,
+                        hi: f64::NAN,
+                    };
+                }
+                let r = s.monotone(f64::sqrt, true);
+                Interval::new(r.lo.max(0.0), r.hi)
+            }
+            Func1::Tanh => self.monotone(f64::tanh, true).clamp(-1.0, 1.0),
+            Func1::Abs => self.abs(),
+            // Into (-pi, pi]; the identity when the whole interval is already there.
+            Func1::Wrap => {
+                if self.lo > -PI && self.hi <= PI {
+                    self
+                } else {
+                    Interval::new(-PI, PI).widen(1e-15)
+                }
+            }
+        }
+    }
+    fn call2(self, f: Func2, b: Self) -> Self {
+        match f {
+            Func2::Min => self.min(&b),
+            Func2::Max => self.max(&b),
+            Func2::Atan2 => {
+                // atan2(y, x) with x > 0 is atan(y / x), monotone in y / x.
+                if b.lo > 0.0 {
+                    self.div(b).monotone(f64::atan, true)
+                } else {
+                    Interval::new(-PI, PI).widen(1e-15)
+                }
+            }
+        }
+    }
+}
+
+impl Interval {
+    pub fn ln(self) -> Interval {
+        self.call1(Func1::Ln)
+    }
+    pub fn exp(self) -> Interval {
+        self.call1(Func1::Exp)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::rngs::Xoshiro256PlusPlus;
+    use rand::{RngExt, SeedableRng};
+
+    /// A random interval and points inside it.
+    fn sample(rng: &mut Xoshiro256PlusPlus, lo: f64, hi: f64) -> (Interval, [f64; 8]) {
+        let a = rng.random_range(lo..hi);
+        let b = rng.random_range(lo..hi);
+        let iv = Interval::new(a.min(b), a.max(b));
+        let mut pts = [0.0; 8];
+        pts[0] = iv.lo;
+        pts[1] = iv.hi;
+        for p in &mut pts[2..] {
+            *p = if iv.lo < iv.hi {
+                rng.random_range(iv.lo..=iv.hi)
+            } else {
+                iv.lo
+            };
+        }
+        (iv, pts)
+    }
+
+    // Every operation contains the f64 result at every sampled point of its operands,
+    // for 20 000 random intervals each.
+    #[test]
+    fn every_operation_encloses_its_pointwise_results() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+        type Op1 = (
+            &'static str,
+            fn(Interval) -> Interval,
+            fn(f64) -> f64,
+            f64,
+            f64,
+        );
+        let unary: [Op1; 11] = [
+            ("neg", |a| a.neg(), |x| -x, -10.0, 10.0),
+            ("sin", |a| a.call1(Func1::Sin), f64::sin, -20.0, 20.0),
+            ("cos", |a| a.call1(Func1::Cos), f64::cos, -20.0, 20.0),
+            ("tan", |a| a.call1(Func1::Tan), f64::tan, -3.0, 3.0),
+            ("exp", |a| a.call1(Func1::Exp), f64::exp, -20.0, 20.0),
+            ("ln", |a| a.call1(Func1::Ln), f64::ln, 1e-6, 50.0),
+            ("sqrt", |a| a.call1(Func1::Sqrt), f64::sqrt, 0.0, 50.0),
+            ("tanh", |a| a.call1(Func1::Tanh), f64::tanh, -5.0, 5.0),
+            ("abs", |a| a.call1(Func1::Abs), f64::abs, -5.0, 5.0),
+            ("x^3", |a| a.powi(3), |x| x.powi(3), -5.0, 5.0),
+            ("x^2", |a| a.powi(2), |x| x.powi(2), -5.0, 5.0),
+        ];
+        for (name, f, g, lo, hi) in unary {
+            for _ in 0..20_000 {
+                let (iv, pts) = sample(&mut rng, lo, hi);
+                let r = f(iv);
+                for p in pts {
+                    let v = g(p);
+                    assert!(
+                        r.contains(v),
+                        "{name}({iv:?}) = {r:?} misses {name}({p}) = {v}"
+                    );
+                }
+            }
+        }
+        type Op2 = (
+            &'static str,
+            fn(Interval, Interval) -> Interval,
+            fn(f64, f64) -> f64,
+        );
+        let binary: [Op2; 6] = [
+            ("add", |a, b| a.add(b), |x, y| x + y),
+            ("sub", |a, b| a.sub(b), |x, y| x - y),
+            ("mul", |a, b| a.mul(b), |x, y| x * y),
+            ("div", |a, b| a.div(b), |x, y| x / y),
+            ("atan2", |a, b| a.call2(Func2::Atan2, b), f64::atan2),
+            ("pow", |a, b| a.pow(b), f64::powf),
+        ];
+        for (name, f, g) in binary {
+            for _ in 0..20_000 {
+                let lo = if name == "pow" { 0.01 } else { -10.0 };
+                let (a, pa) = sample(&mut rng, lo, 10.0);
+                let (b, pb) = sample(&mut rng, -3.0, 3.0);
+                let r = f(a, b);
+                for (x, y) in pa.iter().zip(pb.iter()) {
+                    let v = g(*x, *y);
+                    if v.is_finite() {
+                        assert!(r.contains(v), "{name}({a:?}, {b:?}) = {r:?} misses {v}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rounding_is_outward() {
+        // The sum of the doubles 0.1 and 0.2 is not a double; the rounded sum is
+        // strictly inside the interval, one ulp from each end.
+        let s = Interval::point(0.1).add(Interval::point(0.2));
+        assert!(s.lo < 0.1 + 0.2 && 0.1 + 0.2 < s.hi);
+        assert_eq!((s.lo.next_up(), s.hi.next_down()), (0.1 + 0.2, 0.1 + 0.2));
+        // A crest inside: sin reaches 1.
+        let r = Interval::new(1.0, 2.0).call1(Func1::Sin);
+        assert_eq!(r.hi, 1.0);
+        assert!(r.lo <= 1.0f64.sin());
+    }
+}

@@ -1,0 +1,282 @@
+//! The certificate: its bounds are sound at random points of random boxes, a planted
+//! unsafe network is falsified where it is unsafe, and the double integrator's
+//! Example with a constant network is certified with numbers checked by hand.
+
+use cbfd_core::barrier::RowsTape;
+use cbfd_core::certify::{certify, CertifySettings, Verdict};
+use cbfd_core::interval::Interval;
+use cbfd_core::nn::{Activation, FeatureMap, Layer, Mlp};
+use cbfd_core::prelude::*;
+use rand::rngs::Xoshiro256PlusPlus;
+use rand::{RngExt, SeedableRng};
+
+fn model(name: &str) -> Model {
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../config")
+            .join(name),
+    )
+    .unwrap();
+    (*Scenario::from_toml(&text).expect("loads").model).clone()
+}
+
+/// A network for `model` with the given layers (identity-normalized).
+fn network(model: &Model, features: FeatureMap, layers: Vec<Layer>, act: Activation) -> Mlp {
+    let d = features.dim();
+    let m = model.system.m();
+    let (u_lower, u_upper) = match &model.system.u_box {
+        Some(b) => (
+            Some(b.lower()[..m].iter().map(|v| *v as f32).collect()),
+            Some(b.upper()[..m].iter().map(|v| *v as f32).collect()),
+        ),
+        None => (None, None),
+    };
+    Mlp {
+        features,
+        activation: act,
+        in_mean: vec![0.0; d],
+        in_std: vec![1.0; d],
+        out_mean: vec![0.0; m],
+        out_std: vec![1.0; m],
+        layers,
+        u_lower,
+        u_upper,
+        scenario_name: model.name.clone(),
+        scenario_hash: model.hash,
+        iteration: 0,
+        metrics: String::new(),
+    }
+}
+
+fn random_layer(rng: &mut Xoshiro256PlusPlus, inp: usize, out: usize, scale: f32) -> Layer {
+    let w = (0..inp * out)
+        .map(|_| rng.random_range(-scale..scale))
+        .collect();
+    let b = (0..out).map(|_| rng.random_range(-scale..scale)).collect();
+    Layer::new(inp, out, w, b)
+}
+
+// 10^5 random states inside 1000 random boxes, on every kind of system (built-in
+// with the paper's feature map, expression systems with one, two and four inputs) and
+// both activations: each barrier's enclosed pieces, the network's bounds and the
+// certified row bound hold the values the real-time code computes at the state.
+#[test]
+fn the_certified_bounds_hold_at_every_sampled_state() {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+    let mut points = 0;
+    for (name, act) in [
+        ("water_vehicle.toml", Activation::Relu),
+        ("unicycle_accel.toml", Activation::Tanh),
+        ("acc.toml", Activation::Relu),
+        ("robot_team.toml", Activation::Tanh),
+    ] {
+        let sc = model(name);
+        let (n, m) = (sc.system.n(), sc.system.m());
+        let features = FeatureMap::for_model(&sc);
+        let d = features.dim();
+        let scale = if name == "acc.toml" { 0.05 } else { 1.0 };
+        let mut mlp = network(
+            &sc,
+            features,
+            vec![
+                random_layer(&mut rng, d, 64, scale),
+                random_layer(&mut rng, 64, 64, 1.0),
+                random_layer(&mut rng, 64, m, 1.0),
+            ],
+            act,
+        );
+        if name == "acc.toml" {
+            // Newtons: outputs of the order of the input box.
+            mlp.out_std = vec![2000.0];
+        }
+        let fb = mlp.features.bounds().unwrap();
+        let tape = RowsTape::new(&sc.system, &sc.barriers).unwrap();
+        let w_box = &sc.system.w_box;
+        for _ in 0..250 {
+            let (lo, hi): (Vec<f64>, Vec<f64>) = (0..n)
+                .map(|i| {
+                    let (a, b) = (sc.initial.lower[i] - 3.0, sc.initial.upper[i] + 3.0);
+                    let c = rng.random_range(a..b);
+                    // One box in five is a single state: there the bounds are as tight
+                    // as they get, and the f32 kernel's rounding is what they must cover.
+                    let r = if rng.random_range(0..5) == 0 {
+                        0.0
+                    } else {
+                        rng.random_range(0.0..0.3) * (b - a).max(1.0) * 0.1
+                    };
+                    (c - r, c + r)
+                })
+                .unzip();
+            let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
+            let mut u = [Interval::point(0.0); MAX_INPUTS];
+            mlp.output_bounds(&fb, &x, &mut u[..m]);
+            let mut enclosures = Vec::new();
+            tape.enclose(&sc.barriers, &x, |_, e| enclosures.push(e.clone()));
+            for _ in 0..100 {
+                let s: Vec<f64> = (0..n).map(|i| rng.random_range(lo[i]..=hi[i])).collect();
+                let mut control = [0.0; MAX_INPUTS];
+                mlp.forward(&s, &mut control[..m]);
+                for j in 0..m {
+                    assert!(
+                        u[j].contains(control[j]),
+                        "{name}: network output {j} = {} outside {:?} at {s:?}",
+                        control[j],
+                        u[j]
+                    );
+                }
+                let rows = sc.rows(&s, true);
+                sc.for_each_row(&s, |i, row| {
+                    let e = &enclosures[i];
+                    let tol = |v: f64| 1e-9 * (1.0 + v.abs());
+                    // The closed form and the tape round differently: a hair of slack.
+                    let holds = |iv: &Interval, v: f64| iv.lo - tol(v) <= v && v <= iv.hi + tol(v);
+                    assert!(holds(&e.h, row.h), "{name} h");
+                    assert!(
+                        holds(&e.psi_x, row.psi_x),
+                        "{name} Psi {:?} vs {}",
+                        e.psi_x,
+                        row.psi_x
+                    );
+                    for j in 0..m {
+                        assert!(holds(&e.a[j], row.lg_lf_h[j]), "{name} a");
+                    }
+                    let c = rows.rows()[i];
+                    let value: f64 = (0..m).map(|j| c.a[j] * control[j]).sum::<f64>() - c.b;
+                    let bound = e.row_lower(&u[..m], w_box);
+                    assert!(
+                        value >= bound - tol(value),
+                        "{name} barrier {i}: row {value} below the certified {bound} at {s:?}"
+                    );
+                });
+                points += 1;
+            }
+        }
+    }
+    assert_eq!(points, 100_000);
+}
+
+/// The double integrator, `h = x1^2 - 1`, `k = (1, 1)`, `W = [-0.1, 0.1]` on `x1'`, and a
+/// network that always answers `u = 1`, over the box `x1 in [2, 3]`, `x2 in [0, 1]`.
+/// By hand, interval arithmetic on the row's pieces gives
+/// `a = 2 x1 in [4, 6]`, `Psi = 2 x2^2 + 2 (2 x1 x2) + (x1^2 - 1) in [0 + 0 + 3, ..]`,
+/// so `a u + Psi >= 7`; `P = (4 x2 + 4 x1) w + 2 w^2 >= [8, 16] [-0.1, 0.1] = -1.6`:
+/// the certified bound is 5.4 (less the network's rounding bound), and the true minimum
+/// (at `(2, 0)`, `w = -0.1`) is 4 + 3 - 0.8 + 0.02 = 6.22.
+#[test]
+fn a_constant_network_on_the_example_is_certified_by_hand() {
+    let sc = model("double_integrator.toml");
+    let mlp = network(
+        &sc,
+        FeatureMap::for_model(&sc),
+        vec![
+            Layer::new(2, 1, vec![0.0, 0.0], vec![0.0]),
+            Layer::new(1, 1, vec![0.0], vec![1.0]),
+        ],
+        Activation::Relu,
+    );
+    let region = BoxSet::new(&[2.0, 0.0], &[3.0, 1.0]);
+    let r = certify(&sc, &mlp, &region, &CertifySettings::default()).unwrap();
+    assert_eq!(r.boxes, 1, "one box suffices");
+    assert_eq!(r.verified, 1.0);
+    let bound = r.worst_certified_bound.unwrap();
+    assert!(
+        (5.4 - 1e-5..=5.4).contains(&bound),
+        "certified {bound}, by hand 5.4"
+    );
+    assert!(bound <= 6.22);
+}
+
+/// A network that pushes the Example's vehicle into the obstacle for `x1 < 1.8`
+/// (`u = 5 - 40 relu(1.8 - x1)`) and away from it beyond: the certificate finds
+/// witnesses only there, each a real violation, and no verified box is unsound.
+#[test]
+fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
+    let sc = model("double_integrator.toml");
+    let mlp = network(
+        &sc,
+        FeatureMap::for_model(&sc),
+        vec![
+            Layer::new(2, 1, vec![-1.0, 0.0], vec![1.8]),
+            Layer::new(1, 1, vec![-40.0], vec![5.0]),
+        ],
+        Activation::Relu,
+    );
+    let region = BoxSet::new(&[1.0, -2.0], &[4.0, 2.0]);
+    let settings = CertifySettings {
+        max_boxes: 4000,
+        ..Default::default()
+    };
+    let r = certify(&sc, &mlp, &region, &settings).unwrap();
+    assert!(r.falsified > 0.0 && !r.witnesses.is_empty(), "{r:?}");
+    for w in &r.witnesses {
+        assert!(
+            w.state[0] < 1.8,
+            "a witness where the network is safe: {w:?}"
+        );
+        let mut u = [0.0];
+        mlp.forward(&w.state, &mut u);
+        let c = sc.rows(&w.state, true).rows()[0];
+        assert!(c.a[0] * u[0] - c.b < 0.0, "{w:?}");
+    }
+    // Every verified box holds: no state drawn in one violates the row.
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(9);
+    let verified: Vec<_> = r
+        .leaves
+        .iter()
+        .filter(|l| l.verdict == Verdict::Verified)
+        .collect();
+    assert!(!verified.is_empty());
+    for l in verified {
+        for _ in 0..20 {
+            let s: Vec<f64> = (0..2)
+                .map(|i| rng.random_range(l.lower[i]..=l.upper[i]))
+                .collect();
+            let mut u = [0.0];
+            mlp.forward(&s, &mut u);
+            let c = sc.rows(&s, true).rows()[0];
+            assert!(
+                c.a[0] * u[0] - c.b >= -1e-9,
+                "verified box {l:?} violated at {s:?}"
+            );
+        }
+    }
+}
+
+/// Where `f32` arithmetic cancels catastrophically (`y = 1000.1 x1 - 1000 x2` near
+/// `x1 = x2`, each term rounded at 6e-5 and the difference near 0), the network's
+/// bounds still hold the kernel's answer (a relative slack on the result alone would
+/// not: the answer is near 0 and its error is not).
+#[test]
+fn the_network_bounds_cover_f32_cancellation() {
+    let sc = model("double_integrator.toml");
+    let mlp = network(
+        &sc,
+        FeatureMap::for_model(&sc),
+        vec![
+            Layer::new(2, 2, vec![1000.1, 0.0, 0.0, 1000.0], vec![0.0, 0.0]),
+            Layer::new(2, 1, vec![1.0, -1.0], vec![0.0]),
+        ],
+        Activation::Relu,
+    );
+    let fb = mlp.features.bounds().unwrap();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
+    let mut off_exact = 0;
+    for _ in 0..20_000 {
+        let x1: f64 = rng.random_range(0.5..2.0);
+        let x = [x1, x1 * 1.0001 + rng.random_range(-1e-6..1e-6)];
+        let mut u = [0.0];
+        mlp.forward(&x, &mut u);
+        let mut b = [Interval::point(0.0)];
+        mlp.output_bounds(&fb, &[Interval::point(x[0]), Interval::point(x[1])], &mut b);
+        assert!(
+            b[0].contains(u[0]),
+            "kernel {} outside {:?} at {x:?}",
+            u[0],
+            b[0]
+        );
+        let exact = 1000.1f32 as f64 * (x[0] as f32 as f64) - 1000.0 * (x[1] as f32 as f64);
+        off_exact += ((u[0] - exact).abs() > 1e-9) as usize;
+    }
+    // The kernel's rounding is real here: most answers differ from the exact value.
+    assert!(off_exact > 10_000, "{off_exact}");
+}
