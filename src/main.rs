@@ -133,6 +133,10 @@ enum Command {
         /// cases (overrides dagger.falsify_budget; 0 turns it off).
         #[arg(long)]
         falsify: Option<usize>,
+        /// Certify every network with this many boxes, report the verified share,
+        /// and train on the witnesses (overrides dagger.certify_boxes; 0 turns it off).
+        #[arg(long)]
+        certify: Option<usize>,
         /// Write a Rerun recording (with the daemon: every rollout and the metrics).
         #[arg(long)]
         record: Option<PathBuf>,
@@ -659,6 +663,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             instance,
             iterations,
             falsify,
+            certify,
             record,
             json,
         } => {
@@ -678,6 +683,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 instance,
                 iterations,
                 falsify,
+                certify,
                 quiet: json,
                 record,
             })?;

@@ -390,12 +390,15 @@ fn dagger_on_every_scenario_written_in_the_file_through_the_daemon_equals_in_pro
     for name in ["unicycle_accel", "acc", "robot_team"] {
         let cfg = quick_dagger_config(name, &dir);
         let run = |out: &std::path::Path, daemon: bool| -> Value {
+            // Counterexample-guided too: the certificate's witnesses join `D` alike.
             let mut args = vec![
                 "dagger",
                 "--config",
                 cfg.to_str().unwrap(),
                 "--out",
                 out.to_str().unwrap(),
+                "--certify",
+                "300",
                 "--json",
             ];
             if daemon {
@@ -421,6 +424,10 @@ fn dagger_on_every_scenario_written_in_the_file_through_the_daemon_equals_in_pro
             via_daemon[0]["dataset_size"].as_u64().unwrap() > 50,
             "{name}: {via_daemon}"
         );
+        for r in via_daemon.as_array().unwrap() {
+            let share = r["certified"].as_f64().expect("certified");
+            assert!((0.0..=1.0).contains(&share), "{name}: {r}");
+        }
         assert_eq!(via_daemon, run(&inproc, false), "{name}");
         assert_eq!(
             std::fs::read(daemon.join("dataset.safetensors")).unwrap(),

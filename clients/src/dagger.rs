@@ -40,6 +40,8 @@ pub struct DaggerOptions {
     pub iterations: Option<usize>,
     /// Override `dagger.falsify_budget`.
     pub falsify: Option<usize>,
+    /// Override `dagger.certify_boxes`.
+    pub certify: Option<usize>,
     pub quiet: bool,
     /// A Rerun recording: through the daemon's recorder (trajectories of every
     /// iteration and the metrics), or in process (the metrics).
@@ -165,6 +167,9 @@ pub fn table(reports: &[IterationReport]) -> String {
                 r.falsified_min_h.map_or("-".into(), |h| {
                     format!("{h:.4} (+{})", r.counterexample_samples)
                 }),
+                r.certified.map_or("-".into(), |c| {
+                    format!("{:.1}% (+{})", 100.0 * c, r.witness_samples)
+                }),
                 format!("{:.1}", r.wall_s),
             ]
         })
@@ -181,6 +186,7 @@ pub fn table(reports: &[IterationReport]) -> String {
             "min h",
             "imitation RMSE",
             "falsified min h (+samples)",
+            "certified (+witnesses)",
             "wall [s]",
         ],
         &rows,
@@ -201,6 +207,9 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
             anyhow::bail!("argument `--falsify`: must be 0 (off) or >= 2");
         }
         sc.run.dagger.falsify_budget = b;
+    }
+    if let Some(b) = opts.certify {
+        sc.run.dagger.certify_boxes = b;
     }
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("creating {}", opts.out.display()))?;

@@ -123,6 +123,7 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         instance,
         iterations: None,
         falsify: None,
+        certify: None,
         quiet: false,
         record: Some(dir.join("dagger.rrd")),
     })?;

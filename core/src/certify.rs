@@ -90,6 +90,8 @@ pub struct CertifySettings {
     /// A box with a witness is falsified once every side is at most this share of the
     /// region's; a larger one is split.
     pub falsified_width: f64,
+    /// Witnesses kept in the report, the worst first.
+    pub max_witnesses: usize,
 }
 
 impl Default for CertifySettings {
@@ -99,6 +101,7 @@ impl Default for CertifySettings {
             samples_per_box: 16,
             seed: 1,
             falsified_width: 1.0 / 32.0,
+            max_witnesses: 10,
         }
     }
 }
@@ -161,13 +164,18 @@ pub fn certify(
         .collect();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(settings.seed);
     let start = Instant::now();
-    let mut queue: Vec<(Vec<f64>, Vec<f64>)> =
-        vec![(region.lower[..n].to_vec(), region.upper[..n].to_vec())];
+    // Breadth first: boxes are refined generation by generation, so a budget that runs
+    // out leaves the region evenly split, not one corner finely and the rest whole.
+    let mut queue: std::collections::VecDeque<(Vec<f64>, Vec<f64>)> =
+        std::collections::VecDeque::from([(
+            region.lower[..n].to_vec(),
+            region.upper[..n].to_vec(),
+        )]);
     let (mut boxes, mut dropped) = (0usize, 0usize);
     let mut leaves = Vec::new();
     let mut witnesses: Vec<Witness> = Vec::new();
     let mut enclosures: Vec<RowEnclosure> = Vec::with_capacity(model.barriers.len());
-    while let Some((lo, hi)) = queue.pop() {
+    while let Some((lo, hi)) = queue.pop_front() {
         boxes += 1;
         let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
         enclosures.clear();
@@ -253,8 +261,8 @@ pub fn certify(
             let (mut hi_left, mut lo_right) = (hi.clone(), lo.clone());
             hi_left[i] = mid;
             lo_right[i] = mid;
-            queue.push((lo.clone(), hi_left));
-            queue.push((lo_right, hi.clone()));
+            queue.push_back((lo.clone(), hi_left));
+            queue.push_back((lo_right, hi.clone()));
             continue;
         } else {
             Verdict::Undecided
@@ -289,7 +297,7 @@ pub fn certify(
     };
     let seconds = start.elapsed().as_secs_f64();
     witnesses.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
-    witnesses.truncate(10);
+    witnesses.truncate(settings.max_witnesses);
     Ok(CertifyReport {
         region_lower: region.lower[..n].to_vec(),
         region_upper: region.upper[..n].to_vec(),

@@ -55,6 +55,10 @@ pub struct DaggerConfig {
     pub falsify_budget: usize,
     /// How many worst cases each falsifier run contributes.
     pub counterexamples: usize,
+    /// Boxes `cbfd certify` may spend on each new network (0: off). The witnesses of
+    /// its falsified boxes, labelled by the expert, join `D` (counterexample-guided
+    /// DAgger), and the verified share is reported per network.
+    pub certify_boxes: usize,
     pub seed: u64,
 }
 
@@ -71,6 +75,7 @@ impl Default for DaggerConfig {
             label_margin: 0.0,
             falsify_budget: 0,
             counterexamples: 8,
+            certify_boxes: 0,
             seed: 11,
         }
     }

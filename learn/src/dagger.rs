@@ -17,8 +17,14 @@
 //! each new network but the last is handed to the [falsifier](cbfd_core::falsify): its
 //! worst cases' initial states join `X0^s`, and the states the network flew through
 //! in them, labelled by `pi*`, join `D` before the next iteration.
+//!
+//! With `dagger.certify_boxes > 0`, each new network is also certified
+//! ([`cbfd_core::certify`]) over the default region: its verified share is reported,
+//! and (but for the last) the witness states of its falsified boxes, labelled by `pi*`,
+//! join `D` (counterexample-guided DAgger).
 
 use crate::train::{train, Dataset, TrainReport};
+use cbfd_core::certify::{certify, default_region, CertifySettings};
 use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
 use cbfd_core::error::{Error, Result};
 use cbfd_core::falsify::{falsify, FalsifySettings, Finding};
@@ -265,6 +271,13 @@ pub struct IterationReport {
     /// The smallest `min_h` the falsifier found against this network (null: not run).
     #[serde(default)]
     pub falsified_min_h: Option<f64>,
+    /// The verified share of the robust safe volume of the certificate's default
+    /// region (null: not certified, `dagger.certify_boxes = 0`).
+    #[serde(default)]
+    pub certified: Option<f64>,
+    /// Samples the certificate's witnesses against this network added to `D`.
+    #[serde(default)]
+    pub witness_samples: usize,
     pub wall_s: f64,
 }
 
@@ -376,6 +389,28 @@ pub fn run(
                 state.dataset.extend(data);
             }
         }
+        let (mut certified, mut witness_samples) = (None, 0);
+        if cfg.certify_boxes > 0 {
+            observer.on_stage(&format!("iteration {i}: certifying pi^_{}", i + 1));
+            let settings = CertifySettings {
+                max_boxes: cfg.certify_boxes,
+                seed: cfg.seed.wrapping_add(i as u64),
+                max_witnesses: 500,
+                ..Default::default()
+            };
+            let report = certify(&sc.model, &mlp_arc, &default_region(&sc.model), &settings)?;
+            certified = Some(report.verified);
+            if i < cfg.iterations {
+                // The teacher's labels at the witness states.
+                let mut expert = ExpertPolicy::new(rollouts_teacher(sc)?, PolicyKind::Exact)?;
+                for w in &report.witnesses {
+                    let mut u = [0.0; MAX_INPUTS];
+                    expert.control(&w.state, &mut u[..m]);
+                    state.dataset.push(&w.state, &u[..m]);
+                    witness_samples += 1;
+                }
+            }
+        }
         state.latest = Some(mlp_arc);
         state.reports.push(IterationReport {
             network: i + 1,
@@ -388,11 +423,18 @@ pub fn run(
             validation,
             counterexample_samples: counter_samples,
             falsified_min_h,
+            certified,
+            witness_samples,
             wall_s: t0.elapsed().as_secs_f64(),
         });
         observer.on_network(&state, &mlp)?;
     }
     Ok(state)
+}
+
+/// The teacher of the rollouts (the model, or its cautious copy).
+fn rollouts_teacher(sc: &Scenario) -> Result<Arc<Model>> {
+    Ok(Rollouts::new(sc)?.teacher)
 }
 
 /// The falsifier's worst cases against `mlp` (from all of `X0`, like the rollouts),

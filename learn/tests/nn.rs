@@ -325,6 +325,8 @@ fn best_follows_collisions_then_reach_then_imitation() {
         },
         counterexample_samples: 0,
         falsified_min_h: None,
+        certified: None,
+        witness_samples: 0,
         wall_s: 0.0,
     };
     let r = [
