@@ -12,7 +12,11 @@
 //! - [`simulate`]: the one stepper used by `cbfd simulate` and the plant;
 //! - [`nn`]: the imitating network's f32 forward pass and the policies on it;
 //! - [`falsify`]: the search for counterexamples that the paper's conclusion
-//!   proposes to feed back into Algorithm 1 (which lives in `cbfd-learn`).
+//!   proposes to feed back into Algorithm 1 (which lives in `cbfd-learn`);
+//! - [`certify`]: a proof, box by box, that the network meets its robust rows (the
+//!   paper leaves verification to future work), over [`interval`]s;
+//! - [`expr`] and [`symbolic`]: the expressions of a scenario file and their
+//!   derivatives, taken symbolically at load.
 
 pub mod barrier;
 pub mod certify;
