@@ -674,49 +674,74 @@ impl RowsTape {
         self.tape.is_empty()
     }
 
-    /// Hands `visit` the row of every barrier at `x`, in order.
-    pub fn rows(&self, barriers: &[Barrier], x: &[f64], mut visit: impl FnMut(usize, &RobustRow)) {
+    /// Runs the tape at `x` (over any scalar) and hands `visit` each barrier's outputs.
+    fn pieces<S: Scalar>(
+        &self,
+        barriers: usize,
+        x: &[S],
+        mut visit: impl FnMut(usize, &Pieces<S>),
+    ) {
         let (m, l) = (self.m, self.l);
         let per = Self::per_barrier(m, l);
         self.tape.with_outputs(x, |out| {
-            for (i, b) in barriers.iter().enumerate() {
+            for i in 0..barriers {
                 let mut at = i * per;
                 let mut next = || {
                     at += 1;
                     out.get(at - 1)
                 };
-                let mut row = RobustRow {
-                    relative_degree: b.relative_degree,
-                    gains: b.gains,
-                    m,
-                    l,
+                let zero = S::constant(0.0);
+                let mut p = Pieces {
                     h: next(),
                     lf_h: next(),
-                    lm_h: [0.0; MAX_DISTURBANCES],
-                    lg_h: [0.0; MAX_INPUTS],
-                    lg_lf_h: [0.0; MAX_INPUTS],
-                    psi_x: 0.0,
-                    p_lin: [0.0; MAX_DISTURBANCES],
-                    p_quad: [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES],
-                    coupling: 0.0,
-                    rate_term: 0.0,
+                    lm_h: [zero; MAX_DISTURBANCES],
+                    lg_h: [zero; MAX_INPUTS],
+                    a: [zero; MAX_INPUTS],
+                    psi_x: zero,
+                    p_lin: [zero; MAX_DISTURBANCES],
+                    p_quad: [[zero; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+                    coupling: [zero; MAX_INPUTS * MAX_DISTURBANCES],
                 };
-                row.lm_h[..l].iter_mut().for_each(|v| *v = next());
-                if b.relative_degree == 2 {
-                    row.rate_term = rate_term(&row.lm_h, &self.rate_bound, l);
-                }
-                row.lg_h[..m].iter_mut().for_each(|v| *v = next());
-                row.lg_lf_h[..m].iter_mut().for_each(|v| *v = next());
-                row.psi_x = next();
-                row.p_lin[..l].iter_mut().for_each(|v| *v = next());
+                p.lm_h[..l].iter_mut().for_each(|v| *v = next());
+                p.lg_h[..m].iter_mut().for_each(|v| *v = next());
+                p.a[..m].iter_mut().for_each(|v| *v = next());
+                p.psi_x = next();
+                p.p_lin[..l].iter_mut().for_each(|v| *v = next());
                 for k in 0..l {
-                    row.p_quad[k][..l].iter_mut().for_each(|v| *v = next());
+                    p.p_quad[k][..l].iter_mut().for_each(|v| *v = next());
                 }
-                for _ in 0..m * l {
-                    row.coupling = row.coupling.max(next().abs());
-                }
-                visit(i, &row);
+                p.coupling[..m * l].iter_mut().for_each(|v| *v = next());
+                visit(i, &p);
             }
+        })
+    }
+
+    /// Hands `visit` the row of every barrier at `x`, in order.
+    pub fn rows(&self, barriers: &[Barrier], x: &[f64], mut visit: impl FnMut(usize, &RobustRow)) {
+        let (m, l) = (self.m, self.l);
+        self.pieces(barriers.len(), x, |i, p| {
+            let b = &barriers[i];
+            let row = RobustRow {
+                relative_degree: b.relative_degree,
+                gains: b.gains,
+                m,
+                l,
+                h: p.h,
+                lf_h: p.lf_h,
+                lm_h: p.lm_h,
+                lg_h: p.lg_h,
+                lg_lf_h: p.a,
+                psi_x: p.psi_x,
+                p_lin: p.p_lin,
+                p_quad: p.p_quad,
+                coupling: p.coupling[..m * l].iter().fold(0.0, |c, v| c.max(v.abs())),
+                rate_term: if b.relative_degree == 2 {
+                    rate_term(&p.lm_h, &self.rate_bound, l)
+                } else {
+                    0.0
+                },
+            };
+            visit(i, &row);
         })
     }
 
@@ -730,41 +755,23 @@ impl RowsTape {
         mut visit: impl FnMut(usize, &RowEnclosure),
     ) {
         let (m, l) = (self.m, self.l);
-        let per = Self::per_barrier(m, l);
-        self.tape.with_outputs(x, |out| {
-            for (i, b) in barriers.iter().enumerate() {
-                let mut at = i * per;
-                let mut next = || {
-                    at += 1;
-                    out.get(at - 1)
-                };
-                let zero = Interval::point(0.0);
-                let mut e = RowEnclosure {
-                    relative_degree: b.relative_degree,
-                    gains: b.gains,
-                    m,
-                    l,
-                    h: next(),
-                    lf_h: next(),
-                    lm_h: [zero; MAX_DISTURBANCES],
-                    a: [zero; MAX_INPUTS],
-                    psi_x: zero,
-                    p_lin: [zero; MAX_DISTURBANCES],
-                    p_quad: [[zero; MAX_DISTURBANCES]; MAX_DISTURBANCES],
-                    rate_bound: self.rate_bound,
-                };
-                e.lm_h[..l].iter_mut().for_each(|v| *v = next());
-                for _ in 0..m {
-                    next(); // Lg h
-                }
-                e.a[..m].iter_mut().for_each(|v| *v = next());
-                e.psi_x = next();
-                e.p_lin[..l].iter_mut().for_each(|v| *v = next());
-                for k in 0..l {
-                    e.p_quad[k][..l].iter_mut().for_each(|v| *v = next());
-                }
-                visit(i, &e);
-            }
+        self.pieces(barriers.len(), x, |i, p| {
+            let b = &barriers[i];
+            let e = RowEnclosure {
+                relative_degree: b.relative_degree,
+                gains: b.gains,
+                m,
+                l,
+                h: p.h,
+                lf_h: p.lf_h,
+                lm_h: p.lm_h,
+                a: p.a,
+                psi_x: p.psi_x,
+                p_lin: p.p_lin,
+                p_quad: p.p_quad,
+                rate_bound: self.rate_bound,
+            };
+            visit(i, &e);
         })
     }
 
@@ -824,6 +831,20 @@ pub fn rate_term(
     l: usize,
 ) -> f64 {
     (0..l).map(|k| rate_bound[k] * lm_h[k].abs()).sum()
+}
+
+/// One barrier's outputs of the rows tape, in its order.
+struct Pieces<S> {
+    h: S,
+    lf_h: S,
+    lm_h: [S; MAX_DISTURBANCES],
+    lg_h: [S; MAX_INPUTS],
+    a: [S; MAX_INPUTS],
+    psi_x: S,
+    p_lin: [S; MAX_DISTURBANCES],
+    p_quad: [[S; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+    /// `L_{g_j} L_{M_k} h`, `j`-major.
+    coupling: [S; MAX_INPUTS * MAX_DISTURBANCES],
 }
 
 /// A robust row's pieces over a box of states ([`RowsTape::enclose`]).

@@ -192,44 +192,44 @@ fn double_integrator_stays_out_of_the_unit_interval() {
     }
 }
 
-/// Two inputs (turn rate and acceleration) in a box, two wind channels: the exact
-/// active-set solver against a real Clarabel solve.
-#[test]
-fn exact_equals_clarabel_for_two_inputs() {
+/// The exact active-set solver against a real Clarabel solve at 3000 states drawn by
+/// `draw` clear of every barrier: the same `u` within 1e-6 where the rows admit one
+/// (and then on the rows and in `U`), and the relaxed problem where they do not; the
+/// rows and the box bind at enough of them for the comparison to mean something.
+fn exact_equals_clarabel(
+    sc: &Model,
+    seed: u64,
+    mut draw: impl FnMut(&mut Xoshiro256PlusPlus) -> Vec<f64>,
+) {
     use cbfd_core::qp::solve_exact_inputs;
-    let sc = model("unicycle_accel.toml");
-    assert_eq!((sc.system.m(), sc.system.l()), (2, 2));
+    let m = sc.system.m();
     let clarabel = ClarabelQp::new();
     let u_box = sc.system.u_box.as_ref();
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(17);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
     let (mut compared, mut on_a_face, mut relaxed) = (0, 0, 0);
     for _ in 0..3000 {
         let x = loop {
-            let x = [
-                rng.random_range(0.0..10.0),
-                rng.random_range(0.0..12.0),
-                rng.random_range(-3.2..3.2),
-                rng.random_range(0.0..2.5),
-            ];
+            let x = draw(&mut rng);
             if sc.min_h(&x).0 > 0.0 {
                 break x;
             }
         };
         let rows = sc.rows(&x, true);
-        let mut u_ref = [0.0; 2];
+        let mut u_ref = [0.0; MAX_INPUTS];
         sc.reference.control(&x, &mut u_ref);
-        let (mut ue, mut uc) = ([0.0; 2], [0.0; 2]);
-        let exact = solve_exact_inputs(&u_ref, &rows, u_box, &mut ue);
-        let sq = clarabel.solve(&u_ref, &rows, u_box, &mut uc);
+        let (mut ue, mut uc) = ([0.0; MAX_INPUTS], [0.0; MAX_INPUTS]);
+        let exact = solve_exact_inputs(&u_ref[..m], &rows, u_box, &mut ue[..m]);
+        let sq = clarabel.solve(&u_ref[..m], &rows, u_box, &mut uc[..m]);
         match exact {
             Some(s) => {
                 assert_eq!(s, QpStatus::Solved);
                 assert_eq!(sq, QpStatus::Solved, "Clarabel finds no u at {x:?}");
-                let d = ((ue[0] - uc[0]).powi(2) + (ue[1] - uc[1]).powi(2)).sqrt();
+                let d: f64 = (0..m).map(|j| (ue[j] - uc[j]).powi(2)).sum::<f64>().sqrt();
                 assert!(d <= 1e-6, "exact {ue:?} vs Clarabel {uc:?} at {x:?}");
-                assert!(rows.violation(&ue) <= 1e-9 * (1.0 + ue[0].abs() + ue[1].abs()));
-                assert!(u_box.unwrap().contains(&ue));
-                on_a_face += (ue != u_ref) as usize;
+                let size: f64 = ue[..m].iter().map(|v| v.abs()).sum();
+                assert!(rows.violation(&ue[..m]) <= 1e-9 * (1.0 + size));
+                assert!(u_box.unwrap().contains(&ue[..m]));
+                on_a_face += (ue[..m] != u_ref[..m]) as usize;
                 compared += 1;
             }
             None => {
@@ -243,69 +243,44 @@ fn exact_equals_clarabel_for_two_inputs() {
         }
     }
     assert!(compared > 2500, "{compared} compared, {relaxed} relaxed");
-    // The rows and the box bind often enough for the comparison to mean something.
     assert!(on_a_face > 200, "{on_a_face} of {compared} on a constraint");
 }
 
-/// Four inputs (the robot team): exact against Clarabel within 1e-6 at 3000 states
-/// clear of every barrier, positions anywhere in the field and speeds within the limit.
+/// Two inputs (turn rate and acceleration) in a box, two wind channels.
+#[test]
+fn exact_equals_clarabel_for_two_inputs() {
+    let sc = model("unicycle_accel.toml");
+    assert_eq!((sc.system.m(), sc.system.l()), (2, 2));
+    exact_equals_clarabel(&sc, 17, |rng| {
+        vec![
+            rng.random_range(0.0..10.0),
+            rng.random_range(0.0..12.0),
+            rng.random_range(-3.2..3.2),
+            rng.random_range(0.0..2.5),
+        ]
+    });
+}
+
+/// Four inputs (the robot team): positions anywhere in the field, speeds within the
+/// limit.
 #[test]
 fn exact_equals_clarabel_for_four_inputs() {
-    use cbfd_core::qp::solve_exact_inputs;
     let sc = model("robot_team.toml");
     assert_eq!((sc.system.n(), sc.system.m(), sc.system.l()), (8, 4, 2));
-    let clarabel = ClarabelQp::new();
-    let u_box = sc.system.u_box.as_ref();
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(18);
-    let (mut compared, mut on_a_face, mut relaxed) = (0, 0, 0);
-    for _ in 0..3000 {
-        let x = loop {
-            let mut x = [0.0; 8];
-            for robot in 0..2 {
-                let (speed, dir) = (
-                    rng.random_range(0.0..1.0f64),
-                    rng.random_range(-3.2..3.2f64),
-                );
-                x[4 * robot] = rng.random_range(0.0..10.0);
-                x[4 * robot + 1] = rng.random_range(0.0..10.0);
-                x[4 * robot + 2] = speed * dir.cos();
-                x[4 * robot + 3] = speed * dir.sin();
-            }
-            if sc.min_h(&x).0 > 0.0 {
-                break x;
-            }
-        };
-        let rows = sc.rows(&x, true);
-        let mut u_ref = [0.0; 4];
-        sc.reference.control(&x, &mut u_ref);
-        let (mut ue, mut uc) = ([0.0; 4], [0.0; 4]);
-        let exact = solve_exact_inputs(&u_ref, &rows, u_box, &mut ue);
-        let sq = clarabel.solve(&u_ref, &rows, u_box, &mut uc);
-        match exact {
-            Some(s) => {
-                assert_eq!(s, QpStatus::Solved);
-                assert_eq!(sq, QpStatus::Solved, "Clarabel finds no u at {x:?}");
-                let d: f64 = (0..4).map(|j| (ue[j] - uc[j]).powi(2)).sum::<f64>().sqrt();
-                assert!(d <= 1e-6, "exact {ue:?} vs Clarabel {uc:?} at {x:?}");
-                assert!(
-                    rows.violation(&ue) <= 1e-9 * (1.0 + ue.iter().map(|v| v.abs()).sum::<f64>())
-                );
-                assert!(u_box.unwrap().contains(&ue));
-                on_a_face += (ue != u_ref) as usize;
-                compared += 1;
-            }
-            None => {
-                assert_eq!(
-                    sq,
-                    QpStatus::Relaxed,
-                    "exact found no u, Clarabel did at {x:?}"
-                );
-                relaxed += 1;
-            }
+    exact_equals_clarabel(&sc, 18, |rng| {
+        let mut x = vec![0.0; 8];
+        for robot in 0..2 {
+            let (speed, dir) = (
+                rng.random_range(0.0..1.0f64),
+                rng.random_range(-3.2..3.2f64),
+            );
+            x[4 * robot] = rng.random_range(0.0..10.0);
+            x[4 * robot + 1] = rng.random_range(0.0..10.0);
+            x[4 * robot + 2] = speed * dir.cos();
+            x[4 * robot + 3] = speed * dir.sin();
         }
-    }
-    assert!(compared > 2500, "{compared} compared, {relaxed} relaxed");
-    assert!(on_a_face > 200, "{on_a_face} of {compared} on a constraint");
+        x
+    });
 }
 
 /// The robust expert with two inputs keeps the vehicle out of every obstacle and
