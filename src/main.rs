@@ -283,6 +283,9 @@ enum Command {
         /// Where certify.json, certify.md and certify.png go.
         #[arg(long, default_value = "runs/certify")]
         out: PathBuf,
+        /// Also write the boxes as a layer of the map to this Rerun recording.
+        #[arg(long)]
+        record: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -894,6 +897,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             samples_per_box,
             seed,
             out,
+            record,
             json,
         } => {
             let sc = load(&config)?;
@@ -905,8 +909,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 ..Default::default()
             };
-            let (report, v) =
-                cbfd_clients::certify::run(&config, &sc, &mlp, region, &settings, &out)?;
+            let (report, v) = cbfd_clients::certify::run(
+                &config,
+                &sc,
+                &mlp,
+                region,
+                &settings,
+                &out,
+                record.as_deref(),
+            )?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {

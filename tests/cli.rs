@@ -1,5 +1,7 @@
 //! `cbfd eval` and `cbfd simulate` as other tools call them: the real binary.
 
+mod common;
+
 use serde_json::Value;
 use std::process::Command;
 
@@ -471,6 +473,7 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
     let weights = dir.join("constant.safetensors");
     std::fs::write(&weights, mlp.to_safetensors().unwrap()).unwrap();
     let out = dir.join("out");
+    let rrd = dir.join("certificate.rrd");
     let (code, stdout, err) = cbfd(&[
         "certify",
         "--config",
@@ -481,6 +484,8 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
         "2,0..3,1",
         "--out",
         out.to_str().unwrap(),
+        "--record",
+        rrd.to_str().unwrap(),
         "--json",
     ]);
     assert_eq!(code, 0, "{err}");
@@ -491,6 +496,14 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
     for f in ["certify.json", "certify.md", "certify.png"] {
         assert!(out.join(f).exists(), "{f}");
     }
+    // The boxes as a layer of the map, read back by Rerun's own decoder.
+    let rows = common::decode(&rrd);
+    assert_eq!(
+        rows.get("/world/certificate/verified"),
+        Some(&1),
+        "{rows:?}"
+    );
+    assert!(!rows.contains_key("/world/certificate/falsified"));
     for (region, needle) in [
         ("2,0..3", "--region"),
         ("3,0..2,1", "--region"),

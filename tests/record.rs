@@ -4,25 +4,7 @@ mod common;
 
 use common::*;
 use serde_json::Value;
-use std::collections::BTreeMap;
-use std::path::Path;
 use std::time::Duration;
-
-/// Entity path -> number of rows logged on it, from an .rrd file.
-fn decode(path: &Path) -> BTreeMap<String, usize> {
-    use re_log_encoding::DecoderApp;
-    use rerun::external::re_log_types::LogMsg;
-    let file = std::fs::File::open(path).unwrap();
-    let msgs = DecoderApp::decode_eager(std::io::BufReader::new(file)).expect("a valid .rrd");
-    let mut rows = BTreeMap::new();
-    for msg in msgs {
-        if let LogMsg::ArrowMsg(_, arrow) = msg.expect("decodes") {
-            let chunk = rerun::log::Chunk::from_arrow_msg(&arrow).expect("a chunk");
-            *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
-        }
-    }
-    rows
-}
 
 #[test]
 fn simulate_writes_a_recording_with_the_scene_and_every_step() {

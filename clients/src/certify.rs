@@ -3,6 +3,7 @@
 
 use crate::files::write_atomic;
 use crate::plots::certificate;
+use crate::record::{Recorder, Sink};
 use cbfd_core::certify::{certify, default_region, CertifyReport, CertifySettings};
 use cbfd_core::nn::Mlp;
 use cbfd_core::system::BoxSet;
@@ -18,6 +19,7 @@ pub fn run(
     region: Option<BoxSet>,
     settings: &CertifySettings,
     out: &Path,
+    record: Option<&Path>,
 ) -> anyhow::Result<(CertifyReport, serde_json::Value)> {
     let region = region.unwrap_or_else(|| default_region(&sc.model));
     let report = certify(&sc.model, mlp, &region, settings)?;
@@ -45,6 +47,17 @@ pub fn run(
         &sc.model,
         &report.leaves,
     )?;
+    if let Some(path) = record {
+        let recorder = Recorder::new(sc.model.clone(), &Sink::File(path.to_path_buf()))?;
+        let [a, b] = sc.model.map_positions[0];
+        let witnesses: Vec<[f64; 2]> = report
+            .witnesses
+            .iter()
+            .map(|w| [w.state[a], w.state[b]])
+            .collect();
+        recorder.certificate(&report.leaves, &witnesses)?;
+        recorder.finish()?;
+    }
     Ok((report, v))
 }
 

@@ -354,6 +354,61 @@ impl Recorder {
         Ok(())
     }
 
+    /// A certificate's boxes as a static layer of the map, projected onto its first
+    /// plane: `world/certificate/{verified,undecided,falsified}`, and the witnesses.
+    pub fn certificate(
+        &self,
+        leaves: &[cbfd_core::certify::Leaf],
+        witnesses: &[[f64; 2]],
+    ) -> anyhow::Result<()> {
+        use cbfd_core::certify::Verdict;
+        let [a, b] = self.map.planes[0];
+        for (verdict, name, colour) in [
+            (
+                Verdict::Verified,
+                "verified",
+                rerun::Color::from_unmultiplied_rgba(40, 170, 60, 70),
+            ),
+            (
+                Verdict::Undecided,
+                "undecided",
+                rerun::Color::from_unmultiplied_rgba(120, 120, 120, 70),
+            ),
+            (
+                Verdict::Falsified,
+                "falsified",
+                rerun::Color::from_unmultiplied_rgba(210, 0, 0, 170),
+            ),
+        ] {
+            let boxes: Vec<_> = leaves.iter().filter(|l| l.verdict == verdict).collect();
+            if boxes.is_empty() {
+                continue;
+            }
+            self.rec.log_static(
+                format!("world/certificate/{name}"),
+                &rerun::Boxes2D::from_mins_and_sizes(
+                    boxes.iter().map(|l| [l.lower[a] as f32, l.lower[b] as f32]),
+                    boxes.iter().map(|l| {
+                        [
+                            (l.upper[a] - l.lower[a]) as f32,
+                            (l.upper[b] - l.lower[b]) as f32,
+                        ]
+                    }),
+                )
+                .with_colors([colour]),
+            )?;
+        }
+        if !witnesses.is_empty() {
+            self.rec.log_static(
+                "world/certificate/witnesses",
+                &rerun::Points2D::new(witnesses.iter().map(|p| [p[0] as f32, p[1] as f32]))
+                    .with_radii([0.05])
+                    .with_colors([rerun::Color::from_rgb(120, 0, 0)]),
+            )?;
+        }
+        Ok(())
+    }
+
     /// DAgger's per-iteration metrics, on the `dagger_network` timeline.
     pub fn dagger(&self, r: &IterationReport) -> anyhow::Result<()> {
         self.dagger_values(

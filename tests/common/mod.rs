@@ -276,3 +276,19 @@ pub fn stop_controller(ctl: Proc, d: &Domain, inst: &cbfd_daemon::services::Inst
     inst.remove_domain_if_unused();
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }
+
+/// Entity path -> number of rows logged on it, from an .rrd file.
+pub fn decode(path: &Path) -> std::collections::BTreeMap<String, usize> {
+    use re_log_encoding::DecoderApp;
+    use rerun::external::re_log_types::LogMsg;
+    let file = std::fs::File::open(path).unwrap();
+    let msgs = DecoderApp::decode_eager(std::io::BufReader::new(file)).expect("a valid .rrd");
+    let mut rows = std::collections::BTreeMap::new();
+    for msg in msgs {
+        if let LogMsg::ArrowMsg(_, arrow) = msg.expect("decodes") {
+            let chunk = rerun::log::Chunk::from_arrow_msg(&arrow).expect("a chunk");
+            *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
+        }
+    }
+    rows
+}
