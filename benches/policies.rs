@@ -43,7 +43,8 @@ fn policies(c: &mut Criterion) {
             if kind.needs_weights() && !fits {
                 continue;
             }
-            let mut p = build_policy(kind, sc.clone(), mlp.clone(), 1.0, 0.0).expect("policy");
+            let weights = mlp.clone().filter(|_| kind.needs_weights());
+            let mut p = build_policy(kind, sc.clone(), weights, 1.0, 0.0).expect("policy");
             let (mut i, m) = (0, sc.system.m());
             group.bench_function(BenchmarkId::from_parameter(kind), |b| {
                 b.iter(|| {
@@ -56,6 +57,53 @@ fn policies(c: &mut Criterion) {
         }
         group.finish();
     }
+}
+
+/// `shielded` against the shield that skips the check where the certificate proves
+/// the network (`CBFD_WEIGHTS` a water-vehicle network; the certificate over `X0`,
+/// 100 000 boxes, built before timing), on 256 states of `X0`.
+fn certified_shield(c: &mut Criterion) {
+    use cbfd_core::certify::{certify, Certificate, CertifySettings};
+    use cbfd_core::nn::ShieldedPolicy;
+    use cbfd_core::policy::Policy;
+    let sc = scenario("water_vehicle");
+    let Some(mlp) = std::env::var("CBFD_WEIGHTS").ok().and_then(|p| {
+        let bytes = std::fs::read(p).ok()?;
+        let m = Mlp::from_safetensors(&bytes).ok()?;
+        m.check_against(&sc).is_ok().then(|| Arc::new(m))
+    }) else {
+        eprintln!("skipping the certified shield: CBFD_WEIGHTS names no water-vehicle network");
+        return;
+    };
+    let settings = CertifySettings {
+        max_boxes: 100_000,
+        ..Default::default()
+    };
+    let report = certify(&sc, &mlp, &sc.initial, &settings).expect("certify");
+    let cert = Arc::new(Certificate::new(&report, 22));
+    let states = sc.sample_initial_states(256, 5);
+    let proven = states.iter().filter(|x| cert.verified(x)).count();
+    eprintln!(
+        "certificate: {:.1}% of X0's safe volume verified, {proven} of 256 bench states proven",
+        100.0 * report.verified
+    );
+    let mut group = c.benchmark_group("shield");
+    for (name, with) in [("shielded", false), ("shielded_certified", true)] {
+        let mut p = ShieldedPolicy::new(mlp.clone(), sc.clone());
+        if with {
+            p = p.with_certificate(cert.clone());
+        }
+        let mut i = 0;
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let mut u = [0.0];
+                i = (i + 1) % states.len();
+                p.control(std::hint::black_box(&states[i]), &mut u);
+                u
+            })
+        });
+    }
+    group.finish();
 }
 
 /// The exact solver alone for two inputs and ten rows, in the box `U` of
@@ -151,5 +199,11 @@ fn ipc_round_trip(c: &mut Criterion) {
     inst.remove_domain_if_unused();
 }
 
-criterion_group!(benches, policies, exact_two_inputs_ten_rows, ipc_round_trip);
+criterion_group!(
+    benches,
+    policies,
+    exact_two_inputs_ten_rows,
+    certified_shield,
+    ipc_round_trip
+);
 criterion_main!(benches);

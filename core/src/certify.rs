@@ -317,3 +317,114 @@ pub fn certify(
         leaves,
     })
 }
+
+/// The verified boxes of a report as a lookup a shield can afford on the hot path: a
+/// bit per cell of a uniform grid over the region, set when the cell lies inside a
+/// verified box (so a set bit is a proof; a cell that only partly overlaps one is not
+/// set). The grid is as fine as the smallest verified box on each axis, at most
+/// `2^max_bits` cells in all (coarser otherwise: fewer cells set, never a wrong one).
+#[derive(Clone, Debug)]
+pub struct Certificate {
+    lower: Vec<f64>,
+    cell: Vec<f64>,
+    cells: Vec<usize>,
+    bits: Vec<u64>,
+}
+
+impl Certificate {
+    pub fn new(report: &CertifyReport, max_bits: u32) -> Certificate {
+        let n = report.region_lower.len();
+        let width: Vec<f64> = (0..n)
+            .map(|i| (report.region_upper[i] - report.region_lower[i]).max(1e-12))
+            .collect();
+        let verified: Vec<&Leaf> = report
+            .leaves
+            .iter()
+            .filter(|l| l.verdict == Verdict::Verified)
+            .collect();
+        // Cells per axis: a power of two at least as fine as every verified box.
+        let mut level = vec![0u32; n];
+        for l in &verified {
+            for i in 0..n {
+                let share = (l.upper[i] - l.lower[i]) / width[i];
+                level[i] = level[i].max((1.0 / share).log2().ceil().max(0.0) as u32);
+            }
+        }
+        while level.iter().sum::<u32>() > max_bits {
+            let i = (0..n).max_by_key(|i| level[*i]).unwrap_or(0);
+            level[i] -= 1;
+        }
+        let cells: Vec<usize> = level.iter().map(|b| 1usize << b).collect();
+        let cell: Vec<f64> = (0..n).map(|i| width[i] / cells[i] as f64).collect();
+        let total: usize = cells.iter().product();
+        let mut c = Certificate {
+            lower: report.region_lower.clone(),
+            cell,
+            cells,
+            bits: vec![0; total.div_ceil(64)],
+        };
+        for l in verified {
+            // The cells wholly inside the box (rounded inward).
+            let range: Vec<(usize, usize)> = (0..n)
+                .map(|i| {
+                    let a = ((l.lower[i] - c.lower[i]) / c.cell[i] - 1e-9)
+                        .ceil()
+                        .max(0.0) as usize;
+                    let b = ((l.upper[i] - c.lower[i]) / c.cell[i] + 1e-9).floor() as usize;
+                    (a, b.min(c.cells[i]))
+                })
+                .collect();
+            if range.iter().any(|(a, b)| a >= b) {
+                continue;
+            }
+            let mut idx: Vec<usize> = range.iter().map(|r| r.0).collect();
+            loop {
+                let flat = c.flat(&idx);
+                c.bits[flat / 64] |= 1 << (flat % 64);
+                let mut k = 0;
+                loop {
+                    if k == n {
+                        break;
+                    }
+                    idx[k] += 1;
+                    if idx[k] < range[k].1 {
+                        break;
+                    }
+                    idx[k] = range[k].0;
+                    k += 1;
+                }
+                if k == n {
+                    break;
+                }
+            }
+        }
+        c
+    }
+
+    fn flat(&self, idx: &[usize]) -> usize {
+        idx.iter()
+            .zip(&self.cells)
+            .rev()
+            .fold(0, |acc, (i, n)| acc * n + i)
+    }
+
+    /// Whether `x` lies in a cell proven by the certificate. No allocation.
+    pub fn verified(&self, x: &[f64]) -> bool {
+        let mut flat = 0usize;
+        for i in (0..self.cells.len()).rev() {
+            let t = (x[i] - self.lower[i]) / self.cell[i];
+            // Outside the region (or NaN): not proven.
+            if !(t >= 0.0 && t < self.cells[i] as f64) {
+                return false;
+            }
+            flat = flat * self.cells[i] + t as usize;
+        }
+        self.bits[flat / 64] >> (flat % 64) & 1 == 1
+    }
+
+    /// The share of the grid's cells that are proven.
+    pub fn proven_share(&self) -> f64 {
+        let set: u32 = self.bits.iter().map(|w| w.count_ones()).sum();
+        set as f64 / self.cells.iter().product::<usize>() as f64
+    }
+}

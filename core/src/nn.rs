@@ -718,6 +718,7 @@ pub struct ShieldedPolicy {
     pub mlp: Arc<Mlp>,
     model: Arc<Model>,
     clarabel: ClarabelQp,
+    certificate: Option<Arc<crate::certify::Certificate>>,
 }
 
 impl ShieldedPolicy {
@@ -726,7 +727,15 @@ impl ShieldedPolicy {
             mlp,
             model,
             clarabel: ClarabelQp::new(),
+            certificate: None,
         }
+    }
+
+    /// The shield that trusts the network where `certificate` proves it meets every
+    /// robust row (no rows are built there), and checks it everywhere else.
+    pub fn with_certificate(mut self, certificate: Arc<crate::certify::Certificate>) -> Self {
+        self.certificate = Some(certificate);
+        self
     }
 }
 
@@ -739,6 +748,10 @@ impl Policy for ShieldedPolicy {
         let m = sc.system.m();
         let mut proposed = [0.0; MAX_INPUTS];
         self.mlp.forward(x, &mut proposed[..m]);
+        if self.certificate.as_ref().is_some_and(|c| c.verified(x)) {
+            u[..m].copy_from_slice(&proposed[..m]);
+            return Control::default();
+        }
         let rows = sc.rows(x, true);
         let in_box = sc
             .system

@@ -280,3 +280,60 @@ fn the_network_bounds_cover_f32_cancellation() {
     // The kernel's rounding is real here: most answers differ from the exact value.
     assert!(off_exact > 10_000, "{off_exact}");
 }
+
+/// The certificate as a shield's lookup: a state it calls proven lies in a verified
+/// box, the network meets the row there, and the certified shield passes the network's
+/// control through without building a row; elsewhere it shields as before.
+#[test]
+fn the_lookup_proves_only_states_of_verified_boxes() {
+    use cbfd_core::certify::Certificate;
+    use cbfd_core::nn::ShieldedPolicy;
+    use cbfd_core::policy::Policy;
+    use std::sync::Arc;
+    let sc = model("double_integrator.toml");
+    let mlp = network(
+        &sc,
+        FeatureMap::for_model(&sc),
+        vec![
+            Layer::new(2, 1, vec![-1.0, 0.0], vec![1.8]),
+            Layer::new(1, 1, vec![-40.0], vec![5.0]),
+        ],
+        Activation::Relu,
+    );
+    let region = BoxSet::new(&[1.0, -2.0], &[4.0, 2.0]);
+    let settings = CertifySettings {
+        max_boxes: 4000,
+        ..Default::default()
+    };
+    let report = certify(&sc, &mlp, &region, &settings).unwrap();
+    let cert = Arc::new(Certificate::new(&report, 20));
+    assert!(cert.proven_share() > 0.1, "{}", cert.proven_share());
+    let model = Arc::new(sc.clone());
+    let mlp = Arc::new(mlp);
+    let mut plain = ShieldedPolicy::new(mlp.clone(), model.clone());
+    let mut certified = ShieldedPolicy::new(mlp.clone(), model).with_certificate(cert.clone());
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(31);
+    let mut proven = 0;
+    for _ in 0..20_000 {
+        let x = [rng.random_range(0.5..4.5), rng.random_range(-2.5..2.5)];
+        let (mut a, mut b) = ([0.0], [0.0]);
+        let (ca, cb) = (plain.control(&x, &mut a), certified.control(&x, &mut b));
+        if !cert.verified(&x) {
+            assert_eq!((a, ca.intervened), (b, cb.intervened), "{x:?}");
+            continue;
+        }
+        proven += 1;
+        let inside = report.leaves.iter().any(|l| {
+            l.verdict == Verdict::Verified
+                && (0..2).all(|i| l.lower[i] <= x[i] && x[i] <= l.upper[i])
+        });
+        assert!(inside, "{x:?} proven outside every verified box");
+        let c = sc.rows(&x, true).rows()[0];
+        assert!(c.a[0] * b[0] - c.b >= -1e-9, "{x:?}");
+        assert!(!cb.intervened && !ca.intervened, "{x:?}");
+        assert_eq!(a, b);
+    }
+    assert!(proven > 1000, "{proven}");
+    // Outside the region, or NaN: never proven.
+    assert!(!cert.verified(&[10.0, 0.0]) && !cert.verified(&[f64::NAN, 0.0]));
+}
