@@ -660,9 +660,13 @@ impl Mlp {
                 .div(Interval::point(self.in_std[i] as f64));
             a[i] = widen_f32(v, 3.0 * F32_U);
         }
+        let input = a.clone();
+        // Interval bound propagation; each layer's pre-activations (rounding included)
+        // and rounding bounds are kept for the linear relaxation below.
         let last = self.layers.len() - 1;
+        let (mut pre, mut rounding) = (Vec::new(), Vec::new());
         for (k, layer) in self.layers.iter().enumerate() {
-            let mut next = Vec::with_capacity(layer.out);
+            let (mut z, mut eps) = (Vec::with_capacity(layer.out), Vec::with_capacity(layer.out));
             for j in 0..layer.out {
                 let bj = layer.b[j] as f64;
                 let mut y = Interval::point(bj);
@@ -672,19 +676,34 @@ impl Mlp {
                     y = y.add(Interval::point(w).mul(*ai));
                     magnitude += w.abs() * ai.mag();
                 }
-                let y = y.widen(gamma(layer.inp + 1) * magnitude * (1.0 + 4.0 * F32_U));
-                next.push(if k == last {
-                    y
-                } else {
-                    match self.activation {
+                let e = gamma(layer.inp + 1) * magnitude * (1.0 + 4.0 * F32_U);
+                z.push(y.widen(e));
+                eps.push(e);
+            }
+            a = if k == last {
+                z.clone()
+            } else {
+                z.iter()
+                    .map(|y| match self.activation {
                         Activation::Relu => Interval::new(y.lo.max(0.0), y.hi.max(0.0)),
                         Activation::Tanh => {
                             widen_f32(y.call1(crate::expr::Func1::Tanh), 4.0 * F32_U)
                         }
-                    }
-                });
+                    })
+                    .collect()
+            };
+            pre.push(z);
+            rounding.push(eps);
+        }
+        if self.activation == Activation::Relu {
+            for (j, aj) in a.iter_mut().enumerate() {
+                let lower = self.linear_bound(j, 1.0, &input, &pre, &rounding);
+                let upper = -self.linear_bound(j, -1.0, &input, &pre, &rounding);
+                let tight = Interval::new(aj.lo.max(lower), aj.hi.min(upper));
+                if tight.lo <= tight.hi {
+                    *aj = tight;
+                }
             }
-            a = next;
         }
         for j in 0..self.outputs() {
             let mut v = a[j]
@@ -696,6 +715,78 @@ impl Mlp {
             }
             u[j] = v;
         }
+    }
+
+    /// A lower bound of `sign * y_j` (`y` the last layer's output) over the input box,
+    /// by a linear relaxation of every ReLU propagated backward from the output
+    /// (CROWN: Zhang et al., NeurIPS 2018): an unstable neuron `l < z < u` is bounded
+    /// above by `u (z - l) / (u - l)` and below by `z` or `0` (the larger side), each
+    /// side taken by the sign of its coefficient. Every product and sum is an interval
+    /// (outward rounded), each layer's `f32` rounding enters as `|lambda| eps`, and a
+    /// coefficient whose sign rounding leaves open takes the neuron's interval instead.
+    fn linear_bound(
+        &self,
+        j: usize,
+        sign: f64,
+        input: &[Interval],
+        pre: &[Vec<Interval>],
+        rounding: &[Vec<f64>],
+    ) -> f64 {
+        let last = self.layers.len() - 1;
+        let mut lambda = vec![Interval::point(0.0); self.layers[last].out];
+        lambda[j] = Interval::point(sign);
+        let mut c = Interval::point(0.0);
+        for k in (0..=last).rev() {
+            let layer = &self.layers[k];
+            // Through the affine map (and its rounding) of layer k.
+            let mut back = vec![Interval::point(0.0); layer.inp];
+            for (o, l) in lambda.iter().enumerate() {
+                if *l == Interval::point(0.0) {
+                    continue;
+                }
+                c = c.add(l.mul(Interval::point(layer.b[o] as f64)));
+                c = c.sub(Interval::point(l.mag() * rounding[k][o]));
+                for (i, bi) in back.iter_mut().enumerate() {
+                    *bi = bi.add(l.mul(Interval::point(layer.w[o * layer.inp + i] as f64)));
+                }
+            }
+            if k == 0 {
+                for (l, x) in back.iter().zip(input) {
+                    c = c.add(l.mul(*x));
+                }
+                return c.lo;
+            }
+            // Through the ReLU of layer k - 1.
+            lambda = back
+                .iter()
+                .zip(&pre[k - 1])
+                .map(|(l, z)| {
+                    if z.lo >= 0.0 {
+                        *l
+                    } else if z.hi <= 0.0 {
+                        Interval::point(0.0)
+                    } else if l.lo >= 0.0 {
+                        // Lower side: `a >= alpha z`.
+                        if z.hi > -z.lo {
+                            *l
+                        } else {
+                            Interval::point(0.0)
+                        }
+                    } else if l.hi <= 0.0 {
+                        // Upper side: `a <= s (z - l)`.
+                        let s = Interval::point(z.hi)
+                            .div(Interval::point(z.hi).sub(Interval::point(z.lo)));
+                        let ls = l.mul(s);
+                        c = c.sub(ls.mul(Interval::point(z.lo)));
+                        ls
+                    } else {
+                        c = c.add(l.mul(Interval::new(0.0, z.hi)));
+                        Interval::point(0.0)
+                    }
+                })
+                .collect();
+        }
+        c.lo
     }
 }
 
