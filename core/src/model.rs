@@ -295,11 +295,6 @@ impl Model {
         }
     }
 
-    /// Instructions in the rows tape, if the model has one.
-    pub fn rows_tape_len(&self) -> Option<usize> {
-        self.rows_tape.as_ref().map(|t| t.len())
-    }
-
     /// Builds the rows tape for a system written in the file (after any change to
     /// the barriers); refuses derivatives that do not fit a tape.
     pub fn compile_rows(&mut self) -> std::result::Result<(), SymbolicError> {

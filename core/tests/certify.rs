@@ -186,11 +186,10 @@ fn a_constant_network_on_the_example_is_certified_by_hand() {
     assert!(bound <= 6.22);
 }
 
-/// A network that pushes the Example's vehicle into the obstacle for `x1 < 1.8`
-/// (`u = 5 - 40 relu(1.8 - x1)`) and away from it beyond: the certificate finds
-/// witnesses only there, each a real violation, and no verified box is unsound.
-#[test]
-fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
+/// The double integrator's Example with a network that pushes the vehicle into the
+/// obstacle for `x1 < 1.8` (`u = 5 - 40 relu(1.8 - x1)`) and away from it beyond, and
+/// its certificate over `[1, 4] x [-2, 2]` with 4000 boxes.
+fn planted() -> (Model, Mlp, cbfd_core::certify::CertifyReport) {
     let sc = model("double_integrator.toml");
     let mlp = network(
         &sc,
@@ -206,7 +205,16 @@ fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
         max_boxes: 4000,
         ..Default::default()
     };
-    let r = certify(&sc, &mlp, &region, &settings).unwrap();
+    let report = certify(&sc, &mlp, &region, &settings).unwrap();
+    (sc, mlp, report)
+}
+
+/// A network that pushes the Example's vehicle into the obstacle for `x1 < 1.8`
+/// (`u = 5 - 40 relu(1.8 - x1)`) and away from it beyond: the certificate finds
+/// witnesses only there, each a real violation, and no verified box is unsound.
+#[test]
+fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
+    let (sc, mlp, r) = planted();
     assert!(r.falsified > 0.0 && !r.witnesses.is_empty(), "{r:?}");
     for w in &r.witnesses {
         assert!(
@@ -290,22 +298,7 @@ fn the_lookup_proves_only_states_of_verified_boxes() {
     use cbfd_core::nn::ShieldedPolicy;
     use cbfd_core::policy::Policy;
     use std::sync::Arc;
-    let sc = model("double_integrator.toml");
-    let mlp = network(
-        &sc,
-        FeatureMap::for_model(&sc),
-        vec![
-            Layer::new(2, 1, vec![-1.0, 0.0], vec![1.8]),
-            Layer::new(1, 1, vec![-40.0], vec![5.0]),
-        ],
-        Activation::Relu,
-    );
-    let region = BoxSet::new(&[1.0, -2.0], &[4.0, 2.0]);
-    let settings = CertifySettings {
-        max_boxes: 4000,
-        ..Default::default()
-    };
-    let report = certify(&sc, &mlp, &region, &settings).unwrap();
+    let (sc, mlp, report) = planted();
     let cert = Arc::new(Certificate::new(&report, 20));
     assert!(cert.proven_share() > 0.1, "{}", cert.proven_share());
     let model = Arc::new(sc.clone());
