@@ -268,8 +268,8 @@ enum Command {
         config: PathBuf,
         #[arg(long)]
         weights: PathBuf,
-        /// The region, LOWER..UPPER with comma-separated bounds (default: X0 widened to
-        /// the obstacle field and the goal).
+        /// The region, LOWER..UPPER with comma-separated bounds (default: the scenario's
+        /// [certify] box, else X0 widened to the obstacle field and the goal).
         #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
         region: Option<Region>,
         /// Boxes to evaluate at most.

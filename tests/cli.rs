@@ -492,6 +492,7 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
     let v: Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(v["verified"], 1.0, "{v}");
     assert_eq!(v["falsified"], 0.0, "{v}");
+    assert_eq!(v["infeasible"], 0.0, "{v}");
     assert!(v["worst_certified_bound"].as_f64().unwrap() > 5.39, "{v}");
     for f in ["certify.json", "certify.md", "certify.png"] {
         assert!(out.join(f).exists(), "{f}");
@@ -504,6 +505,34 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
         "{rows:?}"
     );
     assert!(!rows.contains_key("/world/certificate/falsified"));
+    // Without `--region`, the scenario's `[certify]` box (a run setting: the weights
+    // of the scenario without it still fit).
+    let with_region = dir.join("with_region.toml");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/double_integrator.toml"
+    ))
+    .unwrap();
+    std::fs::write(
+        &with_region,
+        format!("{text}\n[certify]\nlower = [2.0, 0.0]\nupper = [3.0, 1.0]\n"),
+    )
+    .unwrap();
+    let (code, stdout, err) = cbfd(&[
+        "certify",
+        "--config",
+        with_region.to_str().unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(v["region_lower"], serde_json::json!([2.0, 0.0]), "{v}");
+    assert_eq!(v["region_upper"], serde_json::json!([3.0, 1.0]), "{v}");
+    assert_eq!(v["verified"], 1.0, "{v}");
     for (region, needle) in [
         ("2,0..3", "--region"),
         ("3,0..2,1", "--region"),

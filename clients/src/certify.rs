@@ -4,13 +4,14 @@
 use crate::files::write_atomic;
 use crate::plots::certificate;
 use crate::record::{Recorder, Sink};
-use cbfd_core::certify::{certify, default_region, CertifyReport, CertifySettings};
+use cbfd_core::certify::{certify, scenario_region, CertifyReport, CertifySettings};
 use cbfd_core::nn::Mlp;
 use cbfd_core::system::BoxSet;
 use cbfd_core::Scenario;
 use std::path::Path;
 
-/// Certifies `mlp` over `region` (default: `X0` widened to the obstacle field) and
+/// Certifies `mlp` over `region` (default: the scenario's `[certify]` box, else `X0`
+/// widened to the obstacle field) and
 /// writes the report and the picture into `out`.
 pub fn run(
     config: &Path,
@@ -21,7 +22,7 @@ pub fn run(
     out: &Path,
     record: Option<&Path>,
 ) -> anyhow::Result<(CertifyReport, serde_json::Value)> {
-    let region = region.unwrap_or_else(|| default_region(&sc.model));
+    let region = region.unwrap_or_else(|| scenario_region(sc));
     let report = certify(&sc.model, mlp, &region, settings)?;
     let mut v = serde_json::to_value(&report)?;
     let witnesses: Vec<String> = report
@@ -30,6 +31,12 @@ pub fn run(
         .map(|w| eval_command(config, &w.state))
         .collect();
     v["witness_commands"] = witnesses.into();
+    let infeasible: Vec<String> = report
+        .infeasible_witnesses
+        .iter()
+        .map(|w| eval_command(config, &w.state))
+        .collect();
+    v["infeasible_witness_commands"] = infeasible.into();
     std::fs::create_dir_all(out)?;
     write_atomic(
         &out.join("certify.json"),
@@ -39,9 +46,10 @@ pub fn run(
     certificate(
         &out.join("certify.png"),
         &format!(
-            "certificate: verified {:.1}%, falsified {:.1}%, undecided {:.1}%",
+            "certificate: verified {:.1}%, falsified {:.1}%, infeasible {:.1}%, undecided {:.1}%",
             100.0 * report.verified,
             100.0 * report.falsified,
+            100.0 * report.infeasible,
             100.0 * report.undecided
         ),
         &sc.model,
@@ -74,11 +82,12 @@ pub fn eval_command(config: &Path, state: &[f64]) -> String {
 /// The report for people.
 pub fn summary(config: &Path, r: &CertifyReport) -> String {
     let mut s = format!(
-        "| verified | falsified | undecided | worst certified bound | boxes | outside the safe set | time [s] | boxes/s |\n\
-         | --- | --- | --- | --- | --- | --- | --- | --- |\n\
-         | {:.2}% | {:.2}% | {:.2}% | {} | {} | {} | {:.1} | {:.0} |\n",
+        "| verified | falsified | infeasible | undecided | worst certified bound | boxes | outside the safe set | time [s] | boxes/s |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n\
+         | {:.2}% | {:.2}% | {:.2}% | {:.2}% | {} | {} | {} | {:.1} | {:.0} |\n",
         100.0 * r.verified,
         100.0 * r.falsified,
+        100.0 * r.infeasible,
         100.0 * r.undecided,
         r.worst_certified_bound
             .map_or("-".to_string(), |b| format!("{b:.4}")),
@@ -94,6 +103,15 @@ pub fn summary(config: &Path, r: &CertifyReport) -> String {
     for w in &r.witnesses {
         s += &format!(
             "\nwitness: {} violated by {:.3e} at the network's control {:?}: {}\n",
+            w.barrier,
+            w.row_value,
+            w.control,
+            eval_command(config, &w.state)
+        );
+    }
+    for w in &r.infeasible_witnesses {
+        s += &format!(
+            "\nno control meets every row: {} violated by {:.3e} at the network's control {:?}: {}\n",
             w.barrier,
             w.row_value,
             w.control,

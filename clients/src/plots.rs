@@ -299,8 +299,9 @@ fn trajectories_on(
 }
 
 /// The certificate on the map: each box of `cbfd certify` projected onto the map's
-/// first plane, green where verified, grey where undecided, red where falsified (drawn
-/// in that order, translucent: a region's colour mixes the boxes above it).
+/// first plane, green where verified, grey where undecided, orange where no control
+/// meets every row, red where falsified (drawn in that order, translucent: a region's
+/// colour mixes the boxes above it).
 pub fn certificate(
     path: &Path,
     title: &str,
@@ -315,6 +316,7 @@ pub fn certificate(
         for (verdict, colour, alpha) in [
             (Verdict::Verified, RGBColor(40, 170, 60), 0.25),
             (Verdict::Undecided, RGBColor(120, 120, 120), 0.25),
+            (Verdict::Infeasible, RGBColor(230, 140, 0), 0.5),
             (Verdict::Falsified, RGBColor(210, 0, 0), 0.7),
         ] {
             let boxes = leaves.iter().filter(|l| l.verdict == verdict).map(|l| {

@@ -355,7 +355,8 @@ impl Recorder {
     }
 
     /// A certificate's boxes as a static layer of the map, projected onto its first
-    /// plane: `world/certificate/{verified,undecided,falsified}`, and the witnesses.
+    /// plane: `world/certificate/{verified,undecided,infeasible,falsified}`, and the
+    /// witnesses.
     pub fn certificate(
         &self,
         leaves: &[cbfd_core::certify::Leaf],
@@ -373,6 +374,11 @@ impl Recorder {
                 Verdict::Undecided,
                 "undecided",
                 rerun::Color::from_unmultiplied_rgba(120, 120, 120, 70),
+            ),
+            (
+                Verdict::Infeasible,
+                "infeasible",
+                rerun::Color::from_unmultiplied_rgba(230, 140, 0, 120),
             ),
             (
                 Verdict::Falsified,

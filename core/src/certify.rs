@@ -10,8 +10,14 @@
 //!   every state of the box, so (the paper's theorem) it keeps the safe set invariant
 //!   there;
 //! - *falsified* when one of a few states drawn in it lies in the safe set and the
-//!   kernel's control violates a row there (the witness), once the box is small (a
-//!   larger box with a witness is split, to localize it);
+//!   kernel's control violates a row there although some `u` in `U` meets every row
+//!   (the witness), once the box is small (a larger box with a witness is split, to
+//!   localize it);
+//! - *infeasible* when, among the states drawn, the network violates a row only where
+//!   no `u` in `U` meets every row (the expert's problem is relaxed there): no
+//!   controller meets the robust CBF condition at that state, so the barriers are not
+//!   a robust HOCBF there with their class-K functions; the network is not at fault,
+//!   and the box is not verified either;
 //! - otherwise split along its widest side (relative to the region), until the budget
 //!   of boxes is spent (*undecided*).
 //!
@@ -24,6 +30,7 @@ use crate::interval::Interval;
 use crate::limits::*;
 use crate::model::Model;
 use crate::nn::Mlp;
+use crate::qp::admits_control;
 use crate::system::BoxSet;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -35,6 +42,7 @@ use std::time::Instant;
 pub enum Verdict {
     Verified,
     Falsified,
+    Infeasible,
     Undecided,
 }
 
@@ -50,7 +58,8 @@ pub struct Leaf {
     pub safe_share: f64,
 }
 
-/// A state where the network violates a robust row.
+/// A state where the network violates a robust row (in `infeasible_witnesses`: a state
+/// where every control violates one).
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Witness {
     pub state: Vec<f64>,
@@ -67,6 +76,7 @@ pub struct CertifyReport {
     /// Shares of the region's robust safe volume.
     pub verified: f64,
     pub falsified: f64,
+    pub infeasible: f64,
     pub undecided: f64,
     /// The smallest lower bound among verified boxes (`None`: none verified).
     pub worst_certified_bound: Option<f64>,
@@ -75,6 +85,8 @@ pub struct CertifyReport {
     pub seconds: f64,
     pub boxes_per_second: f64,
     pub witnesses: Vec<Witness>,
+    /// States of infeasible boxes where no `u` in `U` meets every row, the worst first.
+    pub infeasible_witnesses: Vec<Witness>,
     #[serde(skip)]
     pub leaves: Vec<Leaf>,
 }
@@ -104,6 +116,14 @@ impl Default for CertifySettings {
             max_witnesses: 10,
         }
     }
+}
+
+/// The region of a scenario's certificate: its `[certify]` box, else [`default_region`].
+pub fn scenario_region(sc: &crate::Scenario) -> BoxSet {
+    sc.run
+        .certify_region
+        .clone()
+        .unwrap_or_else(|| default_region(&sc.model))
 }
 
 /// The default region: `X0` widened to hold every circle barrier (its disc and a
@@ -174,6 +194,7 @@ pub fn certify(
     let (mut boxes, mut dropped) = (0usize, 0usize);
     let mut leaves = Vec::new();
     let mut witnesses: Vec<Witness> = Vec::new();
+    let mut infeasible_witnesses: Vec<Witness> = Vec::new();
     let mut enclosures: Vec<RowEnclosure> = Vec::with_capacity(model.barriers.len());
     while let Some((lo, hi)) = queue.pop_front() {
         boxes += 1;
@@ -204,6 +225,7 @@ pub fn certify(
         // States drawn in the box: the safe share, and a witness if there is one.
         let mut safe = 0usize;
         let mut witness = None;
+        let mut infeasible = None;
         for k in 0..settings.samples_per_box {
             let s: Vec<f64> = (0..n)
                 .map(|i| {
@@ -226,17 +248,22 @@ pub fn certify(
             let mut control = vec![0.0; m];
             mlp.forward(&s, &mut control);
             let rows = model.rows(&s, true);
-            for (i, c) in rows.rows().iter().enumerate() {
+            let violated = rows.rows().iter().enumerate().find_map(|(i, c)| {
                 let au: f64 = (0..m).map(|j| c.a[j] * control[j]).sum();
                 let value = au - c.b;
-                if value < -1e-9 * (1.0 + c.b.abs()) {
-                    witness = Some(Witness {
-                        state: s.clone(),
-                        barrier: model.barriers[i].name.clone(),
-                        row_value: value,
-                        control: control.clone(),
-                    });
-                    break;
+                (value < -1e-9 * (1.0 + c.b.abs())).then_some((i, value))
+            });
+            if let Some((i, row_value)) = violated {
+                let found = Witness {
+                    state: s,
+                    barrier: model.barriers[i].name.clone(),
+                    row_value,
+                    control,
+                };
+                if admits_control(&rows, model.system.u_box.as_ref(), m) {
+                    witness = Some(found);
+                } else if infeasible.is_none() {
+                    infeasible = Some(found);
                 }
             }
         }
@@ -247,9 +274,12 @@ pub fn certify(
         let budget_left = boxes + queue.len() + 2 <= settings.max_boxes;
         let verdict = if bound >= 0.0 {
             Verdict::Verified
-        } else if witness.is_some() && (small || !budget_left) {
-            witnesses.push(witness.expect("checked"));
+        } else if let Some(w) = witness.take().filter(|_| small || !budget_left) {
+            witnesses.push(w);
             Verdict::Falsified
+        } else if let Some(w) = infeasible.take().filter(|_| small || !budget_left) {
+            infeasible_witnesses.push(w);
+            Verdict::Infeasible
         } else if budget_left {
             // Split along the widest side, relative to the region.
             let i = (0..n)
@@ -298,11 +328,14 @@ pub fn certify(
     let seconds = start.elapsed().as_secs_f64();
     witnesses.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
     witnesses.truncate(settings.max_witnesses);
+    infeasible_witnesses.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
+    infeasible_witnesses.truncate(settings.max_witnesses);
     Ok(CertifyReport {
         region_lower: region.lower[..n].to_vec(),
         region_upper: region.upper[..n].to_vec(),
         verified: share(Verdict::Verified),
         falsified: share(Verdict::Falsified),
+        infeasible: share(Verdict::Infeasible),
         undecided: share(Verdict::Undecided),
         worst_certified_bound: leaves
             .iter()
@@ -314,6 +347,7 @@ pub fn certify(
         seconds,
         boxes_per_second: boxes as f64 / seconds.max(1e-9),
         witnesses,
+        infeasible_witnesses,
         leaves,
     })
 }

@@ -76,6 +76,16 @@ pub fn solve_exact(u_ref: f64, rows: &RowSet, u_box: Option<&BoxSet>) -> (f64, Q
     }
 }
 
+/// Whether some `u` in `U` meets every row: the expert's problem is then solved, not
+/// relaxed. Where it is not, no controller meets the robust CBF condition.
+pub fn admits_control(rows: &RowSet, u_box: Option<&BoxSet>, m: usize) -> bool {
+    if m == 1 {
+        return solve_exact(0.0, rows, u_box).1 == QpStatus::Solved;
+    }
+    let mut u = [0.0; MAX_INPUTS];
+    solve_exact_inputs(&[0.0; MAX_INPUTS][..m], rows, u_box, &mut u[..m]).is_some()
+}
+
 /// Most constraints [`solve_exact_inputs`] enumerates: the rows and both faces of `U`
 /// per input.
 const MAX_ACTIVE_CANDIDATES: usize = MAX_BARRIERS + 2 * MAX_INPUTS;

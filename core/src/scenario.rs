@@ -136,6 +136,9 @@ pub struct RunSettings {
     pub seed: u64,
     pub dagger: DaggerConfig,
     pub nn: NnConfig,
+    /// `[certify]`: the region `cbfd certify` and `dagger --certify` cover when no
+    /// `--region` is given (`None`: `X0` widened to the obstacle field).
+    pub certify_region: Option<BoxSet>,
 }
 
 impl RunSettings {
@@ -174,6 +177,7 @@ struct ScenarioFile {
     #[serde(rename = "barrier")]
     barriers: Vec<BarrierSpec>,
     map: Option<MapSpec>,
+    certify: Option<BoxSpec>,
     #[serde(default)]
     dagger: DaggerConfig,
     #[serde(default)]
@@ -785,7 +789,7 @@ impl Scenario {
             }
         }
 
-        let run = run_settings(&raw, horizon_s, dt)?;
+        let run = run_settings(&raw, horizon_s, dt, system.n())?;
         let mut model = Model {
             name: raw.name,
             system,
@@ -1117,7 +1121,7 @@ fn barrier(i: usize, spec: &BarrierSpec, n: usize, exprs: &ExprNames) -> Result<
 }
 
 /// The run settings, checked.
-fn run_settings(raw: &ScenarioFile, horizon_s: f64, dt: f64) -> Result<RunSettings> {
+fn run_settings(raw: &ScenarioFile, horizon_s: f64, dt: f64, n: usize) -> Result<RunSettings> {
     let dagger = raw.dagger.clone();
     if dagger.iterations == 0 {
         return Err(Error::invalid("dagger.iterations", "must be >= 1"));
@@ -1172,11 +1176,17 @@ fn run_settings(raw: &ScenarioFile, horizon_s: f64, dt: f64) -> Result<RunSettin
             return Err(Error::invalid(key, "must be >= 1"));
         }
     }
+    let certify_region = raw
+        .certify
+        .as_ref()
+        .map(|b| parse_box("certify", &b.lower, &b.upper, n, "one per state"))
+        .transpose()?;
     Ok(RunSettings {
         horizon: steps(horizon_s, dt),
         seed: raw.seed,
         dagger,
         nn,
+        certify_region,
     })
 }
 

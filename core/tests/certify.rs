@@ -7,6 +7,7 @@ use cbfd_core::certify::{certify, CertifySettings, Verdict};
 use cbfd_core::interval::Interval;
 use cbfd_core::nn::{Activation, FeatureMap, Layer, Mlp};
 use cbfd_core::prelude::*;
+use cbfd_core::qp::admits_control;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 
@@ -247,6 +248,52 @@ fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
                 "verified box {l:?} violated at {s:?}"
             );
         }
+    }
+}
+
+/// The Example with `U = [-0.125, 0.125]`: where the row asks for more than `U` gives, no
+/// control meets it. A network at the top of `U` (the most any control can give, as
+/// `Lg Lf h = 2 x1 > 0` here) violates the row only there: those boxes are infeasible,
+/// none falsified. A network at the bottom of `U` is falsified where the top would
+/// have met the row.
+#[test]
+fn where_no_control_meets_the_rows_the_box_is_infeasible_not_falsified() {
+    let mut sc = model("double_integrator.toml");
+    sc.system.u_box = Some(BoxSet::new(&[-0.125], &[0.125]));
+    let constant = |u: f32| {
+        network(
+            &sc,
+            FeatureMap::for_model(&sc),
+            vec![
+                Layer::new(2, 1, vec![0.0, 0.0], vec![0.0]),
+                Layer::new(1, 1, vec![0.0], vec![u]),
+            ],
+            Activation::Relu,
+        )
+    };
+    let region = BoxSet::new(&[1.0, -2.0], &[4.0, 2.0]);
+    let settings = CertifySettings {
+        max_boxes: 4000,
+        ..Default::default()
+    };
+    let u_box = sc.system.u_box.clone();
+    let best = certify(&sc, &constant(0.125), &region, &settings).unwrap();
+    assert_eq!(best.falsified, 0.0, "{best:?}");
+    assert!(best.infeasible > 0.0 && best.verified > 0.0, "{best:?}");
+    assert!(!best.infeasible_witnesses.is_empty());
+    for w in &best.infeasible_witnesses {
+        let rows = sc.rows(&w.state, true);
+        assert!(sc.safe_set_margin(&w.state) >= 0.0, "{w:?}");
+        assert!(!admits_control(&rows, u_box.as_ref(), 1), "{w:?}");
+    }
+    let worst = certify(&sc, &constant(-0.125), &region, &settings).unwrap();
+    assert!(worst.falsified > 0.0, "{worst:?}");
+    for w in &worst.witnesses {
+        let c = sc.rows(&w.state, true).rows()[0];
+        assert!(
+            c.a[0] * -0.125 - c.b < 0.0 && c.a[0] * 0.125 - c.b >= 0.0,
+            "{w:?}"
+        );
     }
 }
 

@@ -316,3 +316,37 @@ fn a_bad_rate_bound_names_its_key() {
         assert!(err.contains(key), "{line}: {err}");
     }
 }
+
+#[test]
+fn the_certify_region_is_read_and_a_bad_one_names_its_key() {
+    let good = format!("{WATER}\n[certify]\nlower = [8.0, 5.0, -3.0]\nupper = [9.0, 11.0, 3.0]\n");
+    let sc = Scenario::from_toml(&good).unwrap();
+    let region = sc.run.certify_region.expect("read");
+    assert_eq!(
+        (region.lower()[..3].to_vec(), region.upper()[..3].to_vec()),
+        (vec![8.0, 5.0, -3.0], vec![9.0, 11.0, 3.0])
+    );
+    // A run setting: the model (and its hash, which the weights carry) is unchanged.
+    assert_eq!(
+        sc.model.hash,
+        Scenario::from_toml(WATER).unwrap().model.hash
+    );
+    for (section, key) in [
+        ("lower = [8.0, 5.0]\nupper = [9.0, 11.0]", "certify"),
+        (
+            "lower = [8.0, 5.0, 4.0]\nupper = [9.0, 11.0, 3.0]",
+            "certify.lower[2]",
+        ),
+        (
+            "lower = [8.0, 5.0, -3.0]\nupper = [9.0, 11.0, nan]",
+            "certify.upper",
+        ),
+        (
+            "lower = [8.0, 5.0, -3.0]\nupper = [9.0, 11.0, 3.0]\nside = 1",
+            "certify.side",
+        ),
+    ] {
+        let err = err_of(&format!("{WATER}\n[certify]\n{section}\n"));
+        assert!(err.contains(&format!("`{key}")), "{section}: {err}");
+    }
+}

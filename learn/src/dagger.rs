@@ -19,12 +19,13 @@
 //! in them, labelled by `pi*`, join `D` before the next iteration.
 //!
 //! With `dagger.certify_boxes > 0`, each new network is also certified
-//! ([`cbfd_core::certify`]) over the default region: its verified share is reported,
-//! and (but for the last) the witness states of its falsified boxes, labelled by `pi*`,
-//! join `D` (counterexample-guided DAgger).
+//! ([`cbfd_core::certify`]) over the scenario's region: its verified share is reported,
+//! and (but for the last) the witness states of its falsified boxes and
+//! [`STATES_PER_FALSIFIED_BOX`] more drawn in each, labelled by `pi*`, join `D`
+//! (counterexample-guided DAgger).
 
 use crate::train::{train, Dataset, TrainReport};
-use cbfd_core::certify::{certify, default_region, CertifySettings};
+use cbfd_core::certify::{certify, scenario_region, CertifySettings};
 use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
 use cbfd_core::error::{Error, Result};
 use cbfd_core::falsify::{falsify, FalsifySettings, Finding};
@@ -398,17 +399,15 @@ pub fn run(
                 max_witnesses: 500,
                 ..Default::default()
             };
-            let report = certify(&sc.model, &mlp_arc, &default_region(&sc.model), &settings)?;
+            let report = certify(&sc.model, &mlp_arc, &scenario_region(sc), &settings)?;
             certified = Some(report.verified);
             if i < cfg.iterations {
-                // The teacher's labels at the witness states.
-                let mut expert = ExpertPolicy::new(rollouts_teacher(sc)?, PolicyKind::Exact)?;
-                for w in &report.witnesses {
-                    let mut u = [0.0; MAX_INPUTS];
-                    expert.control(&w.state, &mut u[..m]);
-                    state.dataset.push(&w.state, &u[..m]);
-                    witness_samples += 1;
-                }
+                witness_samples = label_falsified_boxes(
+                    sc,
+                    &report,
+                    cfg.seed.wrapping_add(i as u64),
+                    &mut state.dataset,
+                )?;
             }
         }
         state.latest = Some(mlp_arc);
@@ -435,6 +434,67 @@ pub fn run(
 /// The teacher of the rollouts (the model, or its cautious copy).
 fn rollouts_teacher(sc: &Scenario) -> Result<Arc<Model>> {
     Ok(Rollouts::new(sc)?.teacher)
+}
+
+/// States drawn in each falsified box besides its witness: one sample among hundreds
+/// of thousands does not move the fit, a cluster where the rows are narrow does.
+pub const STATES_PER_FALSIFIED_BOX: usize = 16;
+
+/// Adds to `D` the witness of each falsified box and [`STATES_PER_FALSIFIED_BOX`]
+/// states of the safe set drawn in it, labelled by the teacher; where the teacher's
+/// rows (grown by `dagger.label_margin`) admit no control, by the model's own expert,
+/// whose rows are the ones the certificate checks. Returns the samples added.
+fn label_falsified_boxes(
+    sc: &Scenario,
+    report: &cbfd_core::certify::CertifyReport,
+    seed: u64,
+    dataset: &mut Dataset,
+) -> Result<usize> {
+    use cbfd_core::certify::Verdict;
+    use cbfd_core::qp::QpStatus;
+    use rand::{RngExt, SeedableRng};
+    let model = &sc.model;
+    let m = model.system.m();
+    let mut teacher = ExpertPolicy::new(rollouts_teacher(sc)?, PolicyKind::Exact)?;
+    let mut expert = ExpertPolicy::new(model.clone(), PolicyKind::Exact)?;
+    let mut rng = rand::rngs::Xoshiro256PlusPlus::seed_from_u64(seed ^ 0xce91);
+    let mut label = |x: &[f64]| {
+        let mut u = [0.0; MAX_INPUTS];
+        if teacher.control(x, &mut u[..m]).status != QpStatus::Solved {
+            expert.control(x, &mut u[..m]);
+        }
+        dataset.push(x, &u[..m]);
+    };
+    let mut added = 0;
+    for w in &report.witnesses {
+        label(&w.state);
+        added += 1;
+    }
+    for leaf in report
+        .leaves
+        .iter()
+        .filter(|l| l.verdict == Verdict::Falsified)
+    {
+        for _ in 0..STATES_PER_FALSIFIED_BOX {
+            let x: Vec<f64> = leaf
+                .lower
+                .iter()
+                .zip(&leaf.upper)
+                .map(|(lo, hi)| {
+                    if lo < hi {
+                        rng.random_range(*lo..*hi)
+                    } else {
+                        *lo
+                    }
+                })
+                .collect();
+            if model.safe_set_margin(&x) >= 0.0 {
+                label(&x);
+                added += 1;
+            }
+        }
+    }
+    Ok(added)
 }
 
 /// The falsifier's worst cases against `mlp` (from all of `X0`, like the rollouts),
