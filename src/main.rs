@@ -236,6 +236,14 @@ enum Command {
         /// Start every episode from this state instead of sampling X0 (to replay a case).
         #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
         x0: Option<Floats>,
+        /// Run only the episodes whose index is K mod N (K/N, or auto/N from
+        /// JOB_COMPLETION_INDEX or SLURM_ARRAY_TASK_ID) and write shard-K-of-N.json
+        /// into --out, for `cbfd merge`.
+        #[arg(long, value_parser = cbfd_clients::shard::parse, requires = "out")]
+        shard: Option<cbfd_core::simulate::Shard>,
+        /// Where a shard's result goes (with --shard).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// The safety matrix: policies x disturbances, as a table, JSON and a PNG heat map.
     Evaluate {
@@ -255,10 +263,27 @@ enum Command {
         /// Repeat to choose (default: none, constant at both ends of W, random, worst).
         #[arg(long, allow_hyphen_values = true)]
         disturbance: Vec<DisturbanceSpec>,
-        /// Where evaluate.md, evaluate.json and evaluate.png go.
+        /// Where evaluate.md, evaluate.json and evaluate.png go (with --shard, the
+        /// shard's result).
         #[arg(long, default_value = "runs/evaluate")]
         out: PathBuf,
         /// Print the cells as JSON instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// Run only the episodes whose index is K mod N of every cell (K/N, or auto/N
+        /// from JOB_COMPLETION_INDEX or SLURM_ARRAY_TASK_ID) and write
+        /// shard-K-of-N.json into --out, for `cbfd merge`.
+        #[arg(long, value_parser = cbfd_clients::shard::parse)]
+        shard: Option<cbfd_core::simulate::Shard>,
+    },
+    /// Merges the shards of a `simulate` or `evaluate` run (files, or folders of
+    /// shard-*.json): the unsharded run's output, bit for bit.
+    Merge {
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+        /// Where a merged evaluate's evaluate.md, evaluate.json and evaluate.png go.
+        #[arg(long, default_value = "runs/evaluate")]
+        out: PathBuf,
         #[arg(long)]
         json: bool,
     },
@@ -781,12 +806,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             record,
             weights,
             x0,
+            shard,
+            out: shard_out,
         } => {
             let mut sc = load(&config)?;
             if let Some(x0) = &x0 {
                 sc.model = Arc::new(sc.model.with_initial_state(&x0.0)?);
             }
-            let weights = cbfd_clients::weights::load_opt(weights.as_deref(), &sc.model)?;
+            let weights_path = weights;
+            let weights = cbfd_clients::weights::load_opt(weights_path.as_deref(), &sc.model)?;
             if episodes == 0 {
                 anyhow::bail!("argument `--episodes`: must be >= 1");
             }
@@ -794,6 +822,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 && (policy.len() != 1 || disturbance.len() != 1)
             {
                 anyhow::bail!("arguments `--trace`/`--record`: need exactly one --policy and one --disturbance");
+            }
+            if let (Some(shard), Some(dir)) = (shard, &shard_out) {
+                if trace.is_some() || record.is_some() {
+                    anyhow::bail!("argument `--shard`: --trace and --record take the whole run");
+                }
+                let path = cbfd_clients::shard::Run {
+                    command: "simulate",
+                    config: &config,
+                    scenario: &sc,
+                    weights_path: weights_path.as_deref(),
+                    weights: weights.as_ref(),
+                    policies: &policy,
+                    disturbances: &disturbance,
+                    episodes,
+                    seed,
+                }
+                .run_shard(shard, dir)?;
+                eprintln!("wrote {}", path.display());
+                return Ok(());
             }
             if let Some(path) = &trace {
                 let text = cbfd_clients::simulate::trace(
@@ -851,12 +898,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             disturbance,
             out,
             json,
+            shard,
         } => {
             let sc = load(&config)?;
             if episodes == 0 {
                 anyhow::bail!("argument `--episodes`: must be >= 1");
             }
-            let weights = cbfd_clients::weights::load_opt(weights.as_deref(), &sc.model)?;
+            let weights_path = weights;
+            let weights = cbfd_clients::weights::load_opt(weights_path.as_deref(), &sc.model)?;
             let policies = if policy.is_empty() {
                 cbfd_clients::evaluate::default_policies(weights.is_some())
             } else {
@@ -867,6 +916,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 disturbance
             };
+            if let Some(shard) = shard {
+                let path = cbfd_clients::shard::Run {
+                    command: "evaluate",
+                    config: &config,
+                    scenario: &sc,
+                    weights_path: weights_path.as_deref(),
+                    weights: weights.as_ref(),
+                    policies: &policies,
+                    disturbances: &specs,
+                    episodes,
+                    seed,
+                }
+                .run_shard(shard, &out)?;
+                eprintln!("wrote {}", path.display());
+                return Ok(());
+            }
             let cells = cbfd_clients::evaluate::run(
                 &sc,
                 &policies,
@@ -887,6 +952,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 print!("{}", cbfd_clients::simulate::table(&cells));
                 eprintln!("wrote {}/evaluate.{{md,json,png}}", out.display());
+            }
+        }
+        Command::Merge { paths, out, json } => {
+            let (run, cells) = cbfd_clients::shard::merge(&paths)?;
+            if run.command == "evaluate" {
+                cbfd_clients::evaluate::write(&out, &cells)?;
+            }
+            if json {
+                // As the unsharded command prints it.
+                let v = if run.command == "simulate" && cells.len() == 1 {
+                    serde_json::to_value(&cells[0])?
+                } else {
+                    serde_json::to_value(&cells)?
+                };
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                print!("{}", cbfd_clients::simulate::table(&cells));
+                if run.command == "evaluate" {
+                    eprintln!("wrote {}/evaluate.{{md,json,png}}", out.display());
+                }
             }
         }
         Command::Certify {

@@ -12,6 +12,7 @@ pub mod files;
 pub mod map;
 pub mod plots;
 pub mod record;
+pub mod shard;
 pub mod simulate;
 pub mod table;
 pub mod weights;

@@ -6,8 +6,8 @@ use cbfd_core::disturbance::DisturbanceSpec;
 use cbfd_core::nn::{build_policy, Mlp};
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::simulate::{
-    episode_seed, run_episode, simulate, trace_header, trace_line, EpisodeSummary, StepRecord,
-    Summary,
+    episode_seed, run_episode, simulate, simulate_shard, trace_header, trace_line, EpisodeSummary,
+    Shard, StepRecord, Summary, Tally,
 };
 use cbfd_core::Scenario;
 use std::sync::Arc;
@@ -31,6 +31,29 @@ pub fn run(
         disturbance,
         episodes,
         seed,
+    )?)
+}
+
+/// [`run`]'s episodes of one shard, as a tally (see [`crate::shard`]).
+pub fn run_shard(
+    scenario: &Scenario,
+    policy: PolicyKind,
+    weights: Option<&Arc<Mlp>>,
+    disturbance: &DisturbanceSpec,
+    episodes: usize,
+    seed: u64,
+    shard: Shard,
+) -> anyhow::Result<Tally> {
+    let model = &scenario.model;
+    let margin = scenario.run.dagger.label_margin;
+    Ok(simulate_shard(
+        model,
+        scenario.run.horizon,
+        || build_policy(policy, model.clone(), weights.cloned(), 1.0, margin),
+        disturbance,
+        episodes,
+        seed,
+        shard,
     )?)
 }
 

@@ -8,7 +8,7 @@ use crate::model::Model;
 use crate::policy::{Control, Policy};
 use crate::qp::QpStatus;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::ops::ControlFlow;
 
 /// Why an episode ended.
@@ -263,33 +263,110 @@ impl Summary {
         policy: &str,
         disturbance: &DisturbanceSpec,
         seed: u64,
+        dt: f64,
         eps: &[EpisodeSummary],
     ) -> Summary {
-        let reached: Vec<&EpisodeSummary> =
-            eps.iter().filter(|e| e.end == EpisodeEnd::Goal).collect();
+        let mut tally = Tally::default();
+        for e in eps {
+            tally.add(e);
+        }
+        Summary::from_tally(policy, &disturbance.to_string(), seed, dt, &tally)
+    }
+
+    /// The summary of a tally (of one run, or merged from its shards: the same bits).
+    pub fn from_tally(policy: &str, disturbance: &str, seed: u64, dt: f64, t: &Tally) -> Summary {
         Summary {
             policy: policy.to_string(),
             disturbance: disturbance.to_string(),
             seed,
-            episodes: eps.len(),
-            reached: reached.len(),
-            collisions: eps
-                .iter()
-                .filter(|e| e.end == EpisodeEnd::Collision)
-                .count(),
-            timeouts: eps.iter().filter(|e| e.end == EpisodeEnd::Horizon).count(),
-            min_h: eps.iter().map(|e| e.min_h).fold(f64::INFINITY, f64::min),
-            infeasible_steps: eps.iter().map(|e| e.infeasible_steps).sum(),
-            relaxed_steps: eps.iter().map(|e| e.relaxed_steps).sum(),
-            interventions: eps.iter().map(|e| e.interventions).sum(),
-            filtered_steps: eps.iter().map(|e| e.filtered_steps).sum(),
-            steps: eps.iter().map(|e| e.steps).sum(),
-            mean_time_to_goal: if reached.is_empty() {
-                None
-            } else {
-                Some(reached.iter().map(|e| e.time).sum::<f64>() / reached.len() as f64)
-            },
+            episodes: t.episodes,
+            reached: t.reached,
+            collisions: t.collisions,
+            timeouts: t.timeouts,
+            min_h: t.min_h.unwrap_or(f64::INFINITY),
+            infeasible_steps: t.infeasible_steps,
+            relaxed_steps: t.relaxed_steps,
+            interventions: t.interventions,
+            filtered_steps: t.filtered_steps,
+            steps: t.steps,
+            // Integer steps, so the mean does not depend on the order episodes are added.
+            mean_time_to_goal: (t.reached > 0).then(|| t.goal_steps as f64 * dt / t.reached as f64),
         }
+    }
+}
+
+/// What a Monte-Carlo counts, in a form that merges exactly: integer counts and sums,
+/// and a minimum. Shards of a run merged in any order give the run's own tally.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Tally {
+    pub episodes: usize,
+    pub reached: usize,
+    pub collisions: usize,
+    pub timeouts: usize,
+    /// `None` before the first episode.
+    pub min_h: Option<f64>,
+    pub infeasible_steps: usize,
+    pub relaxed_steps: usize,
+    pub interventions: usize,
+    pub filtered_steps: usize,
+    pub steps: usize,
+    /// Steps of the episodes that reached the goal.
+    pub goal_steps: usize,
+}
+
+impl Tally {
+    pub fn add(&mut self, e: &EpisodeSummary) {
+        self.merge(&Tally {
+            episodes: 1,
+            reached: (e.end == EpisodeEnd::Goal) as usize,
+            collisions: (e.end == EpisodeEnd::Collision) as usize,
+            timeouts: (e.end == EpisodeEnd::Horizon) as usize,
+            min_h: Some(e.min_h),
+            infeasible_steps: e.infeasible_steps,
+            relaxed_steps: e.relaxed_steps,
+            interventions: e.interventions,
+            filtered_steps: e.filtered_steps,
+            steps: e.steps,
+            goal_steps: if e.end == EpisodeEnd::Goal {
+                e.steps
+            } else {
+                0
+            },
+        });
+    }
+
+    pub fn merge(&mut self, o: &Tally) {
+        self.episodes += o.episodes;
+        self.reached += o.reached;
+        self.collisions += o.collisions;
+        self.timeouts += o.timeouts;
+        self.min_h = match (self.min_h, o.min_h) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        self.infeasible_steps += o.infeasible_steps;
+        self.relaxed_steps += o.relaxed_steps;
+        self.interventions += o.interventions;
+        self.filtered_steps += o.filtered_steps;
+        self.steps += o.steps;
+        self.goal_steps += o.goal_steps;
+    }
+}
+
+/// A share of a Monte-Carlo: the episodes whose global index `i` has
+/// `i mod count == index`, each seeded from `i` as in the whole run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    /// The whole run.
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    pub fn holds(&self, i: usize) -> bool {
+        i % self.count == self.index
     }
 }
 
@@ -311,23 +388,61 @@ pub fn simulate<P: Policy>(
     episodes: usize,
     seed: u64,
 ) -> Result<Summary> {
-    let x0s = model.sample_initial_states(episodes, seed);
+    let tally = simulate_shard(
+        model,
+        horizon,
+        make_policy,
+        spec,
+        episodes,
+        seed,
+        Shard::WHOLE,
+    )?;
+    Ok(Summary::from_tally(
+        policy_name,
+        &spec.to_string(),
+        seed,
+        model.dt,
+        &tally,
+    ))
+}
+
+/// [`simulate`]'s episodes of one shard, as a tally to merge with the others'.
+pub fn simulate_shard<P: Policy>(
+    model: &Model,
+    horizon: usize,
+    make_policy: impl Fn() -> Result<P> + Sync,
+    spec: &DisturbanceSpec,
+    episodes: usize,
+    seed: u64,
+    shard: Shard,
+) -> Result<Tally> {
+    // Every shard draws all the initial states, so episode `i` starts where it does in
+    // the whole run; it flies only its own.
+    let x0s: Vec<(usize, Vec<f64>)> = model
+        .sample_initial_states(episodes, seed)
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| shard.holds(*i))
+        .collect();
     // Validate the disturbance once, up front, so workers cannot fail on it.
     Disturbance::new(spec, &model.system.w_box, 0)?;
     make_policy()?;
     let eps: Vec<EpisodeSummary> = x0s
         .par_iter()
-        .enumerate()
         .map_init(
             || make_policy().expect("validated above"),
             |policy, (i, x0)| {
-                let d = Disturbance::new(spec, &model.system.w_box, episode_seed(seed, i))
+                let d = Disturbance::new(spec, &model.system.w_box, episode_seed(seed, *i))
                     .expect("validated above");
                 run_episode(model, horizon, policy, d, x0, |_| {})
             },
         )
         .collect();
-    Ok(Summary::from_episodes(policy_name, spec, seed, &eps))
+    let mut tally = Tally::default();
+    for e in &eps {
+        tally.add(e);
+    }
+    Ok(tally)
 }
 
 /// The header of a trajectory trace (CSV), for `n` states, `m` inputs, `l` channels.

@@ -280,7 +280,8 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
         );
     }
     Ok(opts.episodes.map(|_| {
-        let s = Summary::from_episodes("daemon", &opts.disturbance, opts.seed, &summaries);
+        let s =
+            Summary::from_episodes("daemon", &opts.disturbance, opts.seed, model.dt, &summaries);
         let mut v = serde_json::to_value(&s).unwrap_or_default();
         v["deadline_misses"] = extras.iter().map(|e| e.misses).sum::<u64>().into();
         v["refused_steps"] = extras.iter().map(|e| e.refused).sum::<u64>().into();

@@ -1,0 +1,290 @@
+//! `--shard K/N` on `simulate` and `evaluate`, and `cbfd merge`: a run split into `N`
+//! processes (or cluster tasks), each flying the episodes whose global index is `K`
+//! mod `N` and writing its tallies to `shard-K-of-N.json`; the merge checks that the
+//! shards are one run, all of it, once each, and gives the unsharded run's summaries,
+//! bit for bit (the tallies are integers and a minimum: see
+//! [`cbfd_core::simulate::Tally`]).
+
+use crate::files::write_atomic;
+use anyhow::{bail, Context};
+use cbfd_core::disturbance::DisturbanceSpec;
+use cbfd_core::nn::Mlp;
+use cbfd_core::policy::PolicyKind;
+use cbfd_core::simulate::{Shard, Summary, Tally};
+use cbfd_core::Scenario;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// The environment variables `--shard auto/N` reads, in order: a Kubernetes Indexed
+/// Job's and a Slurm array task's index.
+pub const INDEX_VARIABLES: [&str; 2] = ["JOB_COMPLETION_INDEX", "SLURM_ARRAY_TASK_ID"];
+
+/// Parses `K/N`, or `auto/N` (`K` from [`INDEX_VARIABLES`]).
+pub fn parse(s: &str) -> Result<Shard, String> {
+    parse_with(s, |name| std::env::var(name).ok())
+}
+
+/// [`parse`] with the environment given (for tests).
+pub fn parse_with(s: &str, env: impl Fn(&str) -> Option<String>) -> Result<Shard, String> {
+    let (k, n) = s
+        .split_once('/')
+        .ok_or_else(|| format!("expected K/N or auto/N, got `{s}`"))?;
+    let count: usize = n
+        .trim()
+        .parse()
+        .map_err(|_| format!("N must be a whole number, got `{n}`"))?;
+    if count == 0 {
+        return Err("N must be >= 1".into());
+    }
+    let (index, from) = if k.trim() == "auto" {
+        let (name, value) = INDEX_VARIABLES
+            .iter()
+            .find_map(|name| env(name).map(|v| (*name, v)))
+            .ok_or_else(|| format!("auto/N needs one of {} set", INDEX_VARIABLES.join(", ")))?;
+        let index = value
+            .trim()
+            .parse()
+            .map_err(|_| format!("{name}={value} is not a whole number"))?;
+        (index, format!(" (from {name})"))
+    } else {
+        let index = k
+            .trim()
+            .parse()
+            .map_err(|_| format!("K must be a whole number or `auto`, got `{k}`"))?;
+        (index, String::new())
+    };
+    if index >= count {
+        return Err(format!("shard {index}{from} is not below N = {count}"));
+    }
+    Ok(Shard { index, count })
+}
+
+/// What every shard of one run has in common; a merge refuses shards that differ in
+/// any of it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunId {
+    /// `simulate` or `evaluate`.
+    pub command: String,
+    /// The version of cbfd that ran it.
+    pub version: String,
+    pub scenario: String,
+    /// FNV-1a of the scenario file's bytes.
+    pub config_digest: String,
+    /// FNV-1a of the weights file's bytes, when one was given.
+    pub weights_digest: Option<String>,
+    pub episodes: usize,
+    pub seed: u64,
+    pub dt: f64,
+    /// The cells, `(policy, disturbance)`, in the run's order.
+    pub cells: Vec<(String, String)>,
+}
+
+/// One shard's result.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Partial {
+    pub run: RunId,
+    pub shard: Shard,
+    /// One per cell of `run.cells`.
+    pub tallies: Vec<Tally>,
+}
+
+/// FNV-1a of a file's bytes, as hex.
+pub fn digest_file(path: &Path) -> anyhow::Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    Ok(format!("{h:016x}"))
+}
+
+/// What a sharded run is: its command, files and cells.
+pub struct Run<'a> {
+    pub command: &'a str,
+    pub config: &'a Path,
+    pub scenario: &'a Scenario,
+    pub weights_path: Option<&'a Path>,
+    pub weights: Option<&'a Arc<Mlp>>,
+    pub policies: &'a [PolicyKind],
+    pub disturbances: &'a [DisturbanceSpec],
+    pub episodes: usize,
+    pub seed: u64,
+}
+
+impl Run<'_> {
+    fn id(&self) -> anyhow::Result<RunId> {
+        Ok(RunId {
+            command: self.command.to_string(),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            scenario: self.scenario.model.name.clone(),
+            config_digest: digest_file(self.config)?,
+            weights_digest: self.weights_path.map(digest_file).transpose()?,
+            episodes: self.episodes,
+            seed: self.seed,
+            dt: self.scenario.model.dt,
+            cells: self
+                .policies
+                .iter()
+                .flat_map(|p| {
+                    self.disturbances
+                        .iter()
+                        .map(move |d| (p.as_str().to_string(), d.to_string()))
+                })
+                .collect(),
+        })
+    }
+
+    /// Runs this shard's episodes of every cell and writes `shard-K-of-N.json` into
+    /// `dir`; returns its path.
+    pub fn run_shard(&self, shard: Shard, dir: &Path) -> anyhow::Result<PathBuf> {
+        let id = self.id()?;
+        let mut tallies = Vec::with_capacity(id.cells.len());
+        for p in self.policies {
+            for d in self.disturbances {
+                tallies.push(crate::simulate::run_shard(
+                    self.scenario,
+                    *p,
+                    self.weights,
+                    d,
+                    self.episodes,
+                    self.seed,
+                    shard,
+                )?);
+            }
+        }
+        let partial = Partial {
+            run: id,
+            shard,
+            tallies,
+        };
+        let path = dir.join(format!("shard-{}-of-{}.json", shard.index, shard.count));
+        write_atomic(&path, serde_json::to_string_pretty(&partial)?.as_bytes())?;
+        Ok(path)
+    }
+}
+
+/// The shard files among `paths`: a folder stands for its `shard-*.json`.
+fn shard_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut found: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("reading {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| {
+                    f.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("shard-") && n.ends_with(".json"))
+                })
+                .collect();
+            if found.is_empty() {
+                bail!("{}: no shard-*.json in this folder", p.display());
+            }
+            found.sort();
+            files.extend(found);
+        } else {
+            files.push(p.clone());
+        }
+    }
+    Ok(files)
+}
+
+/// Reads the shards, checks that they are every shard of one run once, and merges
+/// them: the run's identity and one summary per cell.
+pub fn merge(paths: &[PathBuf]) -> anyhow::Result<(RunId, Vec<Summary>)> {
+    let files = shard_files(paths)?;
+    let mut shards: Vec<(PathBuf, Partial)> = Vec::with_capacity(files.len());
+    for f in files {
+        let bytes = std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?;
+        let p: Partial = serde_json::from_slice(&bytes)
+            .with_context(|| format!("{}: not a cbfd shard result", f.display()))?;
+        if p.tallies.len() != p.run.cells.len() {
+            bail!(
+                "{}: {} tallies for {} cells",
+                f.display(),
+                p.tallies.len(),
+                p.run.cells.len()
+            );
+        }
+        shards.push((f, p));
+    }
+    let Some((first_path, first)) = shards.first() else {
+        bail!("no shard files given");
+    };
+    let count = first.shard.count;
+    let mut seen: Vec<Option<&PathBuf>> = vec![None; count];
+    for (path, p) in &shards {
+        if let Some(field) = differing_field(&first.run, &p.run) {
+            bail!(
+                "{} is not a shard of the run of {}: its {field} differs",
+                path.display(),
+                first_path.display()
+            );
+        }
+        if p.shard.count != count {
+            bail!(
+                "{} is shard {}/{}, but {} is one of {count}",
+                path.display(),
+                p.shard.index,
+                p.shard.count,
+                first_path.display()
+            );
+        }
+        let slot = seen
+            .get_mut(p.shard.index)
+            .with_context(|| format!("{}: shard index out of range", path.display()))?;
+        if let Some(other) = slot {
+            bail!(
+                "shard {}/{count} is given twice: {} and {}",
+                p.shard.index,
+                other.display(),
+                path.display()
+            );
+        }
+        *slot = Some(path);
+    }
+    let missing: Vec<String> = (0..count)
+        .filter(|k| seen[*k].is_none())
+        .map(|k| format!("{k}/{count}"))
+        .collect();
+    if !missing.is_empty() {
+        bail!("missing shard {} of the run", missing.join(", "));
+    }
+    let run = first.run.clone();
+    let summaries = run
+        .cells
+        .iter()
+        .enumerate()
+        .map(|(c, (policy, disturbance))| {
+            let mut t = Tally::default();
+            for (_, p) in &shards {
+                t.merge(&p.tallies[c]);
+            }
+            Summary::from_tally(policy, disturbance, run.seed, run.dt, &t)
+        })
+        .collect();
+    Ok((run, summaries))
+}
+
+/// The first field in which two runs differ, by name.
+fn differing_field(a: &RunId, b: &RunId) -> Option<&'static str> {
+    [
+        ("command", a.command == b.command),
+        ("version", a.version == b.version),
+        ("scenario", a.scenario == b.scenario),
+        ("config (config_digest)", a.config_digest == b.config_digest),
+        (
+            "weights (weights_digest)",
+            a.weights_digest == b.weights_digest,
+        ),
+        ("episodes", a.episodes == b.episodes),
+        ("seed", a.seed == b.seed),
+        ("dt", a.dt.to_bits() == b.dt.to_bits()),
+        ("cells (policies x disturbances)", a.cells == b.cells),
+    ]
+    .into_iter()
+    .find(|(_, same)| !same)
+    .map(|(name, _)| name)
+}

@@ -1,0 +1,279 @@
+//! `--shard K/N` and `cbfd merge` as a cluster runs them: each shard its own process,
+//! the merge equal to the unsharded run bit for bit, and every shard set that is not
+//! one whole run refused with the culprit named.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn cbfd(args: &[&str], env: &[(&str, &str)]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_cbfd"))
+        .args(args)
+        .env_remove("JOB_COMPLETION_INDEX")
+        .env_remove("SLURM_ARRAY_TASK_ID")
+        .envs(env.iter().copied())
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("run cbfd");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn scratch(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cbfd-shards-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The evaluate matrix of the test: two experts under two disturbances; 31 episodes,
+/// so the three shards hold 11, 10 and 10.
+const EVALUATE: &[&str] = &[
+    "evaluate",
+    "--config",
+    "config/water_vehicle.toml",
+    "--episodes",
+    "31",
+    "--seed",
+    "5",
+    "--policy",
+    "exact",
+    "--policy",
+    "nominal-qp",
+    "--disturbance",
+    "random",
+    "--disturbance",
+    "worst",
+];
+
+fn with(base: &[&str], more: &[&str]) -> Vec<String> {
+    base.iter().chain(more).map(|s| s.to_string()).collect()
+}
+
+fn run(args: &[String], env: &[(&str, &str)]) -> String {
+    let a: Vec<&str> = args.iter().map(String::as_str).collect();
+    let (code, out, err) = cbfd(&a, env);
+    assert_eq!(code, 0, "{args:?}: {err}");
+    out
+}
+
+/// The three shards of [`EVALUATE`] into `dir`, started at once as separate processes;
+/// shard 1 reads its index from a Kubernetes Indexed Job's variable, shard 2 from a
+/// Slurm array task's.
+fn evaluate_shards(dir: &Path) {
+    let out = dir.to_str().unwrap();
+    let children: Vec<_> = [
+        ("0/3", None),
+        ("auto/3", Some(("JOB_COMPLETION_INDEX", "1"))),
+        ("auto/3", Some(("SLURM_ARRAY_TASK_ID", "2"))),
+    ]
+    .into_iter()
+    .map(|(shard, var)| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_cbfd"));
+        c.args(with(EVALUATE, &["--shard", shard, "--out", out]))
+            .env_remove("JOB_COMPLETION_INDEX")
+            .env_remove("SLURM_ARRAY_TASK_ID")
+            .current_dir(env!("CARGO_MANIFEST_DIR"));
+        if let Some((k, v)) = var {
+            c.env(k, v);
+        }
+        c.output()
+    })
+    .collect();
+    for c in children {
+        let c = c.expect("run cbfd");
+        assert!(c.status.success(), "{}", String::from_utf8_lossy(&c.stderr));
+    }
+    for k in 0..3 {
+        assert!(
+            dir.join(format!("shard-{k}-of-3.json")).exists(),
+            "shard {k}"
+        );
+    }
+}
+
+#[test]
+fn three_evaluate_shards_merge_to_the_unsharded_run_bit_for_bit() {
+    let root = scratch("evaluate");
+    let whole_dir = root.join("whole");
+    let whole = run(
+        &with(EVALUATE, &["--out", whole_dir.to_str().unwrap(), "--json"]),
+        &[],
+    );
+    let parts = root.join("parts");
+    evaluate_shards(&parts);
+    let merged_dir = root.join("merged");
+    let merged = run(
+        &with(
+            &["merge", parts.to_str().unwrap()],
+            &["--out", merged_dir.to_str().unwrap(), "--json"],
+        ),
+        &[],
+    );
+    assert_eq!(merged, whole);
+    assert_eq!(
+        std::fs::read(merged_dir.join("evaluate.json")).unwrap(),
+        std::fs::read(whole_dir.join("evaluate.json")).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(merged_dir.join("evaluate.md")).unwrap(),
+        std::fs::read(whole_dir.join("evaluate.md")).unwrap()
+    );
+    assert!(merged_dir.join("evaluate.png").exists());
+    // Each shard flew its own share of every cell.
+    for (k, share) in [(0, 11), (1, 10), (2, 10)] {
+        let v: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(parts.join(format!("shard-{k}-of-3.json"))).unwrap(),
+        )
+        .unwrap();
+        for t in v["tallies"].as_array().unwrap() {
+            assert_eq!(t["episodes"], share, "shard {k}: {t}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn simulate_shards_merge_to_simulate_json_bit_for_bit() {
+    let root = scratch("simulate");
+    let base = [
+        "simulate",
+        "--config",
+        "config/double_integrator.toml",
+        "--policy",
+        "exact",
+        "--disturbance",
+        "random",
+        "--episodes",
+        "40",
+    ];
+    let whole = run(&with(&base, &["--json"]), &[]);
+    let out = root.to_str().unwrap();
+    for k in ["0/2", "1/2"] {
+        run(&with(&base, &["--shard", k, "--out", out]), &[]);
+    }
+    let merged = run(&with(&["merge", out], &["--json"]), &[]);
+    assert_eq!(merged, whole);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn a_missing_duplicated_or_foreign_shard_is_refused_by_name() {
+    let root = scratch("refused");
+    let parts = root.join("parts");
+    evaluate_shards(&parts);
+    let shard = |k: usize| parts.join(format!("shard-{k}-of-3.json"));
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let merge = |files: &[String]| {
+        let mut a = vec!["merge".to_string()];
+        a.extend(files.iter().cloned());
+        a.extend(["--out".into(), s(&root.join("merged"))]);
+        let a: Vec<&str> = a.iter().map(String::as_str).collect();
+        let (code, _, err) = cbfd(&a, &[]);
+        assert_ne!(code, 0, "{files:?} merged");
+        assert!(!err.contains("panicked"), "{err}");
+        err
+    };
+    let err = merge(&[s(&shard(0)), s(&shard(2))]);
+    assert!(err.contains("missing shard 1/3"), "{err}");
+    let err = merge(&[s(&parts), s(&shard(1))]);
+    assert!(err.contains("shard 1/3 is given twice"), "{err}");
+
+    // Another seed, another config, another version: a shard of another run.
+    let foreign = root.join("foreign");
+    let mut args = with(EVALUATE, &["--shard", "1/3", "--out"]);
+    args.push(s(&foreign));
+    assert_eq!(args[5], "--seed");
+    args[6] = "6".into();
+    run(&args, &[]);
+    let err = merge(&[
+        s(&shard(0)),
+        s(&foreign.join("shard-1-of-3.json")),
+        s(&shard(2)),
+    ]);
+    assert!(err.contains("its seed differs"), "{err}");
+    assert!(
+        err.contains(&s(&foreign.join("shard-1-of-3.json"))),
+        "{err}"
+    );
+
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("config/water_vehicle.toml"),
+    )
+    .unwrap();
+    let other_config = root.join("water_vehicle_longer.toml");
+    std::fs::write(
+        &other_config,
+        text.replacen("horizon_s = 40.0", "horizon_s = 41.0", 1),
+    )
+    .unwrap();
+    let mut args = with(EVALUATE, &["--shard", "1/3", "--out"]);
+    args.push(s(&root.join("other")));
+    args[2] = s(&other_config);
+    run(&args, &[]);
+    let err = merge(&[
+        s(&shard(0)),
+        s(&root.join("other/shard-1-of-3.json")),
+        s(&shard(2)),
+    ]);
+    assert!(err.contains("its config (config_digest) differs"), "{err}");
+
+    let old = root.join("old-version.json");
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(shard(1)).unwrap()).unwrap();
+    v["run"]["version"] = "0.0.1".into();
+    std::fs::write(&old, v.to_string()).unwrap();
+    let err = merge(&[s(&shard(0)), s(&old), s(&shard(2))]);
+    assert!(err.contains("its version differs"), "{err}");
+
+    let err = merge(&[s(&root.join("no-such-file.json"))]);
+    assert!(err.contains("no-such-file.json"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn bad_shard_arguments_are_refused_with_the_flag_named() {
+    for (shard, env, needle) in [
+        ("3/3", None, "not below N = 3"),
+        ("1/0", None, "N must be >= 1"),
+        ("x/3", None, "K must be a whole number"),
+        ("2", None, "expected K/N"),
+        ("auto/3", None, "JOB_COMPLETION_INDEX"),
+        (
+            "auto/3",
+            Some(("SLURM_ARRAY_TASK_ID", "7")),
+            "7 (from SLURM_ARRAY_TASK_ID)",
+        ),
+    ] {
+        let env: Vec<(&str, &str)> = env.into_iter().collect();
+        let (code, _, err) = cbfd(
+            &with(EVALUATE, &["--shard", shard])
+                .iter()
+                .map(String::as_str)
+                .collect::<Vec<_>>(),
+            &env,
+        );
+        assert_eq!(code, 2, "{shard}: {err}");
+        assert!(
+            err.contains("--shard") && err.contains(needle),
+            "{shard}: {err}"
+        );
+    }
+    // A simulate shard needs somewhere to write.
+    let (code, _, err) = cbfd(
+        &[
+            "simulate",
+            "--config",
+            "config/water_vehicle.toml",
+            "--policy",
+            "exact",
+            "--shard",
+            "0/2",
+        ],
+        &[],
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--out"), "{err}");
+}
