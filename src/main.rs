@@ -92,6 +92,15 @@ enum Command {
         #[command(flatten)]
         rt: RtArgs,
     },
+    /// The bench's baseline: answers each state on the controller's services with an
+    /// empty control, computing nothing (started by `cbfd bench`).
+    #[command(hide = true)]
+    Echo {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        spin: bool,
+    },
     /// The controller process: answers each state with a control.
     Controller {
         #[command(flatten)]
@@ -655,6 +664,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string(&v)?);
             }
         }
+        Command::Echo { common, spin } => {
+            cbfd_daemon::echo::run(
+                &cbfd_daemon::services::Instance::new(&common.instance)?,
+                spin,
+            )?;
+        }
         Command::Controller {
             common,
             policy,
@@ -1136,6 +1151,14 @@ mod tests {
                 assert_eq!(back, controller);
             }
             _ => panic!("not a controller"),
+        }
+        for spin in [false, true] {
+            match parse(&ChildSpec::Echo(common(), spin)) {
+                Command::Echo { common: c, spin: s } => {
+                    assert_eq!((c.spec(), s), (common(), spin));
+                }
+                _ => panic!("not an echo"),
+            }
         }
         let plant = PlantSpec {
             run: run_spec(),

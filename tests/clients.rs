@@ -193,6 +193,17 @@ fn bench_json_has_every_field() {
         }
     }
     assert_eq!(v["compute_ns"]["exact"]["n"], 60);
+    // The raw transport, answered by a process that computes nothing, in the same run;
+    // each round trip over it, mode by mode.
+    for mode in ["spin", "event"] {
+        assert_eq!(v["round_trip_ns"][format!("raw/{mode}")]["n"], 60, "{v}");
+        for p in ["qp", "exact"] {
+            let r = v["round_trip_over_raw_p50"][format!("{p}/{mode}")]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{p}/{mode} over raw: {v}"));
+            assert!(r > 0.0 && r.is_finite(), "{p}/{mode}: {r}");
+        }
+    }
     for f in ["bench.json", "bench.md", "bench.png"] {
         assert!(dir.join(f).exists(), "{f}");
     }

@@ -3,7 +3,8 @@
 //! - compute: the policy called in this process (constraint build included), one
 //!   timed call per state;
 //! - round trip: this process as the client of a real controller process over
-//!   iceoryx2, spinning and event-driven.
+//!   iceoryx2, spinning and event-driven, beside the raw transport: the same services
+//!   and payloads answered by a process that computes nothing ([`cbfd_daemon::echo`]).
 //!
 //! States come from closed-loop expert trajectories and from X0. Percentiles come
 //! from HDR histograms; the timer's own cost is measured and reported.
@@ -142,10 +143,18 @@ pub fn timer_overhead() -> u64 {
     h.value_at_quantile(0.5)
 }
 
-/// Round trips through a controller process started here (and stopped by its pid).
+/// Who answers the bench's states.
+#[derive(Clone, Copy)]
+enum Responder {
+    Controller(PolicyKind),
+    /// The raw transport: [`cbfd_daemon::echo`].
+    Raw,
+}
+
+/// Round trips through a responder process started here (and stopped by its pid).
 fn round_trip(
     config: &Path,
-    policy: PolicyKind,
+    responder: Responder,
     weights: Option<&Path>,
     spin: bool,
     states: &[Vec<f64>],
@@ -156,18 +165,22 @@ fn round_trip(
         if spin { "s" } else { "e" }
     );
     let inst = Instance::new(&name)?;
-    let controller = ChildSpec::Controller(
-        CommonSpec {
-            config: config.to_path_buf(),
-            instance: name.clone(),
-        },
-        ControllerSpec {
-            policy,
-            weights: weights.map(|w| w.display().to_string()),
-            spin,
-            realtime: Default::default(),
-        },
-    );
+    let common = CommonSpec {
+        config: config.to_path_buf(),
+        instance: name.clone(),
+    };
+    let controller = match responder {
+        Responder::Controller(policy) => ChildSpec::Controller(
+            common,
+            ControllerSpec {
+                policy,
+                weights: weights.map(|w| w.display().to_string()),
+                spin,
+                realtime: Default::default(),
+            },
+        ),
+        Responder::Raw => ChildSpec::Echo(common, spin),
+    };
     let mut child = controller
         .spawn(Stdio::null(), true)
         .context("starting a controller for the round-trip bench")?;
@@ -239,6 +252,7 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
     let overhead = timer_overhead();
     let mut compute_json = serde_json::Map::new();
     let mut rt_json = serde_json::Map::new();
+    let mut rt_p50: std::collections::BTreeMap<String, u64> = Default::default();
     let mut rows = Vec::new();
     let mut cdf = Vec::new();
     let mut p50 = std::collections::HashMap::new();
@@ -263,21 +277,44 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
             .take(opts.samples.clamp(10, 20_000))
             .cloned()
             .collect();
-        for &p in &opts.policies {
-            if p.needs_weights() && mlp.is_none() {
-                continue;
-            }
+        let responders = std::iter::once(("raw", Responder::Raw)).chain(
+            opts.policies
+                .iter()
+                .filter(|p| !(p.needs_weights() && mlp.is_none()))
+                .map(|p| (p.as_str(), Responder::Controller(*p))),
+        );
+        for (name, responder) in responders {
             for spin in [true, false] {
                 let mode = if spin { "spin" } else { "event" };
-                let (h, raw) =
-                    round_trip(&opts.config, p, opts.weights.as_deref(), spin, &rt_states)?;
-                rows.push(row(&format!("{p}/{mode} (round trip)"), &h));
-                rt_json.insert(format!("{p}/{mode}"), percentiles(&h));
+                let (h, raw) = round_trip(
+                    &opts.config,
+                    responder,
+                    opts.weights.as_deref(),
+                    spin,
+                    &rt_states,
+                )?;
+                let label = match responder {
+                    Responder::Raw => format!("raw transport/{mode} (round trip)"),
+                    Responder::Controller(_) => format!("{name}/{mode} (round trip)"),
+                };
+                rows.push(row(&label, &h));
+                rt_p50.insert(format!("{name}/{mode}"), h.value_at_quantile(0.5));
+                rt_json.insert(format!("{name}/{mode}"), percentiles(&h));
                 cdf.push(LatencySeries {
-                    policy: p.to_string(),
+                    policy: name.to_string(),
                     mode: Some(mode),
                     samples: raw,
                 });
+            }
+        }
+    }
+    // Each round trip's p50 over the raw transport's, mode by mode.
+    let mut over_raw = serde_json::Map::new();
+    for (key, p50) in &rt_p50 {
+        let mode = key.rsplit('/').next().unwrap_or("");
+        if let Some(base) = rt_p50.get(&format!("raw/{mode}")).filter(|b| **b > 0) {
+            if !key.starts_with("raw/") {
+                over_raw.insert(key.clone(), json!(*p50 as f64 / *base as f64));
             }
         }
     }
@@ -294,6 +331,7 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
         "timer_overhead_ns": overhead,
         "compute_ns": compute_json,
         "round_trip_ns": rt_json,
+        "round_trip_over_raw_p50": over_raw,
         "ratios_p50": {
             "qp_over_nn": ratio(PolicyKind::Qp, PolicyKind::Nn),
             "nn_over_exact": ratio(PolicyKind::Nn, PolicyKind::Exact),
@@ -311,6 +349,16 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
         fmt_ratio(&report["ratios_p50"]["nn_over_exact"]),
         fmt_ratio(&report["ratios_p50"]["qp_over_exact"]),
     );
+    if !over_raw.is_empty() {
+        let parts: Vec<String> = over_raw
+            .iter()
+            .map(|(k, v)| format!("{k} {}", fmt_ratio(v)))
+            .collect();
+        text += &format!(
+            "round trip over the raw transport (p50): {}\n",
+            parts.join(", ")
+        );
+    }
     if let Some(dir) = &opts.out {
         write_atomic(
             &dir.join("bench.json"),

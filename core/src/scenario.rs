@@ -108,6 +108,14 @@ pub struct NnConfig {
     /// epoch as DAgger's dataset grows.
     pub samples_per_epoch: usize,
     pub seed: u64,
+    /// Weight of the robust rows in the loss (beyond the paper; 0: imitation alone).
+    /// Each sample where some control meets every row also pays
+    /// `row_loss * mean_i relu(row_margin - dist_i)`, where `dist_i` is the signed
+    /// distance of the network's output to row `i`'s half-space `a_i . u >= b_i`, in
+    /// units of the labels' standard deviations.
+    pub row_loss: f64,
+    /// The distance inside every row the row loss asks for.
+    pub row_margin: f64,
 }
 
 impl Default for NnConfig {
@@ -124,6 +132,8 @@ impl Default for NnConfig {
             patience: 8,
             samples_per_epoch: 32768,
             seed: 3,
+            row_loss: 0.0,
+            row_margin: 0.05,
         }
     }
 }
@@ -1164,6 +1174,14 @@ fn run_settings(raw: &ScenarioFile, horizon_s: f64, dt: f64, n: usize) -> Result
         ));
     }
     positive("nn.learning_rate", nn.learning_rate)?;
+    for (key, v) in [
+        ("nn.row_loss", nn.row_loss),
+        ("nn.row_margin", nn.row_margin),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(Error::invalid(key, "must be finite and >= 0"));
+        }
+    }
     if !(nn.weight_decay.is_finite() && nn.weight_decay >= 0.0) {
         return Err(Error::invalid("nn.weight_decay", "must be finite and >= 0"));
     }

@@ -75,6 +75,8 @@ pub enum ChildSpec {
     Plant(CommonSpec, PlantSpec),
     Record(CommonSpec, RecordSpec),
     Up(CommonSpec, UpSpec),
+    /// The raw transport's responder ([`crate::echo`]); `true`: spinning.
+    Echo(CommonSpec, bool),
 }
 
 fn push(v: &mut Vec<OsString>, flag: &str, value: impl Into<OsString>) {
@@ -168,6 +170,13 @@ impl ChildSpec {
                     v.push("--no-footer".into());
                 }
             }
+            ChildSpec::Echo(common, spin) => {
+                v.push("echo".into());
+                common.render(&mut v);
+                if *spin {
+                    v.push("--spin".into());
+                }
+            }
             ChildSpec::Up(common, u) => {
                 v.push("up".into());
                 common.render(&mut v);
@@ -201,6 +210,7 @@ impl ChildSpec {
             ChildSpec::Plant(..) => "plant",
             ChildSpec::Record(..) => "record",
             ChildSpec::Up(..) => "up",
+            ChildSpec::Echo(..) => "echo",
         }
     }
 

@@ -4,6 +4,7 @@
 
 pub mod children;
 pub mod controller;
+pub mod echo;
 pub mod plant;
 pub mod policies;
 pub mod rt;

@@ -157,6 +157,36 @@ fn mean_std(v: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
     )
 }
 
+/// Every sample's robust rows `a_i . u >= b_i` in the normalized output
+/// `p = (u - mean) / std`, scaled to unit normal: `A_i . p >= B_i` with
+/// `A_i = (a_i * std) / |a_i * std|`, `B_i = (b_i - a_i . mean) / |a_i * std|`, so that
+/// `A_i . p - B_i` is the signed distance to the row. Flattened `(N, k, m)` and `(N, k)`.
+fn normalized_rows(sc: &Model, data: &Dataset, mean: &[f32], std: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    use cbfd_core::qp::admits_control;
+    let (k, m) = (sc.barriers.len(), sc.system.m());
+    let mut a = vec![0.0f32; data.len() * k * m];
+    let mut b = vec![-1.0f32; data.len() * k];
+    for i in 0..data.len() {
+        let rows = sc.rows(data.state(i), true);
+        if !admits_control(&rows, sc.system.u_box.as_ref(), m) {
+            continue;
+        }
+        for (r, c) in rows.rows().iter().enumerate() {
+            let scaled: Vec<f64> = (0..m).map(|j| c.a[j] * std[j] as f64).collect();
+            let norm = scaled.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let offset: f64 = (0..m).map(|j| c.a[j] * mean[j] as f64).sum();
+            if !(norm > 1e-9 && c.b.is_finite()) {
+                continue;
+            }
+            for j in 0..m {
+                a[(i * k + r) * m + j] = (scaled[j] / norm) as f32;
+            }
+            b[i * k + r] = ((c.b - offset) / norm) as f32;
+        }
+    }
+    (a, b)
+}
+
 /// Trains on `data`; `warm` (a previous iteration's network) is the starting point
 /// when given. `on_epoch(epoch, train_loss, val_loss)` reports progress.
 pub fn train(
@@ -219,6 +249,19 @@ pub fn train(
     let y_tr = gather(train_idx, &labels, m).map_err(terr)?;
     let x_val = gather(val_idx, &feats, d).map_err(terr)?;
     let y_val = gather(val_idx, &labels, m).map_err(terr)?;
+    // The robust rows at every sample, in the normalized output, for the row loss.
+    let k = sc.barriers.len();
+    let rows = (cfg.row_loss > 0.0).then(|| {
+        let (a, b) = normalized_rows(sc, data, &out_mean, &out_std);
+        let rows_of = |idx: &[usize]| -> candle_core::Result<(Tensor, Tensor)> {
+            Ok((
+                gather(idx, &a, k * m)?.reshape((idx.len(), k, m))?,
+                gather(idx, &b, k)?,
+            ))
+        };
+        Ok::<_, candle_core::Error>((rows_of(train_idx)?, rows_of(val_idx)?))
+    });
+    let rows = rows.transpose().map_err(terr)?;
 
     let mut widths = vec![d];
     widths.extend(&cfg.hidden);
@@ -272,16 +315,33 @@ pub fn train(
     let huber = cfg.loss == Loss::Huber;
     // Huber with delta = 1 standard deviation of the labels: quadratic for ordinary
     // errors, linear for the expert's rare huge controls near singular states.
-    let loss_of = |p: &Params, x: &Tensor, y: &Tensor| -> candle_core::Result<Tensor> {
-        let pred = forward(p, act, x)?;
+    let imitation = |pred: &Tensor, y: &Tensor| -> candle_core::Result<Tensor> {
         if !huber {
-            return candle_nn::loss::mse(&pred, y);
+            return candle_nn::loss::mse(pred, y);
         }
         let e = (pred - y)?;
         let a = e.abs()?;
         let quad = (e.sqr()? * 0.5)?;
         let lin = (a.clone() - 0.5)?;
         a.le(1.0)?.where_cond(&quad, &lin)?.mean_all()
+    };
+    // `relu(margin - dist)` per row; rows where no control meets them all are zero
+    // rows with `b = -1`, which cost nothing.
+    let row_penalty = |pred: &Tensor, (a, b): &(Tensor, Tensor)| -> candle_core::Result<Tensor> {
+        let dist = (a.broadcast_mul(&pred.unsqueeze(1)?)?.sum(2)? - b)?;
+        (dist.neg()? + cfg.row_margin)?.relu()?.mean_all()? * cfg.row_loss
+    };
+    let loss_of = |p: &Params,
+                   x: &Tensor,
+                   y: &Tensor,
+                   rows: Option<(Tensor, Tensor)>|
+     -> candle_core::Result<Tensor> {
+        let pred = forward(p, act, x)?;
+        let loss = imitation(&pred, y)?;
+        match rows {
+            Some(r) => loss + row_penalty(&pred, &r)?,
+            None => Ok(loss),
+        }
     };
     let snapshot = |p: &Params| -> candle_core::Result<Vec<(Vec<f32>, Vec<f32>)>> {
         p.w.iter()
@@ -308,7 +368,14 @@ pub fn train(
             let idx = Tensor::from_slice(chunk, chunk.len(), &dev).map_err(terr)?;
             let xb = x_tr.index_select(&idx, 0).map_err(terr)?;
             let yb = y_tr.index_select(&idx, 0).map_err(terr)?;
-            let loss = loss_of(&params, &xb, &yb).map_err(terr)?;
+            let rb = rows
+                .as_ref()
+                .map(|((a, b), _)| -> candle_core::Result<(Tensor, Tensor)> {
+                    Ok((a.index_select(&idx, 0)?, b.index_select(&idx, 0)?))
+                })
+                .transpose()
+                .map_err(terr)?;
+            let loss = loss_of(&params, &xb, &yb, rb).map_err(terr)?;
             opt.backward_step(&loss).map_err(terr)?;
             total += loss
                 .to_dtype(DType::F64)
@@ -317,10 +384,15 @@ pub fn train(
             batches += 1;
         }
         let train_loss = total / batches.max(1) as f64;
-        let val = loss_of(&params, &x_val, &y_val)
-            .and_then(|l| l.to_dtype(DType::F64))
-            .and_then(|l| l.to_scalar::<f64>())
-            .map_err(terr)?;
+        let val = loss_of(
+            &params,
+            &x_val,
+            &y_val,
+            rows.as_ref().map(|(_, v)| v.clone()),
+        )
+        .and_then(|l| l.to_dtype(DType::F64))
+        .and_then(|l| l.to_scalar::<f64>())
+        .map_err(terr)?;
         epochs = epoch + 1;
         on_epoch(epochs, train_loss, val);
         if !val.is_finite() {

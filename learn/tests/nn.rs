@@ -381,3 +381,57 @@ fn configured_features_train_round_trip_and_are_checked() {
         "{e}"
     );
 }
+
+/// `nn.row_loss`: a network trained to imitate labels that violate the robust rows
+/// (here the Example's expert minus 1, everywhere) crosses them at most states; with
+/// the rows in the loss it keeps to them at most of those states, and where no
+/// row binds it still imitates.
+#[test]
+fn the_row_loss_pulls_the_network_inside_the_rows() {
+    let sc = scenario("double_integrator.toml");
+    let model = &sc.model;
+    let mut expert = build_policy(PolicyKind::Exact, model.clone(), None, 1.0, 0.0).unwrap();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(4);
+    let mut d = Dataset::new(2, 1);
+    let mut states = Vec::new();
+    while states.len() < 3000 {
+        let x = [rng.random_range(1.2..4.0), rng.random_range(-2.0..2.0)];
+        if model.safe_set_margin(&x) < 0.0 {
+            continue;
+        }
+        let mut u = [0.0];
+        expert.control(&x, &mut u);
+        d.push(&x, &[u[0] - 1.0]);
+        states.push(x);
+    }
+    let violations = |row_loss: f64| -> (usize, f64) {
+        let mut cfg = quick_cfg(&sc);
+        cfg.row_loss = row_loss;
+        let (mlp, _) = train(model, &d, &cfg, None, 5, &mut |_, _, _| {}).unwrap();
+        let (mut bad, mut free_err) = (0, 0.0f64);
+        for (i, x) in states.iter().enumerate() {
+            let mut u = [0.0];
+            mlp.forward(x, &mut u);
+            let c = model.rows(x, true).rows()[0];
+            if c.a[0] * u[0] < c.b {
+                bad += 1;
+            }
+            // Where the row is slack by far, the label is the network's target.
+            if c.a[0] * (d.label(i)[0] - 2.0) > c.b {
+                free_err = free_err.max((u[0] - d.label(i)[0]).abs());
+            }
+        }
+        (bad, free_err)
+    };
+    let (plain, _) = violations(0.0);
+    let (with_rows, free_err) = violations(20.0);
+    assert!(plain > 1000, "the labels cross the row: {plain}");
+    assert!(
+        with_rows * 10 < plain,
+        "{with_rows} of {plain} still cross it"
+    );
+    assert!(
+        free_err < 0.5,
+        "it stopped imitating where the row is slack: {free_err}"
+    );
+}

@@ -1,0 +1,40 @@
+//! The raw transport's responder, the bench's baseline: it opens the controller's
+//! services with the same payloads and answers every state at once with an empty
+//! control, computing and checking nothing. `cbfd bench` times its round trip beside
+//! the real controller's, in the same run, so the difference is what cbfd adds over
+//! iceoryx2 itself (decoding, checks, the policy, bookkeeping).
+
+use crate::services::{self, topic, Instance, Pub, Sub};
+use crate::signals;
+use crate::wire::{ControlMsg, StateMsg};
+use cbfd_core::policy::PolicyKind;
+use std::time::Duration;
+
+/// Runs until SIGINT/SIGTERM; spinning or sleeping on the state event, as the
+/// controller does.
+pub fn run(instance: &Instance, spin: bool) -> anyhow::Result<()> {
+    signals::install();
+    let node = instance.node("echo")?;
+    let state_sub: Sub<StateMsg> = services::subscriber(instance, &node, topic::STATE)?;
+    let control_pub: Pub<ControlMsg> = services::publisher(instance, &node, topic::CONTROL)?;
+    let state_listener = services::listener(instance, &node, topic::STATE_EVENT)?;
+    let control_notifier = services::notifier(instance, &node, topic::CONTROL_EVENT)?;
+    while !signals::stop_requested() {
+        if !spin {
+            let _ = state_listener.timed_wait(|_| {}, Duration::from_millis(100));
+        }
+        let mut answered = false;
+        while let Ok(Some(sample)) = state_sub.receive() {
+            let reply = ControlMsg::reply_to(&sample, PolicyKind::Exact, 0);
+            drop(sample);
+            let _ = services::send(&control_pub, reply);
+            answered = true;
+        }
+        if answered {
+            let _ = control_notifier.notify();
+        } else if spin {
+            std::hint::spin_loop();
+        }
+    }
+    Ok(())
+}
