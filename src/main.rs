@@ -7,7 +7,9 @@ use anyhow::Context;
 use cbfd_core::disturbance::DisturbanceSpec;
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::Scenario;
-use cbfd_daemon::children::{CommonSpec, ControllerSpec, PlantRunSpec, PlantSpec, RecordSpec};
+use cbfd_daemon::children::{
+    CommonSpec, ControllerSpec, PlantRunSpec, PlantSpec, RecordSpec, RecordTarget,
+};
 use clap::{Parser, Subcommand};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -55,8 +57,12 @@ enum Command {
         #[arg(long)]
         rt: bool,
         /// Also start `cbfd record` writing this .rrd file.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "record_connect")]
         record: Option<PathBuf>,
+        /// Also start `cbfd record` streaming to this Rerun gRPC server
+        /// (rerun+http://HOST:9876/proxy: a viewer, or `rerun --serve-grpc` elsewhere).
+        #[arg(long)]
+        record_connect: Option<String>,
         /// The recorder logs time series every N-th step.
         #[arg(long, default_value_t = 1)]
         record_every: u64,
@@ -541,6 +547,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             spin,
             rt,
             record,
+            record_connect,
             record_every,
             record_no_footer,
             json,
@@ -577,11 +584,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         realtime,
                         extra: plant_args,
                     },
-                    recorder: record.map(|out| RecordSpec {
-                        out,
-                        every: record_every,
-                        no_footer: record_no_footer,
-                    }),
+                    recorder: record
+                        .map(RecordTarget::File)
+                        .or(record_connect.map(RecordTarget::Connect))
+                        .map(|target| RecordSpec {
+                            target,
+                            every: record_every,
+                            no_footer: record_no_footer,
+                        }),
                     ready_timeout: std::time::Duration::from_secs(10),
                 },
                 sc.model.system.n(),
@@ -1182,25 +1192,33 @@ mod tests {
             _ => panic!("not a plant"),
         }
         let record = RecordSpec {
-            out: "runs/r.rrd".into(),
+            target: RecordTarget::File("runs/r.rrd".into()),
             every: 10,
             no_footer: true,
         };
-        match parse(&ChildSpec::Record(common(), record.clone())) {
-            Command::Record {
-                common: c,
-                out,
-                every,
-                no_footer,
-                ..
-            } => {
-                assert_eq!(c.spec(), common());
-                assert_eq!(
-                    (out, every, no_footer),
-                    (Some(record.out.clone()), 10, true)
-                );
+        let url = "rerun+http://10.0.0.2:9876/proxy".to_string();
+        for target in [record.target.clone(), RecordTarget::Connect(url.clone())] {
+            let r = RecordSpec {
+                target,
+                ..record.clone()
+            };
+            match parse(&ChildSpec::Record(common(), r.clone())) {
+                Command::Record {
+                    common: c,
+                    out,
+                    connect,
+                    every,
+                    no_footer,
+                    ..
+                } => {
+                    assert_eq!(c.spec(), common());
+                    let target = out
+                        .map(RecordTarget::File)
+                        .or(connect.map(RecordTarget::Connect));
+                    assert_eq!((target, every, no_footer), (Some(r.target), 10, true));
+                }
+                _ => panic!("not a recorder"),
             }
-            _ => panic!("not a recorder"),
         }
         let up = UpSpec {
             controller: ControllerSpec {
@@ -1229,13 +1247,32 @@ mod tests {
                 assert_eq!(c.spec(), common());
                 assert_eq!(
                     (policy, weights),
-                    (up.controller.policy, up.controller.weights)
+                    (up.controller.policy, up.controller.weights.clone())
                 );
                 assert_eq!(run.spec(), up.run);
                 assert!(spin && rt && json && record_no_footer);
-                let r = up.record.unwrap();
-                assert_eq!((record, record_every), (Some(r.out), r.every));
+                let r = up.record.clone().unwrap();
+                assert_eq!(
+                    (record.map(RecordTarget::File), record_every),
+                    (Some(r.target), r.every)
+                );
             }
+            _ => panic!("not up"),
+        }
+        let streaming = UpSpec {
+            record: Some(RecordSpec {
+                target: RecordTarget::Connect(url.clone()),
+                every: 1,
+                no_footer: false,
+            }),
+            ..up
+        };
+        match parse(&ChildSpec::Up(common(), streaming)) {
+            Command::Up {
+                record,
+                record_connect,
+                ..
+            } => assert_eq!((record, record_connect), (None, Some(url))),
             _ => panic!("not up"),
         }
     }

@@ -422,7 +422,7 @@ impl DaemonEnv {
                     spin: false,
                     // Every rollout step is kept in the trajectories; plots at 10 Hz.
                     record: record.map(|f| RecordSpec {
-                        out: f.to_path_buf(),
+                        target: cbfd_daemon::children::RecordTarget::File(f.to_path_buf()),
                         every: 10,
                         no_footer: false,
                     }),

@@ -53,9 +53,19 @@ pub struct PlantSpec {
 /// `cbfd record` writing a file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RecordSpec {
-    pub out: PathBuf,
+    pub target: RecordTarget,
     pub every: u64,
     pub no_footer: bool,
+}
+
+/// Where a recorder's stream goes.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RecordTarget {
+    /// An `.rrd` file.
+    File(PathBuf),
+    /// A Rerun gRPC server, `rerun+http://HOST:PORT/proxy` (a viewer, or `rerun
+    /// --serve-grpc` / `--serve-web` on another machine).
+    Connect(String),
 }
 
 /// `cbfd up`.
@@ -164,7 +174,10 @@ impl ChildSpec {
             ChildSpec::Record(common, r) => {
                 v.push("record".into());
                 common.render(&mut v);
-                push(&mut v, "--out", r.out.as_os_str());
+                match &r.target {
+                    RecordTarget::File(out) => push(&mut v, "--out", out.as_os_str()),
+                    RecordTarget::Connect(url) => push(&mut v, "--connect", url),
+                }
                 push(&mut v, "--every", r.every.to_string());
                 if r.no_footer {
                     v.push("--no-footer".into());
@@ -189,7 +202,10 @@ impl ChildSpec {
                     v.push("--rt".into());
                 }
                 if let Some(r) = &u.record {
-                    push(&mut v, "--record", r.out.as_os_str());
+                    match &r.target {
+                        RecordTarget::File(out) => push(&mut v, "--record", out.as_os_str()),
+                        RecordTarget::Connect(url) => push(&mut v, "--record-connect", url),
+                    }
                     push(&mut v, "--record-every", r.every.to_string());
                     if r.no_footer {
                         v.push("--record-no-footer".into());
