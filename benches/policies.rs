@@ -59,6 +59,78 @@ fn policies(c: &mut Criterion) {
     }
 }
 
+/// The water vehicle's exact expert written out by hand for this one scenario (the
+/// reference the general path is measured against): five circle rows of relative
+/// degree 2 with `v = 1`, `k = (2, 2)`, `M = (1, 1, 0)`, `W = [-0.1, 0.1]`, and the
+/// heading reference, as the paper prints them. `P(w) = 4 w^2 + c w` with
+/// `c = 4 (cos + sin) + 8 (dx + dy)` is minimized at `w = clamp(-c / 8, W)`.
+fn water_vehicle_by_hand(x: &[f64]) -> f64 {
+    const OBSTACLES: [(f64, f64, f64); 5] = [
+        (4.0, 2.5, 0.7),
+        (5.0, 6.5, 0.5),
+        (7.0, 4.75, 0.4),
+        (2.5, 5.0, 0.3),
+        (7.5, 2.5, 0.5),
+    ];
+    let (s, c) = x[2].sin_cos();
+    let mut heading = (1.0 - x[1]).atan2(1.0 - x[0]) - x[2];
+    heading =
+        (heading + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    let u_ref = heading;
+    let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+    for (p1, p2, r) in OBSTACLES {
+        let (dx, dy) = (x[0] - p1, x[1] - p2);
+        let h = dx * dx + dy * dy - r;
+        let lf = 2.0 * (dx * c + dy * s);
+        let a = 2.0 * (dy * c - dx * s);
+        let psi = 2.0 + 4.0 * lf + 4.0 * h;
+        let cw = 4.0 * (c + s) + 8.0 * (dx + dy);
+        let w = (-cw / 8.0).clamp(-0.1, 0.1);
+        let b = -(psi + 4.0 * w * w + cw * w);
+        if a > 1e-12 {
+            lo = lo.max(b / a);
+        } else if a < -1e-12 {
+            hi = hi.min(b / a);
+        }
+    }
+    u_ref.clamp(lo, hi.max(lo))
+}
+
+/// `exact` on the water vehicle beside [`water_vehicle_by_hand`], on the same states
+/// (checked equal first).
+fn exact_against_by_hand(c: &mut Criterion) {
+    let sc = scenario("water_vehicle");
+    let states = sc.sample_initial_states(256, 5);
+    let mut exact = build_policy(PolicyKind::Exact, sc.clone(), None, 1.0, 0.0).expect("exact");
+    for x in &states {
+        let mut u = [0.0];
+        exact.control(x, &mut u);
+        let by_hand = water_vehicle_by_hand(x);
+        assert!(
+            (u[0] - by_hand).abs() <= 1e-9 * (1.0 + by_hand.abs()),
+            "the reference disagrees at {x:?}: {} against {by_hand}",
+            u[0]
+        );
+    }
+    let mut group = c.benchmark_group("exact_vs_by_hand/water_vehicle");
+    let mut i = 0;
+    group.bench_function("exact", |b| {
+        b.iter(|| {
+            let mut u = [0.0];
+            i = (i + 1) % states.len();
+            exact.control(std::hint::black_box(&states[i]), &mut u);
+            u
+        })
+    });
+    group.bench_function("by_hand", |b| {
+        b.iter(|| {
+            i = (i + 1) % states.len();
+            water_vehicle_by_hand(std::hint::black_box(&states[i]))
+        })
+    });
+    group.finish();
+}
+
 /// `shielded` against the shield that skips the check where the certificate proves
 /// the network (`CBFD_WEIGHTS` a water-vehicle network; the certificate over `X0`,
 /// 100 000 boxes, built before timing), on 256 states of `X0`.
@@ -202,6 +274,7 @@ fn ipc_round_trip(c: &mut Criterion) {
 criterion_group!(
     benches,
     policies,
+    exact_against_by_hand,
     exact_two_inputs_ten_rows,
     certified_shield,
     ipc_round_trip

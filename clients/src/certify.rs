@@ -100,23 +100,20 @@ pub fn summary(config: &Path, r: &CertifyReport) -> String {
         "\n(shares of the robust safe volume of the region {:?} .. {:?})\n",
         r.region_lower, r.region_upper
     );
-    for w in &r.witnesses {
-        s += &format!(
-            "\nwitness: {} violated by {:.3e} at the network's control {:?}: {}\n",
-            w.barrier,
-            w.row_value,
-            w.control,
-            eval_command(config, &w.state)
-        );
-    }
-    for w in &r.infeasible_witnesses {
-        s += &format!(
-            "\nno control meets every row: {} violated by {:.3e} at the network's control {:?}: {}\n",
-            w.barrier,
-            w.row_value,
-            w.control,
-            eval_command(config, &w.state)
-        );
+    let kinds = [
+        ("witness", &r.witnesses),
+        ("no control meets every row", &r.infeasible_witnesses),
+    ];
+    for (kind, witnesses) in kinds {
+        for w in witnesses {
+            s += &format!(
+                "\n{kind}: {} violated by {:.3e} at the network's control {:?}: {}\n",
+                w.barrier,
+                w.row_value,
+                w.control,
+                eval_command(config, &w.state)
+            );
+        }
     }
     s
 }

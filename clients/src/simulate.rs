@@ -6,8 +6,8 @@ use cbfd_core::disturbance::DisturbanceSpec;
 use cbfd_core::nn::{build_policy, Mlp};
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::simulate::{
-    episode_seed, run_episode, simulate, simulate_shard, trace_header, trace_line, EpisodeSummary,
-    Shard, StepRecord, Summary, Tally,
+    episode_seed, run_episode, simulate_shard, trace_header, trace_line, EpisodeSummary, Shard,
+    StepRecord, Summary, Tally,
 };
 use cbfd_core::Scenario;
 use std::sync::Arc;
@@ -21,17 +21,22 @@ pub fn run(
     episodes: usize,
     seed: u64,
 ) -> anyhow::Result<Summary> {
-    let model = &scenario.model;
-    let margin = scenario.run.dagger.label_margin;
-    Ok(simulate(
-        model,
-        scenario.run.horizon,
-        || build_policy(policy, model.clone(), weights.cloned(), 1.0, margin),
-        policy.as_str(),
+    let tally = run_shard(
+        scenario,
+        policy,
+        weights,
         disturbance,
         episodes,
         seed,
-    )?)
+        Shard::WHOLE,
+    )?;
+    Ok(Summary::from_tally(
+        policy.as_str(),
+        &disturbance.to_string(),
+        seed,
+        scenario.model.dt,
+        &tally,
+    ))
 }
 
 /// [`run`]'s episodes of one shard, as a tally (see [`crate::shard`]).

@@ -319,7 +319,22 @@ fn a_bad_rate_bound_names_its_key() {
 
 #[test]
 fn the_certify_region_is_read_and_a_bad_one_names_its_key() {
-    let good = format!("{WATER}\n[certify]\nlower = [8.0, 5.0, -3.0]\nupper = [9.0, 11.0, 3.0]\n");
+    // The shipped file's own `[certify]` (three lines) out, so that each case adds one.
+    let lines: Vec<&str> = WATER.lines().collect();
+    let at = lines
+        .iter()
+        .position(|l| l.starts_with("[certify]"))
+        .expect("shipped");
+    let base = [&lines[..at], &lines[at + 3..]].concat().join("\n");
+    let shipped = Scenario::from_toml(WATER).unwrap();
+    let region = shipped.run.certify_region.expect("the shipped region");
+    assert_eq!(region.lower()[..3], shipped.model.initial.lower()[..3]);
+    assert!(Scenario::from_toml(&base)
+        .unwrap()
+        .run
+        .certify_region
+        .is_none());
+    let good = format!("{base}\n[certify]\nlower = [8.0, 5.0, -3.0]\nupper = [9.0, 11.0, 3.0]\n");
     let sc = Scenario::from_toml(&good).unwrap();
     let region = sc.run.certify_region.expect("read");
     assert_eq!(
@@ -346,7 +361,7 @@ fn the_certify_region_is_read_and_a_bad_one_names_its_key() {
             "certify.side",
         ),
     ] {
-        let err = err_of(&format!("{WATER}\n[certify]\n{section}\n"));
+        let err = err_of(&format!("{base}\n[certify]\n{section}\n"));
         assert!(err.contains(&format!("`{key}")), "{section}: {err}");
     }
 }
