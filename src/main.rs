@@ -74,11 +74,18 @@ enum Command {
         /// Extra plant options, e.g. --plant-arg=--trace --plant-arg=FILE.
         #[arg(long = "plant-arg", allow_hyphen_values = true)]
         plant_args: Vec<String>,
+        /// Plant processes, each with its own commands and telemetry, all served by
+        /// the one controller (DAgger spreads its rollouts over them).
+        #[arg(long, default_value_t = 1)]
+        plants: usize,
     },
     /// The plant process: steps the disturbed dynamics, talks to the controller.
     Plant {
         #[command(flatten)]
         common: Common,
+        /// Which plant of `up --plants N` this is (its client id and its own services).
+        #[arg(long, default_value_t = 0)]
+        plant_index: usize,
         #[command(flatten)]
         run: PlantRun,
         #[arg(long)]
@@ -155,6 +162,10 @@ enum Command {
         /// Write a Rerun recording (with the daemon: every rollout and the metrics).
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Plant processes the daemon's rollouts are spread over (starts
+        /// `up --plants N` when none serves the instance).
+        #[arg(long, default_value_t = 1)]
+        plants: usize,
         #[arg(long)]
         json: bool,
     },
@@ -552,9 +563,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             record_no_footer,
             json,
             plant_args,
+            plants,
         } => {
             let sc = load(&common.config)?;
             let episodes = run.episodes;
+            if plants == 0 {
+                anyhow::bail!("argument `--plants`: must be >= 1");
+            }
+            if plants > 1 && (episodes.is_some() || record.is_some() || record_connect.is_some()) {
+                anyhow::bail!(
+                    "argument `--plants`: several plants serve resets (DAgger); --episodes and \
+                     the recorder take one plant"
+                );
+            }
             // Fail here, with the real message, rather than in a restart loop.
             cbfd_daemon::policies::build(
                 policy,
@@ -579,11 +600,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         realtime: realtime.clone(),
                     },
                     plant: PlantSpec {
+                        index: 0,
                         run: run.spec(),
                         spin,
                         realtime,
                         extra: plant_args,
                     },
+                    plants,
                     recorder: record
                         .map(RecordTarget::File)
                         .or(record_connect.map(RecordTarget::Connect))
@@ -621,6 +644,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Plant {
             common,
+            plant_index,
             run,
             spin,
             deadline,
@@ -648,6 +672,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let options = cbfd_daemon::plant::PlantOptions {
                 instance: cbfd_daemon::services::Instance::new(&common.instance)?,
+                index: plant_index,
                 model: sc.model.clone(),
                 horizon: sc.run.horizon,
                 clock: parse_clock(&clock),
@@ -718,6 +743,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             falsify,
             certify,
             record,
+            plants,
             json,
         } => {
             let (dir, resuming) = match (out, resume) {
@@ -739,6 +765,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 certify,
                 quiet: json,
                 record,
+                plants,
             })?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&reports)?);
@@ -1171,6 +1198,7 @@ mod tests {
             }
         }
         let plant = PlantSpec {
+            index: 3,
             run: run_spec(),
             spin: true,
             realtime: rt.clone(),
@@ -1179,6 +1207,7 @@ mod tests {
         match parse(&ChildSpec::Plant(common(), plant.clone())) {
             Command::Plant {
                 common: c,
+                plant_index,
                 run,
                 spin,
                 rt: r,
@@ -1186,6 +1215,7 @@ mod tests {
                 ..
             } => {
                 assert_eq!(c.spec(), common());
+                assert_eq!(plant_index, 3);
                 assert_eq!(run.spec(), plant.run);
                 assert_eq!((spin, r.options(), timeout_ms), (true, rt.clone(), 70));
             }
@@ -1221,6 +1251,7 @@ mod tests {
             }
         }
         let up = UpSpec {
+            plants: 1,
             controller: ControllerSpec {
                 realtime: cbfd_daemon::children::up_realtime(),
                 ..controller
@@ -1267,12 +1298,22 @@ mod tests {
             }),
             ..up
         };
-        match parse(&ChildSpec::Up(common(), streaming)) {
+        match parse(&ChildSpec::Up(common(), streaming.clone())) {
             Command::Up {
                 record,
                 record_connect,
+                plants,
                 ..
-            } => assert_eq!((record, record_connect), (None, Some(url))),
+            } => assert_eq!((record, record_connect, plants), (None, Some(url), 1)),
+            _ => panic!("not up"),
+        }
+        let many = UpSpec {
+            plants: 4,
+            record: None,
+            ..streaming
+        };
+        match parse(&ChildSpec::Up(common(), many)) {
+            Command::Up { plants, .. } => assert_eq!(plants, 4),
             _ => panic!("not up"),
         }
     }

@@ -377,7 +377,10 @@ fn quick_dagger_config(name: &str, dir: &std::path::Path) -> PathBuf {
             _ => line.to_string(),
         };
         lines.push(line);
-        if lines.last().is_some_and(|l| l.trim() == "[dagger]") {
+        if lines
+            .last()
+            .is_some_and(|l| l.trim().starts_with("[dagger]"))
+        {
             lines.push("disturbance = \"random\"".into());
             lines.push("horizon_s = 15.0".into());
         }
@@ -446,6 +449,65 @@ fn dagger_on_every_scenario_written_in_the_file_through_the_daemon_equals_in_pro
             "{name}"
         );
     }
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+/// DAgger over `up --plants 3` (three plant processes, one controller): the rollouts
+/// are spread over the plants and end in any order, and the table and the dataset are
+/// the in-process ones, number for number and byte for byte.
+#[test]
+fn dagger_over_three_plants_equals_in_process() {
+    let d = Domain::new("dagplants");
+    let dir = d.temp_dir();
+    let cfg = quick_dagger_config("water_vehicle", &dir);
+    let run = |out: &std::path::Path, plants: Option<&str>| -> Value {
+        let mut args = vec![
+            "dagger",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        match plants {
+            Some(n) => args.extend(["--instance", &d.instance, "--plants", n]),
+            None => args.push("--inproc"),
+        }
+        let (code, stdout, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(300));
+        assert_eq!(code, Some(0), "{err}");
+        let mut v: Value = serde_json::from_str(&stdout).unwrap();
+        for r in v.as_array_mut().unwrap() {
+            r.as_object_mut().unwrap().remove("wall_s");
+        }
+        v
+    };
+    let (plants, inproc) = (dir.join("plants"), dir.join("inproc"));
+    let over_plants = run(&plants, Some("3"));
+    assert!(
+        over_plants[0]["dataset_size"].as_u64().unwrap() > 50,
+        "{over_plants}"
+    );
+    assert_eq!(over_plants, run(&inproc, None));
+    assert_eq!(
+        std::fs::read(plants.join("dataset.safetensors")).unwrap(),
+        std::fs::read(inproc.join("dataset.safetensors")).unwrap()
+    );
+    // No plant count the CLI cannot honour.
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "up",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &d.instance,
+        "--plants",
+        "2",
+        "--episodes",
+        "3",
+    ]))
+    .finish(Duration::from_secs(30));
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("--plants"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }

@@ -267,8 +267,11 @@ fn bad_requests_get_error_replies_and_the_controller_keeps_serving() {
     let r = ask(&good, 0, seq);
     assert_eq!(r.error, 0);
     assert!(r.u[0].is_finite());
-    // A replayed (stale) sequence number is refused.
-    let r = ask(&good, 0, seq);
+    // The last sequence number again (a resend after a lost reply) gets the same
+    // answer; an older one is refused.
+    let again = ask(&good, 0, seq);
+    assert_eq!((again.error, again.u[0]), (0, r.u[0]));
+    let r = ask(&good, 0, seq - 1);
     assert_eq!(ReplyError::from_code(r.error), ReplyError::StaleSequence);
     // And it still serves.
     let r = ask(&good, 0, seq + 1);

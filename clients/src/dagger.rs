@@ -46,6 +46,8 @@ pub struct DaggerOptions {
     /// A Rerun recording: through the daemon's recorder (trajectories of every
     /// iteration and the metrics), or in process (the metrics).
     pub record: Option<PathBuf>,
+    /// Plant processes the daemon's rollouts are spread over.
+    pub plants: usize,
 }
 
 /// Files of a run folder.
@@ -251,12 +253,18 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
         }
         st
     } else {
+        if opts.plants == 0 || (opts.plants > 1 && opts.record.is_some()) {
+            anyhow::bail!(
+                "argument `--plants`: at least 1, and 1 with --record (the recorder follows one plant)"
+            );
+        }
         let mut env = DaemonEnv::connect(
             &sc,
             &opts.config,
             &opts.instance,
             &opts.out,
             opts.record.as_deref(),
+            opts.plants,
         )?;
         if opts.record.is_some() {
             let node = env.inst.node("dagger-progress")?;
@@ -341,10 +349,11 @@ struct DaemonEnv {
     inst: Instance,
     // Owns the ports above.
     _node: services::IpcNode,
-    plant_cmd: Pub<PlantCommand>,
+    /// Each plant's commands and telemetry.
+    plants: Vec<PlantPorts>,
     ctrl_cmd: Pub<ControllerCommand>,
     ctrl_status: Sub<ControllerStatus>,
-    telemetry: Sub<TelemetryMsg>,
+    /// Every plant announces its episodes here.
     episodes: Sub<EpisodeMsg>,
     state_event: services::IpcNotifier,
     started: StartedDaemon,
@@ -358,6 +367,18 @@ struct DaemonEnv {
 /// Tries of one episode whose telemetry was incomplete, before the run fails.
 const EPISODE_TRIES: usize = 3;
 
+struct PlantPorts {
+    cmd: Pub<PlantCommand>,
+    telemetry: Sub<TelemetryMsg>,
+}
+
+/// An episode running on a plant.
+struct Running {
+    index: usize,
+    tries: usize,
+    arrivals: Arrivals,
+}
+
 impl DaemonEnv {
     fn connect(
         sc: &Scenario,
@@ -365,6 +386,7 @@ impl DaemonEnv {
         instance: &str,
         dir: &Path,
         record: Option<&Path>,
+        plants: usize,
     ) -> anyhow::Result<Self> {
         let rollouts = Rollouts::new(sc)?;
         let l = sc.model.system.l();
@@ -386,16 +408,22 @@ impl DaemonEnv {
         let inst = Instance::new(instance)?;
         let mut started = StartedDaemon(None);
         let node = inst.node("dagger")?;
-        // Serving means: the plant takes commands and the controller takes swaps.
+        // Serving means: every plant takes commands and the controller takes swaps.
         let serving = |node: &services::IpcNode| -> anyhow::Result<bool> {
-            Ok(
-                services::subscriber_count::<PlantCommand>(&inst, node, topic::PLANT_COMMAND)? > 0
-                    && services::subscriber_count::<ControllerCommand>(
-                        &inst,
-                        node,
-                        topic::CONTROLLER_COMMAND,
-                    )? > 0,
-            )
+            let mut plants_serving = true;
+            for k in 0..plants {
+                plants_serving &= services::subscriber_count::<PlantCommand>(
+                    &inst,
+                    node,
+                    &topic::of_plant(topic::PLANT_COMMAND, k),
+                )? > 0;
+            }
+            Ok(plants_serving
+                && services::subscriber_count::<ControllerCommand>(
+                    &inst,
+                    node,
+                    topic::CONTROLLER_COMMAND,
+                )? > 0)
         };
         if !serving(&node)? {
             let up = ChildSpec::Up(
@@ -404,6 +432,7 @@ impl DaemonEnv {
                     instance: instance.to_string(),
                 },
                 UpSpec {
+                    plants,
                     controller: ControllerSpec {
                         policy: PolicyKind::Mix,
                         weights: None,
@@ -442,11 +471,26 @@ impl DaemonEnv {
                 std::thread::sleep(Duration::from_millis(20));
             }
         }
+        let plants = (0..plants)
+            .map(|k| -> anyhow::Result<PlantPorts> {
+                Ok(PlantPorts {
+                    cmd: services::publisher(
+                        &inst,
+                        &node,
+                        &topic::of_plant(topic::PLANT_COMMAND, k),
+                    )?,
+                    telemetry: services::subscriber(
+                        &inst,
+                        &node,
+                        &topic::of_plant(topic::TELEMETRY, k),
+                    )?,
+                })
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
         let env = DaemonEnv {
-            plant_cmd: services::publisher(&inst, &node, topic::PLANT_COMMAND)?,
+            plants,
             ctrl_cmd: services::publisher(&inst, &node, topic::CONTROLLER_COMMAND)?,
             ctrl_status: services::subscriber(&inst, &node, topic::CONTROLLER_STATUS)?,
-            telemetry: services::subscriber(&inst, &node, topic::TELEMETRY)?,
             episodes: services::subscriber(&inst, &node, topic::EPISODES)?,
             state_event: services::notifier(&inst, &node, topic::STATE_EVENT)?,
             rollouts,
@@ -500,18 +544,19 @@ impl DaemonEnv {
         self.inst.remove_stale_resources();
     }
 
-    /// One strict episode on the plant: its labelled states, or `None` when some of
-    /// its telemetry was lost (then it is run again).
-    fn episode(
+    /// Starts a strict episode of state `index` on plant `k`.
+    fn start(
         &mut self,
+        k: usize,
         iteration: usize,
         index: usize,
         x0: &[f64],
-    ) -> anyhow::Result<Option<Dataset>> {
+        tries: usize,
+    ) -> anyhow::Result<Running> {
         let model = self.rollouts.model.clone();
         let (n, m) = (model.system.n(), model.system.m());
-        while self.telemetry.receive().ok().flatten().is_some() {}
-        while self.episodes.receive().ok().flatten().is_some() {}
+        let plant = &self.plants[k];
+        while plant.telemetry.receive().ok().flatten().is_some() {}
         self.episode += 1;
         self.seq += 1;
         let mut cmd = PlantCommand {
@@ -528,43 +573,102 @@ impl DaemonEnv {
             x0: [0.0; MAX_STATES],
         };
         cmd.x0[..n].copy_from_slice(x0);
-        services::send(&self.plant_cmd, cmd)?;
-        let mut arrivals = Arrivals {
-            episode: self.episode,
-            next_step: 0,
-            complete: true,
-            labels: Labels::new(&model, self.rollouts.subsample),
-            n,
-            m,
-        };
-        let t0 = Instant::now();
+        services::send(&plant.cmd, cmd)?;
+        Ok(Running {
+            index,
+            tries,
+            arrivals: Arrivals {
+                episode: self.episode,
+                next_step: 0,
+                complete: true,
+                labels: Labels::new(&model, self.rollouts.subsample),
+                n,
+                m,
+            },
+        })
+    }
+
+    /// Every state of `x0s` as a strict episode, spread over the plants (each plant
+    /// one episode at a time); the labelled states in the order of `x0s`, whatever the
+    /// order the episodes ended in. An episode whose telemetry was lost runs again.
+    fn episodes(&mut self, iteration: usize, x0s: &[Vec<f64>]) -> anyhow::Result<Dataset> {
+        let model = self.rollouts.model.clone();
+        let mut results: Vec<Option<Dataset>> = vec![None; x0s.len()];
+        let mut queue: std::collections::VecDeque<(usize, usize)> =
+            (0..x0s.len()).map(|i| (i, 1)).collect();
+        let mut running: Vec<Option<Running>> = (0..self.plants.len()).map(|_| None).collect();
+        while self.episodes.receive().ok().flatten().is_some() {}
+        let mut last_progress = Instant::now();
         loop {
-            let got = arrivals.drain(&self.telemetry);
+            for k in 0..running.len() {
+                if running[k].is_none() {
+                    if let Some((i, tries)) = queue.pop_front() {
+                        running[k] = Some(self.start(k, iteration, i, &x0s[i], tries)?);
+                    }
+                }
+            }
+            if running.iter().all(Option::is_none) {
+                break;
+            }
+            let mut got = false;
+            for (k, r) in running.iter_mut().enumerate() {
+                if let Some(r) = r {
+                    got |= r.arrivals.drain(&self.plants[k].telemetry);
+                }
+            }
             while let Ok(Some(e)) = self.episodes.receive() {
-                if e.episode != self.episode || e.end == 0 {
+                got = true;
+                let Some(k) = running
+                    .iter()
+                    .position(|r| r.as_ref().is_some_and(|r| r.arrivals.episode == e.episode))
+                else {
+                    continue;
+                };
+                if e.end == 0 {
                     continue;
                 }
+                let mut r = running[k].take().expect("found above");
                 if e.deadline_misses > 0 || e.refused_steps > 0 {
                     anyhow::bail!(
-                        "episode {} (iteration {iteration}, state {index}): {} steps without a \
+                        "episode {} (iteration {iteration}, state {}): {} steps without a \
                          well-formed control from the controller",
-                        self.episode,
+                        e.episode,
+                        r.index,
                         e.deadline_misses.max(e.refused_steps)
                     );
                 }
                 // Every step's telemetry was sent before the end: what is missing
                 // now was lost (a full buffer); take what is still in flight.
-                arrivals.drain(&self.telemetry);
-                let whole = arrivals.complete && arrivals.next_step == e.steps;
-                return Ok(whole.then_some(arrivals.labels.data));
+                r.arrivals.drain(&self.plants[k].telemetry);
+                if r.arrivals.complete && r.arrivals.next_step == e.steps {
+                    results[r.index] = Some(r.arrivals.labels.data);
+                } else if r.tries < EPISODE_TRIES {
+                    eprintln!(
+                        "[dagger] episode {}: telemetry lost; running it again",
+                        e.episode
+                    );
+                    queue.push_front((r.index, r.tries + 1));
+                } else {
+                    anyhow::bail!(
+                        "the telemetry of state {} of iteration {iteration} was lost {EPISODE_TRIES} times",
+                        r.index
+                    );
+                }
             }
-            if t0.elapsed() > Duration::from_secs(600) {
-                anyhow::bail!("episode {} did not end within 600 s", self.episode);
-            }
-            if !got {
+            if got {
+                last_progress = Instant::now();
+            } else {
+                if last_progress.elapsed() > Duration::from_secs(600) {
+                    anyhow::bail!("no plant made progress within 600 s");
+                }
                 std::thread::sleep(Duration::from_micros(50));
             }
         }
+        let mut data = Dataset::new(model.system.n(), model.system.m());
+        for part in results.into_iter().flatten() {
+            data.extend(&part);
+        }
+        Ok(data)
     }
 }
 
@@ -606,26 +710,6 @@ impl Env for DaemonEnv {
     ) -> cbfd_core::Result<Dataset> {
         let err = |e: anyhow::Error| cbfd_core::Error::Training(format!("daemon: {e:#}"));
         self.set_policy(beta, nn).map_err(err)?;
-        let model = &self.rollouts.model;
-        let mut data = Dataset::new(model.system.n(), model.system.m());
-        for (i, x0) in x0s.iter().enumerate() {
-            let mut tries = 0;
-            let part = loop {
-                tries += 1;
-                match self.episode(iteration, i, x0).map_err(err)? {
-                    Some(d) => break d,
-                    None if tries < EPISODE_TRIES => {
-                        eprintln!("[dagger] episode {}: telemetry lost; running it again", self.episode)
-                    }
-                    None => {
-                        return Err(err(anyhow::anyhow!(
-                            "the telemetry of state {i} of iteration {iteration} was lost {EPISODE_TRIES} times"
-                        )))
-                    }
-                }
-            };
-            data.extend(&part);
-        }
-        Ok(data)
+        self.episodes(iteration, x0s).map_err(err)
     }
 }

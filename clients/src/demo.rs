@@ -126,6 +126,8 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         certify: None,
         quiet: false,
         record: Some(dir.join("dagger.rrd")),
+        // One plant: the recorder follows one plant's telemetry.
+        plants: 1,
     })?;
     let best_path = dagger_dir.join("best.safetensors");
     let mlp = weights::load(&best_path, &sc.model)?;

@@ -43,6 +43,8 @@ pub struct PlantRunSpec {
 /// `cbfd plant`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PlantSpec {
+    /// Which plant of `up --plants N` (0 for the only one).
+    pub index: usize,
     pub run: PlantRunSpec,
     pub spin: bool,
     pub realtime: RtOptions,
@@ -71,6 +73,8 @@ pub enum RecordTarget {
 /// `cbfd up`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct UpSpec {
+    /// Plant processes served by the one controller (`--plants`).
+    pub plants: usize,
     pub controller: ControllerSpec,
     pub run: PlantRunSpec,
     pub spin: bool,
@@ -164,6 +168,9 @@ impl ChildSpec {
             ChildSpec::Plant(common, p) => {
                 v.push("plant".into());
                 common.render(&mut v);
+                if p.index > 0 {
+                    push(&mut v, "--plant-index", p.index.to_string());
+                }
                 p.run.render(&mut v);
                 if p.spin {
                     v.push("--spin".into());
@@ -193,6 +200,9 @@ impl ChildSpec {
             ChildSpec::Up(common, u) => {
                 v.push("up".into());
                 common.render(&mut v);
+                if u.plants > 1 {
+                    push(&mut v, "--plants", u.plants.to_string());
+                }
                 u.controller.render_choice(&mut v);
                 u.run.render(&mut v);
                 if u.spin {

@@ -52,8 +52,11 @@ pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<(
     let status_pub: Pub<ControllerStatus> =
         services::publisher(inst, &node, topic::CONTROLLER_STATUS)?;
 
-    let mut current_episode: Option<u64> = None;
-    let mut last_seq: HashMap<u64, u64> = HashMap::new();
+    // The episodes running now, one per plant (`up --plants N`).
+    let mut running: std::collections::HashSet<u64> = Default::default();
+    // Per client: the last sequence number answered, and that answer (sent again when
+    // the same state comes again: a strict plant resends when a reply was lost).
+    let mut last_seq: HashMap<u64, (u64, ControlMsg)> = HashMap::new();
     let mut status_seq = 0u64;
     let n = sc.system.n();
     let m = sc.system.m();
@@ -113,26 +116,26 @@ pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<(
             st.message_len = k as u32;
             let _ = services::send(&status_pub, st);
         }
-        while let Ok(Some(ep)) = episodes.receive() {
-            if ep.end == 0 {
-                current_episode = Some(ep.episode);
-            } else if current_episode == Some(ep.episode) {
-                current_episode = None;
+        let drain_episodes = |running: &mut std::collections::HashSet<u64>| {
+            while let Ok(Some(ep)) = episodes.receive() {
+                if ep.end == 0 {
+                    running.insert(ep.episode);
+                } else {
+                    running.remove(&ep.episode);
+                }
             }
-        }
+        };
+        drain_episodes(&mut running);
         let mut answered = false;
         while let Ok(Some(sample)) = state_sub.receive() {
             let req = *sample;
             drop(sample);
-            let reply = answer(
-                &req,
-                &mut active,
-                current_episode,
-                &mut last_seq,
-                n,
-                m,
-                &opts,
-            );
+            // A plant announces its episode before its first state, but with several
+            // plants the announcement may land between the drain above and this state.
+            if req.episode != 0 && !running.contains(&req.episode) {
+                drain_episodes(&mut running);
+            }
+            let reply = answer(&req, &mut active, &running, &mut last_seq, n, m, &opts);
             let _ = services::send(&control_pub, reply);
             answered = true;
         }
@@ -149,26 +152,34 @@ pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<(
 fn answer(
     req: &StateMsg,
     active: &mut Active,
-    current_episode: Option<u64>,
-    last_seq: &mut HashMap<u64, u64>,
+    running: &std::collections::HashSet<u64>,
+    last_seq: &mut HashMap<u64, (u64, ControlMsg)>,
     n: usize,
     m: usize,
     opts: &ControllerOptions,
 ) -> ControlMsg {
+    if let Some((seq, reply)) = last_seq.get(&req.client) {
+        if *seq == req.seq && req.episode == reply.episode {
+            return *reply;
+        }
+    }
     let mut reply = ControlMsg::reply_to(req, active.kind, m);
     let (x, error) = match req.state(n, opts.state_limit) {
         Err(e) => (&req.x[..0], e),
-        Ok(x) if req.episode != 0 && Some(req.episode) != current_episode => {
+        Ok(x) if req.episode != 0 && !running.contains(&req.episode) => {
             // Episode 0 is for ad-hoc queries (bench, tools); others must be the plant's.
             (x, ReplyError::UnknownEpisode)
         }
-        Ok(x) if last_seq.get(&req.client).is_some_and(|s| req.seq <= *s) => {
+        Ok(x)
+            if last_seq
+                .get(&req.client)
+                .is_some_and(|(s, _)| req.seq <= *s) =>
+        {
             (x, ReplyError::StaleSequence)
         }
         Ok(x) => (x, ReplyError::None),
     };
     if error == ReplyError::None {
-        last_seq.insert(req.client, req.seq);
         let t0 = now_ns();
         let control = active.policy.control(x, &mut reply.u[..m]);
         reply.compute_ns = now_ns() - t0;
@@ -186,5 +197,8 @@ fn answer(
         reply.error = error as u32;
     }
     reply.stamp_ns = now_ns();
+    if reply.error == ReplyError::None as u32 {
+        last_seq.insert(req.client, (req.seq, reply));
+    }
     reply
 }

@@ -25,8 +25,17 @@ use std::ops::ControlFlow;
 use std::sync::Arc;
 use std::time::Duration;
 
-/// The plant's own client id in `StateMsg::client`.
+/// The first plant's client id in `StateMsg::client`.
 pub const PLANT_CLIENT: u64 = 1;
+
+/// The client id of plant `index` of `up --plants N` (the controller answers by it).
+pub fn plant_client(index: usize) -> u64 {
+    if index == 0 {
+        PLANT_CLIENT
+    } else {
+        1000 + index as u64
+    }
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Clock {
@@ -46,6 +55,9 @@ pub enum Fallback {
 
 pub struct PlantOptions {
     pub instance: Instance,
+    /// Which plant of `up --plants N` this is: its client id and its own command and
+    /// telemetry services ([`topic::of_plant`]).
+    pub index: usize,
     pub model: Arc<Model>,
     /// Episode length in steps of the model's `dt` (a reset may ask for another).
     pub horizon: usize,
@@ -157,9 +169,17 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
         state_event: services::notifier(inst, &node, topic::STATE_EVENT)?,
         control: services::subscriber(inst, &node, topic::CONTROL)?,
         control_event: services::listener(inst, &node, topic::CONTROL_EVENT)?,
-        telemetry: services::publisher(inst, &node, topic::TELEMETRY)?,
+        telemetry: services::publisher(
+            inst,
+            &node,
+            &topic::of_plant(topic::TELEMETRY, opts.index),
+        )?,
         episodes: services::publisher(inst, &node, topic::EPISODES)?,
-        commands: services::subscriber(inst, &node, topic::PLANT_COMMAND)?,
+        commands: services::subscriber(
+            inst,
+            &node,
+            &topic::of_plant(topic::PLANT_COMMAND, opts.index),
+        )?,
     };
     // A rate override changes the integration step too (same horizon in seconds).
     let (model, horizon) = match opts.rate_hz {
@@ -537,7 +557,7 @@ impl Policy for RemotePolicy<'_> {
             0
         };
         let reply = loop {
-            let req = StateMsg::new(PLANT_CLIENT, info.seq, self.episode, x);
+            let req = StateMsg::new(plant_client(self.opts.index), info.seq, self.episode, x);
             if services::send(&self.ports.state, req).is_err() {
                 break None;
             }
@@ -604,7 +624,7 @@ impl RemotePolicy<'_> {
         loop {
             while let Ok(Some(sample)) = self.ports.control.receive() {
                 let r = *sample;
-                if r.client == PLANT_CLIENT && r.seq == seq {
+                if r.client == plant_client(self.opts.index) && r.seq == seq {
                     return Some(r);
                 }
             }

@@ -161,6 +161,16 @@ pub mod topic {
     pub const CONTROLLER_COMMAND: &str = "controller-command";
     pub const CONTROLLER_STATUS: &str = "controller-status";
     pub const DAGGER_PROGRESS: &str = "dagger-progress";
+
+    /// Plant `index`'s own service of `base` (commands, telemetry): `base` itself for
+    /// the first plant, so one plant is named as it always was.
+    pub fn of_plant(base: &str, index: usize) -> String {
+        if index == 0 {
+            base.to_string()
+        } else {
+            format!("{base}-plant{index}")
+        }
+    }
 }
 
 /// Telemetry buffers this many steps per subscriber before the oldest is overwritten.
@@ -235,7 +245,7 @@ pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
 /// Late joiners (a restarted controller) replay the last episode announcements.
 fn history_of(topic: &str) -> usize {
     if topic == topic::EPISODES {
-        4
+        16
     } else {
         0
     }
@@ -243,8 +253,11 @@ fn history_of(topic: &str) -> usize {
 
 fn buffer_of(topic: &str) -> usize {
     match topic {
-        topic::TELEMETRY => TELEMETRY_BUFFER,
+        t if t.starts_with(topic::TELEMETRY) => TELEMETRY_BUFFER,
         topic::EPISODES => 256,
+        // Every plant of `up --plants N` sees every reply: room for the others' while
+        // it is descheduled (a lost reply is recovered by resending, but costs a timeout).
+        topic::CONTROL => 256,
         _ => 16,
     }
 }

@@ -18,7 +18,9 @@ pub struct UpOptions {
     /// The config and instance every child is told.
     pub common: CommonSpec,
     pub controller: ControllerSpec,
+    /// The first plant; `plants` of them are started, plant `k` with index `k`.
     pub plant: PlantSpec,
+    pub plants: usize,
     /// A recorder, started before the plant (so it sees the first step), stopped last.
     pub recorder: Option<RecordSpec>,
     /// How long the controller may take to answer its first probe.
@@ -112,7 +114,17 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         eprintln!("[up] removed the resources of {stale} dead iceoryx2 node(s)");
     }
     let controller_spec = ChildSpec::Controller(opts.common.clone(), opts.controller.clone());
-    let plant_spec = ChildSpec::Plant(opts.common.clone(), opts.plant.clone());
+    let plant_specs: Vec<ChildSpec> = (0..opts.plants.max(1))
+        .map(|index| {
+            ChildSpec::Plant(
+                opts.common.clone(),
+                PlantSpec {
+                    index,
+                    ..opts.plant.clone()
+                },
+            )
+        })
+        .collect();
     let mut controller = controller_spec.spawn(Stdio::inherit(), false)?;
     eprintln!("[up] controller started (pid {})", controller.id());
     if let Err(e) = wait_ready(inst, state_dim, opts.ready_timeout, &mut controller) {
@@ -148,9 +160,14 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
             std::thread::sleep(Duration::from_millis(5));
         }
     }
-    let mut plant = plant_spec.spawn(Stdio::piped(), false)?;
-    eprintln!("[up] plant started (pid {})", plant.id());
-    let mut plant_stdout = plant.stdout.take();
+    let mut plants: Vec<Child> = Vec::with_capacity(plant_specs.len());
+    for spec in &plant_specs {
+        let c = spec.spawn(Stdio::piped(), false)?;
+        eprintln!("[up] {} started (pid {})", spec.role(), c.id());
+        plants.push(c);
+    }
+    // The first plant's summary is the run's (`--episodes` runs one plant).
+    let mut plant_stdout = plants[0].stdout.take();
     let reader = std::thread::spawn(move || {
         let mut s = String::new();
         if let Some(out) = plant_stdout.as_mut() {
@@ -165,7 +182,8 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         if signals::stop_requested() {
             break;
         }
-        if let Some(st) = plant.try_wait()? {
+        // A plant that ends ends the run (a finite run, or a failure).
+        if let Some(st) = plants.iter_mut().find_map(|p| p.try_wait().ok().flatten()) {
             plant_status = Some(st);
             break;
         }
@@ -185,17 +203,16 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    terminate(
-        &mut [&mut plant, &mut controller],
-        Duration::from_millis(800),
-    );
+    let mut children: Vec<&mut Child> = plants.iter_mut().collect();
+    children.push(&mut controller);
+    terminate(&mut children, Duration::from_millis(800));
     // Observers last: they drain what the plant sent before they flush.
     terminate(
         &mut extras.iter_mut().collect::<Vec<_>>(),
         Duration::from_millis(900),
     );
     if plant_status.is_none() {
-        plant_status = plant.try_wait().ok().flatten();
+        plant_status = plants[0].try_wait().ok().flatten();
     }
     let plant_output = reader.join().unwrap_or_default();
     let cleaned = inst.remove_stale_resources();
