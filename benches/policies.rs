@@ -97,11 +97,18 @@ fn water_vehicle_by_hand(x: &[f64]) -> f64 {
 }
 
 /// `exact` on the water vehicle beside [`water_vehicle_by_hand`], on the same states
-/// (checked equal first).
+/// of `X0` where the rows admit a control (checked equal first).
 fn exact_against_by_hand(c: &mut Criterion) {
     let sc = scenario("water_vehicle");
     let states = sc.sample_initial_states(256, 5);
     let mut exact = build_policy(PolicyKind::Exact, sc.clone(), None, 1.0, 0.0).expect("exact");
+    // Where the rows admit no `u` the expert solves the relaxed problem, which the
+    // reference does not: both are timed where the rows admit one.
+    let states: Vec<Vec<f64>> = states
+        .into_iter()
+        .filter(|x| exact.control(x, &mut [0.0]).status == cbfd_core::qp::QpStatus::Solved)
+        .collect();
+    assert!(states.len() > 200, "{} feasible states", states.len());
     for x in &states {
         let mut u = [0.0];
         exact.control(x, &mut u);

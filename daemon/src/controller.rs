@@ -70,11 +70,15 @@ pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<(
             "event-driven"
         }
     );
+    // After an answer it polls this long before it sleeps: a lockstep plant's next
+    // state (or another plant's) usually comes within it, and costs no wake-up.
+    const POLL_AFTER_ANSWER_NS: u64 = 30_000;
+    let mut last_answer_ns = 0u64;
     loop {
         if signals::stop_requested() {
             break;
         }
-        if !opts.spin {
+        if !opts.spin && now_ns().saturating_sub(last_answer_ns) > POLL_AFTER_ANSWER_NS {
             // Drains every pending event; wakes at least every 100 ms to see signals.
             let _ = state_listener.timed_wait(|_| {}, Duration::from_millis(100));
         }
@@ -141,7 +145,8 @@ pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<(
         }
         if answered {
             let _ = control_notifier.notify();
-        } else if opts.spin {
+            last_answer_ns = now_ns();
+        } else {
             std::hint::spin_loop();
         }
     }
