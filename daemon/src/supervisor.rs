@@ -162,9 +162,22 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
     }
     let mut plants: Vec<Child> = Vec::with_capacity(plant_specs.len());
     for spec in &plant_specs {
-        let c = spec.spawn(Stdio::piped(), false)?;
-        eprintln!("[up] {} started (pid {})", spec.role(), c.id());
-        plants.push(c);
+        match spec.spawn(Stdio::piped(), false) {
+            Ok(c) => {
+                eprintln!("[up] {} started (pid {})", spec.role(), c.id());
+                plants.push(c);
+            }
+            Err(e) => {
+                // Nothing of this run outlives it: what started is stopped.
+                let mut started: Vec<&mut Child> = plants.iter_mut().collect();
+                started.push(&mut controller);
+                started.extend(extras.iter_mut());
+                terminate(&mut started, Duration::from_millis(800));
+                inst.remove_stale_resources();
+                inst.remove_domain_if_unused();
+                return Err(e);
+            }
+        }
     }
     // The first plant's summary is the run's (`--episodes` runs one plant).
     let mut plant_stdout = plants[0].stdout.take();
