@@ -225,16 +225,29 @@ fn exact_two_inputs_ten_rows(c: &mut Criterion) {
     });
 }
 
+/// The controller this bench started, stopped by its pid (and its domain cleaned) when
+/// the bench ends, panics included.
+struct BenchController {
+    child: std::process::Child,
+    inst: cbfd_daemon::services::Instance,
+}
+
+impl Drop for BenchController {
+    fn drop(&mut self) {
+        // SAFETY: kill(2) on the controller this bench started and has not reaped.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let _ = self.child.wait();
+        self.inst.remove_stale_resources();
+        self.inst.remove_domain_if_unused();
+    }
+}
+
 fn ipc_round_trip(c: &mut Criterion) {
     use cbfd_daemon::services::{self, ControllerPorts, Instance};
     use cbfd_daemon::wire::StateMsg;
     let name = format!("crit{}", std::process::id());
-    let exe = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/release/cbfd");
-    if !exe.exists() {
-        eprintln!("skipping the IPC bench: build the binary first (cargo build --release)");
-        return;
-    }
-    let mut child = std::process::Command::new(exe)
+    // The binary of this very build (a fixed path may hold a stale one).
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_cbfd"))
         .args([
             "controller",
             "--config",
@@ -249,9 +262,13 @@ fn ipc_round_trip(c: &mut Criterion) {
         .stderr(std::process::Stdio::null())
         .spawn()
         .expect("controller");
-    let inst = Instance::new(&name).unwrap();
+    let controller = BenchController {
+        child,
+        inst: Instance::new(&name).unwrap(),
+    };
+    let inst = &controller.inst;
     let node = inst.node("criterion").unwrap();
-    let ports = ControllerPorts::open(&inst, &node).unwrap();
+    let ports = ControllerPorts::open(inst, &node).unwrap();
     let x = [8.5, 8.0, 0.3];
     let mut seq = 0u64;
     let mut ask = |wait_ms: u64| -> bool {
@@ -267,15 +284,16 @@ fn ipc_round_trip(c: &mut Criterion) {
         }
         false
     };
-    while !ask(50) {}
+    let t0 = std::time::Instant::now();
+    while !ask(50) {
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(15),
+            "the bench controller did not answer"
+        );
+    }
     c.bench_function("ipc_round_trip/exact_spin", |b| b.iter(|| ask(1000)));
-    // SAFETY: kill(2) on the controller this bench started.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let _ = child.wait();
     drop(ports);
     drop(node);
-    inst.remove_stale_resources();
-    inst.remove_domain_if_unused();
 }
 
 criterion_group!(

@@ -279,7 +279,7 @@ fn a_running_controller_refuses_bad_weights_and_keeps_its_policy() {
     drop((cmd, status, poke));
     drop(node);
     let _ = std::fs::remove_dir_all(&dir);
-    stop_controller(ctl, &d, &inst);
+    stop_controller(ctl, &d);
 }
 
 #[test]

@@ -285,7 +285,7 @@ fn bad_requests_get_error_replies_and_the_controller_keeps_serving() {
     assert_eq!(r.u[0], u[0]);
     drop(ports);
     drop(node);
-    stop_controller(ctl, &d, &inst);
+    stop_controller(ctl, &d);
 }
 
 #[test]
@@ -332,7 +332,7 @@ fn a_controller_policy_swap_takes_effect_and_a_bad_one_is_refused() {
     assert_eq!(s.policy, policy_code(PolicyKind::NominalQp));
     drop((cmd, status, ports));
     drop(node);
-    stop_controller(ctl, &d, &inst);
+    stop_controller(ctl, &d);
 }
 
 #[test]
@@ -512,7 +512,7 @@ fn the_examples_serve_a_real_plant_and_ask_a_real_controller() {
     let mut u = [0.0];
     cbfd_core::policy::Policy::control(&mut expert, &[8.5, 8.0, 0.3], &mut u);
     assert_eq!(v["u"][0].as_f64(), Some(u[0]));
-    stop_controller(ctl, &d, &d.instance());
+    stop_controller(ctl, &d);
 }
 
 /// Every scenario written in the file (no Rust) through the commands other tools call:

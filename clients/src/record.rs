@@ -536,10 +536,12 @@ pub fn run_process(
     }
     let (steps, dropped) = (r.steps, r.dropped);
     eprintln!("[record] {steps} steps recorded, {dropped} dropped");
-    r.finish()?;
+    let finished = r.finish();
     drop((telemetry, episodes, progress));
     drop(node);
-    Ok((steps, dropped))
+    // The last process of its domain to leave removes the domain's segment.
+    inst.remove_domain_if_unused();
+    finished.map(|()| (steps, dropped))
 }
 
 /// Parses `--out FILE | --spawn | --connect ADDR` into a sink.

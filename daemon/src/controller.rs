@@ -32,8 +32,16 @@ struct Active {
     policy: Box<dyn Policy>,
 }
 
-/// Runs until SIGINT/SIGTERM or a shutdown command.
+/// Runs until SIGINT/SIGTERM or a shutdown command; the last process of its domain
+/// to leave removes the domain's segment.
 pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()> {
+    let inst = opts.instance.clone();
+    let result = serve(opts, factory);
+    inst.remove_domain_if_unused();
+    result
+}
+
+fn serve(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()> {
     signals::install();
     let inst = &opts.instance;
     let sc = opts.model.clone();

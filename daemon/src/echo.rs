@@ -11,8 +11,14 @@ use cbfd_core::policy::PolicyKind;
 use std::time::Duration;
 
 /// Runs until SIGINT/SIGTERM; spinning or sleeping on the state event, as the
-/// controller does.
+/// controller does. The last process of its domain to leave removes its segment.
 pub fn run(instance: &Instance, spin: bool) -> anyhow::Result<()> {
+    let result = serve(instance, spin);
+    instance.remove_domain_if_unused();
+    result
+}
+
+fn serve(instance: &Instance, spin: bool) -> anyhow::Result<()> {
     signals::install();
     let node = instance.node("echo")?;
     let state_sub: Sub<StateMsg> = services::subscriber(instance, &node, topic::STATE)?;

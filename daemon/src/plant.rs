@@ -158,7 +158,15 @@ impl PlantOptions {
 }
 
 /// Runs the plant. With `episodes`, returns the summary of those episodes as JSON.
+/// The last process of its domain to leave removes the domain's segment.
 pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
+    let inst = opts.instance.clone();
+    let result = serve(opts);
+    inst.remove_domain_if_unused();
+    result
+}
+
+fn serve(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
     opts.check()?;
     signals::install();
     rt::apply(&opts.realtime, "plant");

@@ -269,11 +269,12 @@ pub fn start_controller(d: &Domain) -> Proc {
 }
 
 /// Stops a controller by its id and checks it exited cleanly, leaving nothing.
-pub fn stop_controller(ctl: Proc, d: &Domain, inst: &cbfd_daemon::services::Instance) {
+pub fn stop_controller(ctl: Proc, d: &Domain) {
     ctl.signal(libc::SIGTERM);
     let (code, _, err) = ctl.finish(Duration::from_secs(5));
     assert_eq!(code, Some(0), "{err}");
-    inst.remove_domain_if_unused();
+    // The controller, the last process of the domain, removed its segment on the way
+    // out: nothing of the domain is left.
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }
 
