@@ -102,6 +102,7 @@ fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
             .map(|r| {
                 let mut r = r.clone();
                 r.as_object_mut().unwrap().remove("wall_s");
+                r.as_object_mut().unwrap().remove("rollouts_s");
                 r
             })
             .collect()
@@ -426,6 +427,7 @@ fn dagger_on_every_scenario_written_in_the_file_through_the_daemon_equals_in_pro
             let mut v: Value = serde_json::from_str(&stdout).unwrap();
             for r in v.as_array_mut().unwrap() {
                 r.as_object_mut().unwrap().remove("wall_s");
+                r.as_object_mut().unwrap().remove("rollouts_s");
             }
             v
         };
@@ -479,6 +481,7 @@ fn dagger_over_three_plants_equals_in_process() {
         let mut v: Value = serde_json::from_str(&stdout).unwrap();
         for r in v.as_array_mut().unwrap() {
             r.as_object_mut().unwrap().remove("wall_s");
+            r.as_object_mut().unwrap().remove("rollouts_s");
         }
         v
     };

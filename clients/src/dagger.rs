@@ -172,6 +172,7 @@ pub fn table(reports: &[IterationReport]) -> String {
                 r.certified.map_or("-".into(), |c| {
                     format!("{:.1}% (+{})", 100.0 * c, r.witness_samples)
                 }),
+                format!("{:.1}", r.rollouts_s),
                 format!("{:.1}", r.wall_s),
             ]
         })
@@ -189,6 +190,7 @@ pub fn table(reports: &[IterationReport]) -> String {
             "imitation RMSE",
             "falsified min h (+samples)",
             "certified (+witnesses)",
+            "rollouts [s]",
             "wall [s]",
         ],
         &rows,
@@ -353,8 +355,9 @@ struct DaemonEnv {
     plants: Vec<PlantPorts>,
     ctrl_cmd: Pub<ControllerCommand>,
     ctrl_status: Sub<ControllerStatus>,
-    /// Every plant announces its episodes here.
+    /// Every plant announces its episodes here, and raises `episode_event` after.
     episodes: Sub<EpisodeMsg>,
+    episode_event: services::IpcListener,
     state_event: services::IpcNotifier,
     started: StartedDaemon,
     dir: PathBuf,
@@ -369,6 +372,8 @@ const EPISODE_TRIES: usize = 3;
 
 struct PlantPorts {
     cmd: Pub<PlantCommand>,
+    /// Wakes the plant for the command.
+    cmd_event: services::IpcNotifier,
     telemetry: Sub<TelemetryMsg>,
 }
 
@@ -479,6 +484,11 @@ impl DaemonEnv {
                         &node,
                         &topic::of_plant(topic::PLANT_COMMAND, k),
                     )?,
+                    cmd_event: services::notifier(
+                        &inst,
+                        &node,
+                        &topic::of_plant(topic::PLANT_COMMAND_EVENT, k),
+                    )?,
                     telemetry: services::subscriber(
                         &inst,
                         &node,
@@ -492,6 +502,7 @@ impl DaemonEnv {
             ctrl_cmd: services::publisher(&inst, &node, topic::CONTROLLER_COMMAND)?,
             ctrl_status: services::subscriber(&inst, &node, topic::CONTROLLER_STATUS)?,
             episodes: services::subscriber(&inst, &node, topic::EPISODES)?,
+            episode_event: services::listener(&inst, &node, topic::EPISODE_EVENT)?,
             state_event: services::notifier(&inst, &node, topic::STATE_EVENT)?,
             rollouts,
             inst,
@@ -574,6 +585,7 @@ impl DaemonEnv {
         };
         cmd.x0[..n].copy_from_slice(x0);
         services::send(&plant.cmd, cmd)?;
+        let _ = plant.cmd_event.notify();
         Ok(Running {
             index,
             tries,
@@ -661,7 +673,11 @@ impl DaemonEnv {
                 if last_progress.elapsed() > Duration::from_secs(600) {
                     anyhow::bail!("no plant made progress within 600 s");
                 }
-                std::thread::sleep(Duration::from_micros(50));
+                // Sleeps until a plant ends an episode; the timeout drains the
+                // telemetry of long episodes before their buffer (8192 steps) fills.
+                let _ = self
+                    .episode_event
+                    .timed_wait(|_| {}, Duration::from_millis(5));
             }
         }
         let mut data = Dataset::new(model.system.n(), model.system.m());

@@ -5,12 +5,11 @@
 
 use crate::services::{self, topic, Instance, Pub, Sub};
 use crate::signals;
+use crate::waiting::Waiting;
 use crate::wire::*;
 use cbfd_core::policy::{Policy, PolicyKind};
 use cbfd_core::Model;
-use std::collections::HashMap;
 use std::sync::Arc;
-use std::time::Duration;
 
 /// Builds a policy from its kind, a weights path and beta (for `mix`): at start and
 /// on every swap command. The caller closes over the model.
@@ -60,11 +59,12 @@ fn serve(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()>
     let status_pub: Pub<ControllerStatus> =
         services::publisher(inst, &node, topic::CONTROLLER_STATUS)?;
 
-    // The episodes running now, one per plant (`up --plants N`).
-    let mut running: std::collections::HashSet<u64> = Default::default();
+    // The episodes running now, one per plant (`up --plants N`): a handful, so a
+    // list; the hot path looks it up once per state.
+    let mut running: Vec<u64> = Vec::new();
     // Per client: the last sequence number answered, and that answer (sent again when
     // the same state comes again: a strict plant resends when a reply was lost).
-    let mut last_seq: HashMap<u64, (u64, ControlMsg)> = HashMap::new();
+    let mut last: LastAnswers = Vec::new();
     let mut status_seq = 0u64;
     let n = sc.system.n();
     let m = sc.system.m();
@@ -78,100 +78,121 @@ fn serve(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()>
             "event-driven"
         }
     );
-    // After an answer it polls this long before it sleeps: a lockstep plant's next
-    // state (or another plant's) usually comes within it, and costs no wake-up.
-    const POLL_AFTER_ANSWER_NS: u64 = 30_000;
-    let mut last_answer_ns = 0u64;
+    let drain_episodes = |running: &mut Vec<u64>| {
+        while let Ok(Some(ep)) = episodes.receive() {
+            running.retain(|&e| e != ep.episode);
+            if ep.end == 0 {
+                running.push(ep.episode);
+            }
+        }
+    };
+    let mut waiting = Waiting::new(opts.spin);
+    let mut idle_polls = 0u32;
     loop {
         if signals::stop_requested() {
             break;
         }
-        if !opts.spin && now_ns().saturating_sub(last_answer_ns) > POLL_AFTER_ANSWER_NS {
-            // Drains every pending event; wakes at least every 100 ms to see signals.
-            let _ = state_listener.timed_wait(|_| {}, Duration::from_millis(100));
+        let slept = waiting.wait(&state_listener);
+        // The hot path reads the states and the episodes: commands are read after a
+        // sleep, every 1024 idle polls, and on one poll in 64 that brings a state (a
+        // client waits for a swap's status before it relies on the swap).
+        let first = state_sub.receive().ok().flatten().map(|s| *s);
+        idle_polls = idle_polls.wrapping_add(1);
+        if first.is_none() && !slept && !idle_polls.is_multiple_of(1024) {
+            waiting.answered(false);
+            continue;
         }
-        // Commands and episode announcements come before the states they precede.
-        while let Ok(Some(cmd)) = commands.receive() {
+        let read_commands = first.is_none() || idle_polls.is_multiple_of(64);
+        while let Some(cmd) = read_commands
+            .then(|| commands.receive().ok().flatten())
+            .flatten()
+        {
             let cmd = *cmd;
             if cmd.kind == controller_command::SHUTDOWN {
                 signals::request_stop();
                 continue;
             }
-            let result = policy_from_code(cmd.policy)
-                .ok_or_else(|| anyhow::anyhow!("unknown policy code {}", cmd.policy))
-                .and_then(|k| factory(k, cmd.path().as_deref(), cmd.beta).map(|p| (k, p)));
             status_seq += 1;
-            let mut st = ControllerStatus {
-                seq: status_seq,
-                stamp_ns: now_ns(),
-                command_seq: cmd.seq,
-                ok: 0,
-                policy: policy_code(active.kind),
-                message_len: 0,
-                _pad: 0,
-                message: [0; 256],
-            };
-            let msg = match result {
-                Ok((k, p)) => {
-                    active = Active { kind: k, policy: p };
-                    st.ok = 1;
-                    st.policy = policy_code(k);
-                    format!("policy {k} active")
-                }
-                // The previous policy stays in place.
-                Err(e) => format!("refused: {e:#}"),
-            };
-            eprintln!("[controller] {msg}");
-            let b = msg.as_bytes();
-            let k = b.len().min(256);
-            st.message[..k].copy_from_slice(&b[..k]);
-            st.message_len = k as u32;
+            let st = swap_policy(&cmd, status_seq, &mut active, factory);
             let _ = services::send(&status_pub, st);
         }
-        let drain_episodes = |running: &mut std::collections::HashSet<u64>| {
-            while let Ok(Some(ep)) = episodes.receive() {
-                if ep.end == 0 {
-                    running.insert(ep.episode);
-                } else {
-                    running.remove(&ep.episode);
-                }
-            }
-        };
+        // Episode announcements come before the states they precede.
         drain_episodes(&mut running);
+        let mut next = first;
         let mut answered = false;
-        while let Ok(Some(sample)) = state_sub.receive() {
-            let req = *sample;
-            drop(sample);
+        while let Some(req) = next {
             // A plant announces its episode before its first state, but with several
             // plants the announcement may land between the drain above and this state.
             if req.episode != 0 && !running.contains(&req.episode) {
                 drain_episodes(&mut running);
             }
-            let reply = answer(&req, &mut active, &running, &mut last_seq, n, m, &opts);
+            let reply = answer(&req, &mut active, &running, &mut last, n, m, &opts);
             let _ = services::send(&control_pub, reply);
             answered = true;
+            next = state_sub.receive().ok().flatten().map(|s| *s);
         }
         if answered {
             let _ = control_notifier.notify();
-            last_answer_ns = now_ns();
-        } else {
-            std::hint::spin_loop();
         }
+        waiting.answered(answered);
     }
     eprintln!("[controller] stopped");
     Ok(())
 }
 
+/// Per client id, the last sequence number answered and its reply.
+type LastAnswers = Vec<(u64, u64, ControlMsg)>;
+
+/// Carries out a policy swap; the status to publish. A refused swap keeps the
+/// previous policy in place.
+fn swap_policy(
+    cmd: &ControllerCommand,
+    status_seq: u64,
+    active: &mut Active,
+    factory: &PolicyFactory,
+) -> ControllerStatus {
+    let result = policy_from_code(cmd.policy)
+        .ok_or_else(|| anyhow::anyhow!("unknown policy code {}", cmd.policy))
+        .and_then(|k| factory(k, cmd.path().as_deref(), cmd.beta).map(|p| (k, p)));
+    let mut st = ControllerStatus {
+        seq: status_seq,
+        stamp_ns: now_ns(),
+        command_seq: cmd.seq,
+        ok: 0,
+        policy: policy_code(active.kind),
+        message_len: 0,
+        _pad: 0,
+        message: [0; 256],
+    };
+    let msg = match result {
+        Ok((k, p)) => {
+            *active = Active { kind: k, policy: p };
+            st.ok = 1;
+            st.policy = policy_code(k);
+            format!("policy {k} active")
+        }
+        Err(e) => format!("refused: {e:#}"),
+    };
+    eprintln!("[controller] {msg}");
+    let b = msg.as_bytes();
+    let k = b.len().min(256);
+    st.message[..k].copy_from_slice(&b[..k]);
+    st.message_len = k as u32;
+    st
+}
+
 fn answer(
     req: &StateMsg,
     active: &mut Active,
-    running: &std::collections::HashSet<u64>,
-    last_seq: &mut HashMap<u64, (u64, ControlMsg)>,
+    running: &[u64],
+    last: &mut LastAnswers,
     n: usize,
     m: usize,
     opts: &ControllerOptions,
 ) -> ControlMsg {
-    if let Some((seq, reply)) = last_seq.get(&req.client) {
+    let slot = last.iter().position(|(c, _, _)| *c == req.client);
+    if let Some(k) = slot {
+        let (_, seq, reply) = &last[k];
         if *seq == req.seq && req.episode == reply.episode {
             return *reply;
         }
@@ -183,13 +204,7 @@ fn answer(
             // Episode 0 is for ad-hoc queries (bench, tools); others must be the plant's.
             (x, ReplyError::UnknownEpisode)
         }
-        Ok(x)
-            if last_seq
-                .get(&req.client)
-                .is_some_and(|(s, _)| req.seq <= *s) =>
-        {
-            (x, ReplyError::StaleSequence)
-        }
+        Ok(x) if slot.is_some_and(|k| req.seq <= last[k].1) => (x, ReplyError::StaleSequence),
         Ok(x) => (x, ReplyError::None),
     };
     if error == ReplyError::None {
@@ -211,7 +226,10 @@ fn answer(
     }
     reply.stamp_ns = now_ns();
     if reply.error == ReplyError::None as u32 {
-        last_seq.insert(req.client, (req.seq, reply));
+        match slot {
+            Some(k) => last[k] = (req.client, req.seq, reply),
+            None => last.push((req.client, req.seq, reply)),
+        }
     }
     reply
 }

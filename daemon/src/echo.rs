@@ -6,12 +6,12 @@
 
 use crate::services::{self, topic, Instance, Pub, Sub};
 use crate::signals;
+use crate::waiting::Waiting;
 use crate::wire::{ControlMsg, StateMsg};
 use cbfd_core::policy::PolicyKind;
-use std::time::Duration;
 
-/// Runs until SIGINT/SIGTERM; spinning or sleeping on the state event, as the
-/// controller does. The last process of its domain to leave removes its segment.
+/// Runs until SIGINT/SIGTERM; spinning or event-driven, waiting as the controller
+/// does ([`Waiting`]). The last process of its domain to leave removes its segment.
 pub fn run(instance: &Instance, spin: bool) -> anyhow::Result<()> {
     let result = serve(instance, spin);
     instance.remove_domain_if_unused();
@@ -25,10 +25,9 @@ fn serve(instance: &Instance, spin: bool) -> anyhow::Result<()> {
     let control_pub: Pub<ControlMsg> = services::publisher(instance, &node, topic::CONTROL)?;
     let state_listener = services::listener(instance, &node, topic::STATE_EVENT)?;
     let control_notifier = services::notifier(instance, &node, topic::CONTROL_EVENT)?;
+    let mut waiting = Waiting::new(spin);
     while !signals::stop_requested() {
-        if !spin {
-            let _ = state_listener.timed_wait(|_| {}, Duration::from_millis(100));
-        }
+        let _ = waiting.wait(&state_listener);
         let mut answered = false;
         while let Ok(Some(sample)) = state_sub.receive() {
             let reply = ControlMsg::reply_to(&sample, PolicyKind::Exact, 0);
@@ -38,9 +37,8 @@ fn serve(instance: &Instance, spin: bool) -> anyhow::Result<()> {
         }
         if answered {
             let _ = control_notifier.notify();
-        } else if spin {
-            std::hint::spin_loop();
         }
+        waiting.answered(answered);
     }
     Ok(())
 }

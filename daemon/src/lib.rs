@@ -11,4 +11,5 @@ pub mod rt;
 pub mod services;
 pub mod signals;
 pub mod supervisor;
+pub mod waiting;
 pub mod wire;

@@ -90,7 +90,12 @@ struct Ports {
     control_event: iceoryx2::port::listener::Listener<services::Svc>,
     telemetry: Pub<TelemetryMsg>,
     episodes: Pub<EpisodeMsg>,
+    /// Raised after every episode announcement: a client waiting for an episode's
+    /// end sleeps on it instead of polling.
+    episode_event: services::IpcNotifier,
     commands: Sub<PlantCommand>,
+    /// Raised by a client after it sends a command: an idle plant sleeps on it.
+    command_event: services::IpcListener,
 }
 
 /// What the plant measured over its life.
@@ -183,10 +188,16 @@ fn serve(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
             &topic::of_plant(topic::TELEMETRY, opts.index),
         )?,
         episodes: services::publisher(inst, &node, topic::EPISODES)?,
+        episode_event: services::notifier(inst, &node, topic::EPISODE_EVENT)?,
         commands: services::subscriber(
             inst,
             &node,
             &topic::of_plant(topic::PLANT_COMMAND, opts.index),
+        )?,
+        command_event: services::listener(
+            inst,
+            &node,
+            &topic::of_plant(topic::PLANT_COMMAND_EVENT, opts.index),
         )?,
     };
     // A rate override changes the integration step too (same horizon in seconds).
@@ -283,7 +294,11 @@ fn serve(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
                     }
                 }
                 if !started {
-                    std::thread::sleep(Duration::from_millis(1));
+                    // A command's sender raises the event; the timeout serves one
+                    // that does not, and the stop signal.
+                    let _ = ports
+                        .command_event
+                        .timed_wait(|_| {}, Duration::from_millis(1));
                 }
             }
         }
@@ -493,6 +508,7 @@ impl Ctx<'_> {
             &ports.episodes,
             episode_msg(**seq, episode, Some(summary.end), &summary, misses, refused),
         )?;
+        let _ = ports.episode_event.notify();
         Ok((summary, EpisodeExtra { misses, refused }))
     }
 }
@@ -640,8 +656,13 @@ impl RemotePolicy<'_> {
             if now >= deadline_ns || signals::stop_requested() {
                 return None;
             }
-            if self.opts.spin || now < poll_until {
+            if self.opts.spin {
                 std::hint::spin_loop();
+            } else if now < poll_until {
+                // Polling, but giving the core to the controller (or another plant)
+                // when it is runnable here: on two cores, three pollers otherwise
+                // take turns by the scheduler's time slice.
+                std::thread::yield_now();
             } else {
                 let left = Duration::from_nanos(deadline_ns - now);
                 let _ = self

@@ -157,7 +157,9 @@ pub mod topic {
     pub const CONTROL_EVENT: &str = "control-event";
     pub const TELEMETRY: &str = "telemetry";
     pub const EPISODES: &str = "episodes";
+    pub const EPISODE_EVENT: &str = "episode-event";
     pub const PLANT_COMMAND: &str = "plant-command";
+    pub const PLANT_COMMAND_EVENT: &str = "plant-command-event";
     pub const CONTROLLER_COMMAND: &str = "controller-command";
     pub const CONTROLLER_STATUS: &str = "controller-status";
     pub const DAGGER_PROGRESS: &str = "dagger-progress";

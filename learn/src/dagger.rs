@@ -279,6 +279,9 @@ pub struct IterationReport {
     /// Samples the certificate's witnesses against this network added to `D`.
     #[serde(default)]
     pub witness_samples: usize,
+    /// Of `wall_s`, the rollouts of the iteration (the part the daemon runs).
+    #[serde(default)]
+    pub rollouts_s: f64,
     pub wall_s: f64,
 }
 
@@ -348,6 +351,7 @@ pub fn run(
             return Err(Error::Training("resume state has no network".into()));
         }
         let new = env.rollouts(i, &state.x0s, beta, nn.clone())?;
+        let rollouts_s = t0.elapsed().as_secs_f64();
         state.dataset.extend(&new);
         observer.on_stage(&format!(
             "iteration {i}: training pi^_{} on {} samples",
@@ -424,6 +428,7 @@ pub fn run(
             falsified_min_h,
             certified,
             witness_samples,
+            rollouts_s,
             wall_s: t0.elapsed().as_secs_f64(),
         });
         observer.on_network(&state, &mlp)?;

@@ -327,6 +327,7 @@ fn best_follows_collisions_then_reach_then_imitation() {
         falsified_min_h: None,
         certified: None,
         witness_samples: 0,
+        rollouts_s: 0.0,
         wall_s: 0.0,
     };
     let r = [
