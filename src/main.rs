@@ -86,6 +86,10 @@ enum Command {
         /// Which plant of `up --plants N` this is (its client id and its own services).
         #[arg(long, default_value_t = 0)]
         plant_index: usize,
+        /// N of `up --plants N`: with `--episodes`, this plant flies the episodes whose
+        /// index is its index mod N.
+        #[arg(long, default_value_t = 1)]
+        plants: usize,
         #[command(flatten)]
         run: PlantRun,
         #[arg(long)]
@@ -570,11 +574,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if plants == 0 {
                 anyhow::bail!("argument `--plants`: must be >= 1");
             }
-            if plants > 1 && (episodes.is_some() || record.is_some() || record_connect.is_some()) {
-                anyhow::bail!(
-                    "argument `--plants`: several plants serve resets (DAgger); --episodes and \
-                     the recorder take one plant"
-                );
+            if plants > 1 && (record.is_some() || record_connect.is_some()) {
+                anyhow::bail!("argument `--plants`: the recorder follows one plant");
             }
             // Fail here, with the real message, rather than in a restart loop.
             cbfd_daemon::policies::build(
@@ -601,6 +602,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     },
                     plant: PlantSpec {
                         index: 0,
+                        count: plants,
                         run: run.spec(),
                         spin,
                         realtime,
@@ -620,14 +622,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 sc.model.system.n(),
             )?;
             if episodes.is_some() {
-                let mut v: serde_json::Value = serde_json::from_str(report.plant_output.trim())
-                    .with_context(|| {
-                        format!(
-                            "the plant ended ({:?}) without a summary",
-                            report.plant_status
-                        )
-                    })?;
-                v["policy"] = policy.as_str().into();
+                let reports = report
+                    .plant_outputs
+                    .iter()
+                    .enumerate()
+                    .map(|(k, out)| {
+                        serde_json::from_str::<cbfd_daemon::plant::PlantReport>(out.trim())
+                            .with_context(|| {
+                                format!(
+                                    "plant {k} ended ({:?}) without a summary",
+                                    report.plant_status
+                                )
+                            })
+                    })
+                    .collect::<anyhow::Result<Vec<_>>>()?;
+                let all = cbfd_daemon::plant::PlantReport::merge(&reports)
+                    .context("no plant ran")?;
+                let mut v = all.to_json(policy.as_str());
+                v["plants"] = plants.into();
                 v["controller_restarts"] = report.controller_restarts.into();
                 v["stale_nodes_cleaned"] = report.stale_nodes_cleaned.into();
                 if json {
@@ -636,8 +648,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     let s: cbfd_core::simulate::Summary = serde_json::from_value(v.clone())?;
                     print!("{}", cbfd_clients::simulate::table(&[s]));
                     println!(
-                        "deadline misses {}, refused steps {}, controller restarts {}",
-                        v["deadline_misses"], v["refused_steps"], v["controller_restarts"]
+                        "deadline misses {}, refused steps {}, controller restarts {}, {:.0} steps/s over {plants} plant(s)",
+                        v["deadline_misses"], v["refused_steps"], v["controller_restarts"],
+                        v["steps_per_s"].as_f64().unwrap_or(0.0)
                     );
                 }
             }
@@ -645,6 +658,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Plant {
             common,
             plant_index,
+            plants,
             run,
             spin,
             deadline,
@@ -673,6 +687,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let options = cbfd_daemon::plant::PlantOptions {
                 instance: cbfd_daemon::services::Instance::new(&common.instance)?,
                 index: plant_index,
+                plants,
                 model: sc.model.clone(),
                 horizon: sc.run.horizon,
                 clock: parse_clock(&clock),
@@ -1199,6 +1214,7 @@ mod tests {
         }
         let plant = PlantSpec {
             index: 3,
+            count: 4,
             run: run_spec(),
             spin: true,
             realtime: rt.clone(),
@@ -1208,6 +1224,7 @@ mod tests {
             Command::Plant {
                 common: c,
                 plant_index,
+                plants,
                 run,
                 spin,
                 rt: r,
@@ -1215,7 +1232,7 @@ mod tests {
                 ..
             } => {
                 assert_eq!(c.spec(), common());
-                assert_eq!(plant_index, 3);
+                assert_eq!((plant_index, plants), (3, 4));
                 assert_eq!(run.spec(), plant.run);
                 assert_eq!((spin, r.options(), timeout_ms), (true, rt.clone(), 70));
             }

@@ -81,6 +81,70 @@ fn lockstep_episode_through_two_processes_equals_simulate() {
 }
 
 #[test]
+fn episodes_over_three_plants_sum_to_the_simulate_summary() {
+    // Plant k flies the episodes whose index is k mod 3, each seeded from its index:
+    // the merged counts are `cbfd simulate`'s, field for field.
+    let d = Domain::new("plants3");
+    let args = up_args(
+        &d,
+        &[
+            "--policy",
+            "exact",
+            "--clock",
+            "lockstep",
+            "--strict",
+            "--episodes",
+            "7",
+            "--seed",
+            "5",
+            "--disturbance",
+            "random",
+            "--plants",
+            "3",
+            "--json",
+        ],
+    );
+    let (code, out, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let up: Value = serde_json::from_str(&out).unwrap();
+    let (code, out, err) = Proc::spawn(d.command(&[
+        "simulate",
+        "--config",
+        "config/water_vehicle.toml",
+        "--policy",
+        "exact",
+        "--disturbance",
+        "random",
+        "--episodes",
+        "7",
+        "--seed",
+        "5",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{err}");
+    let sim: Value = serde_json::from_str(&out).unwrap();
+    for field in [
+        "episodes",
+        "reached",
+        "collisions",
+        "timeouts",
+        "min_h",
+        "infeasible_steps",
+        "relaxed_steps",
+        "steps",
+        "mean_time_to_goal",
+    ] {
+        assert_eq!(up[field], sim[field], "{field}");
+    }
+    assert_eq!(up["plants"], 3);
+    assert_eq!(up["deadline_misses"], 0);
+    assert_eq!(up["round_trip_us"]["n"], sim["steps"]);
+    assert!(up["steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
 fn killed_controller_is_restarted_and_the_plant_keeps_stepping() {
     let d = Domain::new("kill");
     // Lockstep runs ~1000 steps per episode as fast as the round trip allows: enough

@@ -14,11 +14,11 @@ use crate::error::{Error, Result};
 use crate::limits::*;
 use crate::model::Model;
 use crate::policy::Policy;
-use crate::simulate::{run_episode, EpisodeEnd};
+use crate::simulate::{episode_seed, run_episode, EpisodeEnd, Shard};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// A row counts as violated beyond this (the exact QP meets its rows to rounding).
 const ROW_TOLERANCE: f64 = 1e-7;
@@ -43,6 +43,11 @@ pub struct FalsifySettings {
     /// Children of each elite per generation of the refinement. Fixed, not taken
     /// from the core count: the search is the same on every machine.
     pub children_per_elite: usize,
+    /// Independent searches the budget is split into (an island model): each has
+    /// its share of the budget, its own seed and its own elites; the report keeps the
+    /// worst `elites` of them all. Islands are what `--shard K/N` spreads over
+    /// processes: shard K runs the islands whose index is K mod N.
+    pub islands: usize,
     pub seed: u64,
 }
 
@@ -56,6 +61,7 @@ impl Default for FalsifySettings {
             random_share: 0.4,
             anywhere: false,
             children_per_elite: 4,
+            islands: 1,
             seed: 1,
         }
     }
@@ -88,6 +94,15 @@ impl FalsifySettings {
         if !(self.random_share > 0.0 && self.random_share <= 1.0) {
             return bad("random share", "must lie in (0, 1]");
         }
+        if self.islands == 0 || self.budget / self.islands < 2 {
+            return bad(
+                "islands",
+                &format!(
+                    "must be >= 1, with a budget of at least 2 episodes each ({} for {})",
+                    self.budget, self.islands
+                ),
+            );
+        }
         Ok(())
     }
 }
@@ -116,6 +131,10 @@ impl FalsifySettingsBuilder {
         self.0.seed = v;
         self
     }
+    pub fn islands(mut self, v: usize) -> Self {
+        self.0.islands = v;
+        self
+    }
     pub fn children_per_elite(mut self, v: usize) -> Self {
         self.0.children_per_elite = v;
         self
@@ -137,7 +156,7 @@ struct Candidate {
 }
 
 /// What one episode of a candidate did.
-#[derive(Clone, Copy, Debug, Serialize)]
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
 pub struct Outcome {
     /// [`Model::safe_set_margin`] of `x0`: `>= 0` where the guarantee applies.
     pub x0_margin: f64,
@@ -151,7 +170,7 @@ pub struct Outcome {
 }
 
 /// A replayable case: the initial state and the disturbance signal, with what they did.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Finding {
     pub x0: Vec<f64>,
     /// The signal as `cbfd simulate --disturbance` takes it.
@@ -161,10 +180,10 @@ pub struct Finding {
 }
 
 /// The result of a search.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct FalsifyReport {
     /// Where the initial states were searched: `safe set` (X0 n C) or `X0`.
-    pub region: &'static str,
+    pub region: String,
     pub evaluated: usize,
     /// Evaluated candidates that collided.
     pub collisions: usize,
@@ -357,15 +376,103 @@ pub fn evaluate_case(
     })
 }
 
-/// Searches for the worst case of the policies `make_policy` builds (one per worker).
+/// Searches for the worst case of the policies `make_policy` builds (one per worker):
+/// every island of `settings.islands`, merged ([`FalsifyReport::merge`]).
 pub fn falsify<P: Policy>(
     sc: &Model,
     horizon: usize,
     make_policy: impl Fn() -> Result<P> + Sync,
     settings: &FalsifySettings,
 ) -> Result<FalsifyReport> {
+    let islands = falsify_islands(sc, horizon, make_policy, settings, Shard::WHOLE)?;
+    Ok(FalsifyReport::merge(&islands, settings.elites))
+}
+
+/// The islands `shard` holds, each with its index: a search with its share of the
+/// budget (the remainder to the first ones) and its own seed. With one island, its
+/// seed is `settings.seed` itself.
+pub fn falsify_islands<P: Policy>(
+    sc: &Model,
+    horizon: usize,
+    make_policy: impl Fn() -> Result<P> + Sync,
+    settings: &FalsifySettings,
+    shard: Shard,
+) -> Result<Vec<(usize, FalsifyReport)>> {
     settings.validate()?;
     make_policy()?;
+    let n = settings.islands;
+    (0..n)
+        .filter(|i| shard.holds(*i))
+        .map(|i| {
+            let island = FalsifySettings {
+                budget: settings.budget / n + usize::from(i < settings.budget % n),
+                seed: if n == 1 {
+                    settings.seed
+                } else {
+                    episode_seed(settings.seed, i)
+                },
+                islands: 1,
+                ..settings.clone()
+            };
+            Ok((i, search(sc, horizon, &make_policy, &island)?))
+        })
+        .collect()
+}
+
+impl FalsifyReport {
+    /// The islands of one search, in their order, as one report: counts added, the
+    /// worst `elites` findings of them all (the earlier island's first on a tie), the
+    /// largest row violation (the earlier island's on a tie), and the best `min_h`
+    /// after each stage over the islands. One island's report is itself.
+    pub fn merge(islands: &[(usize, FalsifyReport)], elites: usize) -> FalsifyReport {
+        let mut order: Vec<&(usize, FalsifyReport)> = islands.iter().collect();
+        order.sort_by_key(|(i, _)| *i);
+        let mut findings: Vec<Finding> = order
+            .iter()
+            .flat_map(|(_, r)| r.findings.iter().cloned())
+            .collect();
+        findings.sort_by(|a, b| a.outcome.min_h.total_cmp(&b.outcome.min_h));
+        findings.truncate(elites);
+        let mut worst_row: Option<Finding> = None;
+        for (_, r) in &order {
+            if let Some(f) = &r.worst_row {
+                if worst_row.as_ref().is_none_or(|w| {
+                    f.outcome.max_row_violation > w.outcome.max_row_violation
+                }) {
+                    worst_row = Some(f.clone());
+                }
+            }
+        }
+        let stages = order.iter().map(|(_, r)| r.progress.len()).max().unwrap_or(0);
+        let progress = (0..stages)
+            .map(|k| {
+                order
+                    .iter()
+                    .filter_map(|(_, r)| r.progress.get(k).or(r.progress.last()))
+                    .fold(f64::INFINITY, |a, &b| a.min(b))
+            })
+            .collect();
+        FalsifyReport {
+            region: order
+                .first()
+                .map_or_else(String::new, |(_, r)| r.region.clone()),
+            evaluated: order.iter().map(|(_, r)| r.evaluated).sum(),
+            collisions: order.iter().map(|(_, r)| r.collisions).sum(),
+            with_row_violations: order.iter().map(|(_, r)| r.with_row_violations).sum(),
+            findings,
+            worst_row,
+            progress,
+        }
+    }
+}
+
+/// One island's search: random candidates, then the refinement of the best.
+fn search<P: Policy>(
+    sc: &Model,
+    horizon: usize,
+    make_policy: &(impl Fn() -> Result<P> + Sync),
+    settings: &FalsifySettings,
+) -> Result<FalsifyReport> {
     let space = Space::new(sc, horizon, settings)?;
     let evaluate = |cands: &[Candidate]| -> Vec<Outcome> {
         cands
@@ -448,7 +555,7 @@ pub fn falsify<P: Policy>(
         .max_by(|a, b| a.1.max_row_violation.total_cmp(&b.1.max_row_violation))
         .map(|(c, o)| finding(c, o));
     Ok(FalsifyReport {
-        region: if settings.anywhere { "X0" } else { "safe set" },
+        region: if settings.anywhere { "X0" } else { "safe set" }.to_string(),
         evaluated: evaluated.len(),
         collisions: evaluated
             .iter()

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use std::ops::ControlFlow;
 
 /// Why an episode ended.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EpisodeEnd {
     Goal,

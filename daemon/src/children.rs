@@ -45,6 +45,8 @@ pub struct PlantRunSpec {
 pub struct PlantSpec {
     /// Which plant of `up --plants N` (0 for the only one).
     pub index: usize,
+    /// N: with `--episodes`, this plant flies the episodes whose index is `index` mod N.
+    pub count: usize,
     pub run: PlantRunSpec,
     pub spin: bool,
     pub realtime: RtOptions,
@@ -170,6 +172,9 @@ impl ChildSpec {
                 common.render(&mut v);
                 if p.index > 0 {
                     push(&mut v, "--plant-index", p.index.to_string());
+                }
+                if p.count > 1 {
+                    push(&mut v, "--plants", p.count.to_string());
                 }
                 p.run.render(&mut v);
                 if p.spin {

@@ -14,7 +14,7 @@ use cbfd_core::policy::{Control, Policy};
 use cbfd_core::qp::QpStatus;
 use cbfd_core::simulate::{
     episode_seed, run_episode_while, trace_header, trace_line, ControlCounts, EpisodeEnd,
-    EpisodeSummary, Stepper, Summary,
+    EpisodeSummary, Shard, Stepper, Summary, Tally,
 };
 use cbfd_core::Model;
 use hdrhistogram::Histogram;
@@ -58,6 +58,9 @@ pub struct PlantOptions {
     /// Which plant of `up --plants N` this is: its client id and its own command and
     /// telemetry services ([`topic::of_plant`]).
     pub index: usize,
+    /// How many plants share `episodes`: this one flies those whose index is `index`
+    /// mod `plants`, each seeded from its index as if one plant flew them all.
+    pub plants: usize,
     pub model: Arc<Model>,
     /// Episode length in steps of the model's `dt` (a reset may ask for another).
     pub horizon: usize,
@@ -154,6 +157,15 @@ impl PlantOptions {
                 );
             }
         }
+        if self.plants == 0 || (self.episodes.is_some() && self.index >= self.plants) {
+            return invalid(
+                "plants",
+                format!(
+                    "plant index {} of {} plants: the index must be below it",
+                    self.index, self.plants
+                ),
+            );
+        }
         if self.strict && self.clock != Clock::Lockstep {
             return invalid("strict", "needs the lockstep clock".into());
         }
@@ -164,14 +176,14 @@ impl PlantOptions {
 
 /// Runs the plant. With `episodes`, returns the summary of those episodes as JSON.
 /// The last process of its domain to leave removes the domain's segment.
-pub fn run(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
+pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
     let inst = opts.instance.clone();
     let result = serve(opts);
     inst.remove_domain_if_unused();
     result
 }
 
-fn serve(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
+fn serve(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
     opts.check()?;
     signals::install();
     rt::apply(&opts.realtime, "plant");
@@ -258,10 +270,15 @@ fn serve(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
         stats: &mut stats,
         trace: trace.as_mut(),
     };
+    let started = std::time::Instant::now();
     match opts.episodes {
         Some(count) => {
             let x0s = sc.sample_initial_states(count, opts.seed);
-            for (i, x0) in x0s.iter().enumerate() {
+            let mine = Shard {
+                index: opts.index,
+                count: opts.plants,
+            };
+            for (i, x0) in x0s.iter().enumerate().filter(|(i, _)| mine.holds(*i)) {
                 if signals::stop_requested() {
                     break;
                 }
@@ -323,30 +340,113 @@ fn serve(opts: PlantOptions) -> anyhow::Result<Option<serde_json::Value>> {
         );
     }
     Ok(opts.episodes.map(|_| {
-        let s =
-            Summary::from_episodes("daemon", &opts.disturbance, opts.seed, model.dt, &summaries);
-        let mut v = serde_json::to_value(&s).unwrap_or_default();
-        v["deadline_misses"] = extras.iter().map(|e| e.misses).sum::<u64>().into();
-        v["refused_steps"] = extras.iter().map(|e| e.refused).sum::<u64>().into();
-        v["clock"] = format!("{:?}", opts.clock).to_lowercase().into();
-        let rt = &stats.round_trip;
-        if !rt.is_empty() {
-            v["round_trip_us"] = serde_json::json!({
-                "p50": rt.value_at_quantile(0.5) as f64 / 1e3,
-                "p99": rt.value_at_quantile(0.99) as f64 / 1e3,
-                "max": rt.max() as f64 / 1e3,
-                "n": rt.len(),
-            });
+        let mut tally = Tally::default();
+        for e in &summaries {
+            tally.add(e);
         }
-        if opts.clock == Clock::Realtime && !lat.is_empty() {
-            v["lateness_us"] = serde_json::json!({
-                "p50": lat.value_at_quantile(0.5) as f64 / 1e3,
-                "p99": lat.value_at_quantile(0.99) as f64 / 1e3,
-                "max": lat.max() as f64 / 1e3,
-            });
+        PlantReport {
+            disturbance: opts.disturbance.to_string(),
+            seed: opts.seed,
+            dt: model.dt,
+            clock: format!("{:?}", opts.clock).to_lowercase(),
+            tally,
+            deadline_misses: extras.iter().map(|e| e.misses).sum(),
+            refused_steps: extras.iter().map(|e| e.refused).sum(),
+            round_trip_ns: counts(&stats.round_trip),
+            lateness_ns: if opts.clock == Clock::Realtime {
+                counts(lat)
+            } else {
+                Vec::new()
+            },
+            wall_s: started.elapsed().as_secs_f64(),
+        }
+    }))
+}
+
+/// A histogram's recorded buckets as `(value, count)`: recorded again into a histogram
+/// of the same bounds, they give the same buckets (so plants' histograms merge exactly).
+fn counts(h: &Histogram<u64>) -> Vec<(u64, u64)> {
+    h.iter_recorded()
+        .map(|v| (v.value_iterated_to(), v.count_at_value()))
+        .collect()
+}
+
+fn histogram(counts: &[(u64, u64)]) -> Histogram<u64> {
+    let mut h = Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds");
+    for &(v, c) in counts {
+        let _ = h.record_n(v, c);
+    }
+    h
+}
+
+/// What a plant that flew `--episodes` prints: exact tallies and histograms, so that
+/// the plants of `up --plants N --episodes E` merge ([`PlantReport::merge`]) into what
+/// one plant flying all `E` would have counted.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct PlantReport {
+    pub disturbance: String,
+    pub seed: u64,
+    pub dt: f64,
+    pub clock: String,
+    pub tally: Tally,
+    pub deadline_misses: u64,
+    pub refused_steps: u64,
+    /// State sent -> control received, ns: `(value, count)` per bucket.
+    pub round_trip_ns: Vec<(u64, u64)>,
+    /// Realtime ticks' lateness, ns, the same way (empty in lockstep).
+    pub lateness_ns: Vec<(u64, u64)>,
+    /// From its first episode's start to its last one's end.
+    pub wall_s: f64,
+}
+
+impl PlantReport {
+    /// The plants of one run, side by side: counts and histograms added, the wall
+    /// time the longest plant's.
+    pub fn merge(reports: &[PlantReport]) -> Option<PlantReport> {
+        let (first, rest) = reports.split_first()?;
+        let mut all = first.clone();
+        let (mut rt, mut lat) = (histogram(&all.round_trip_ns), histogram(&all.lateness_ns));
+        for r in rest {
+            all.tally.merge(&r.tally);
+            all.deadline_misses += r.deadline_misses;
+            all.refused_steps += r.refused_steps;
+            let _ = rt.add(histogram(&r.round_trip_ns));
+            let _ = lat.add(histogram(&r.lateness_ns));
+            all.wall_s = all.wall_s.max(r.wall_s);
+        }
+        all.round_trip_ns = counts(&rt);
+        all.lateness_ns = counts(&lat);
+        Some(all)
+    }
+
+    /// The summary `cbfd up --episodes` prints: `cbfd simulate`'s fields, the misses,
+    /// the clock, the round trip's and the lateness' percentiles, and steps per second.
+    pub fn to_json(&self, policy: &str) -> serde_json::Value {
+        let s = Summary::from_tally(policy, &self.disturbance, self.seed, self.dt, &self.tally);
+        let mut v = serde_json::to_value(&s).unwrap_or_default();
+        v["deadline_misses"] = self.deadline_misses.into();
+        v["refused_steps"] = self.refused_steps.into();
+        v["clock"] = self.clock.clone().into();
+        v["wall_s"] = self.wall_s.into();
+        v["steps_per_s"] = (self.tally.steps as f64 / self.wall_s.max(1e-9)).into();
+        let percentiles = |h: &Histogram<u64>| {
+            serde_json::json!({
+                "p50": h.value_at_quantile(0.5) as f64 / 1e3,
+                "p99": h.value_at_quantile(0.99) as f64 / 1e3,
+                "max": h.max() as f64 / 1e3,
+                "n": h.len(),
+            })
+        };
+        let rt = histogram(&self.round_trip_ns);
+        if !rt.is_empty() {
+            v["round_trip_us"] = percentiles(&rt);
+        }
+        let lat = histogram(&self.lateness_ns);
+        if !lat.is_empty() {
+            v["lateness_us"] = percentiles(&lat);
         }
         v
-    }))
+    }
 }
 
 struct Ctx<'a> {

@@ -29,7 +29,9 @@ pub struct UpOptions {
 
 /// What `up` observed.
 pub struct UpReport {
-    pub plant_output: String,
+    /// What each plant printed (with `--episodes`: its [`crate::plant::PlantReport`]).
+    pub plant_outputs: Vec<String>,
+    /// The first plant to end badly, else the last to end.
     pub plant_status: Option<ExitStatus>,
     pub controller_restarts: u32,
     pub stale_nodes_cleaned: usize,
@@ -179,15 +181,23 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
             }
         }
     }
-    // The first plant's summary is the run's (`--episodes` runs one plant).
-    let mut plant_stdout = plants[0].stdout.take();
-    let reader = std::thread::spawn(move || {
-        let mut s = String::new();
-        if let Some(out) = plant_stdout.as_mut() {
-            let _ = out.read_to_string(&mut s);
-        }
-        s
-    });
+    let readers: Vec<_> = plants
+        .iter_mut()
+        .map(|p| {
+            let mut out = p.stdout.take();
+            std::thread::spawn(move || {
+                let mut s = String::new();
+                if let Some(out) = out.as_mut() {
+                    let _ = out.read_to_string(&mut s);
+                }
+                s
+            })
+        })
+        .collect();
+    // A finite run (`--episodes`) ends when every plant has flown its share, or one
+    // fails; a serving one when any plant ends.
+    let finite = opts.plant.run.episodes.is_some();
+    let mut ended: Vec<Option<ExitStatus>> = vec![None; plants.len()];
     let mut restarts = 0u32;
     let mut plant_status = None;
     let mut last_restart = Instant::now() - Duration::from_secs(10);
@@ -195,9 +205,18 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         if signals::stop_requested() {
             break;
         }
-        // A plant that ends ends the run (a finite run, or a failure).
-        if let Some(st) = plants.iter_mut().find_map(|p| p.try_wait().ok().flatten()) {
-            plant_status = Some(st);
+        for (p, e) in plants.iter_mut().zip(ended.iter_mut()) {
+            if e.is_none() {
+                *e = p.try_wait().ok().flatten();
+            }
+        }
+        let failed = ended.iter().flatten().find(|st| !st.success()).copied();
+        if failed.is_some() || (!finite && ended.iter().any(Option::is_some)) {
+            plant_status = failed.or_else(|| ended.iter().flatten().next().copied());
+            break;
+        }
+        if ended.iter().all(Option::is_some) {
+            plant_status = ended.iter().flatten().last().copied();
             break;
         }
         if let Some(st) = controller.try_wait()? {
@@ -227,14 +246,17 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
     if plant_status.is_none() {
         plant_status = plants[0].try_wait().ok().flatten();
     }
-    let plant_output = reader.join().unwrap_or_default();
+    let plant_outputs = readers
+        .into_iter()
+        .map(|r| r.join().unwrap_or_default())
+        .collect();
     let cleaned = inst.remove_stale_resources();
     if cleaned > 0 {
         eprintln!("[up] removed the resources of {cleaned} node(s) that did not exit cleanly");
     }
     inst.remove_domain_if_unused();
     Ok(UpReport {
-        plant_output,
+        plant_outputs,
         plant_status,
         controller_restarts: restarts,
         stale_nodes_cleaned: stale,
