@@ -4,6 +4,7 @@
 //! the command line).
 
 use anyhow::Context;
+use cbfd_clients::shard::Merged;
 use cbfd_core::disturbance::DisturbanceSpec;
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::Scenario;
@@ -306,14 +307,16 @@ enum Command {
         #[arg(long, value_parser = cbfd_clients::shard::parse)]
         shard: Option<cbfd_core::simulate::Shard>,
     },
-    /// Merges the shards of a `simulate` or `evaluate` run (files, or folders of
-    /// shard-*.json): the unsharded run's output, bit for bit.
+    /// Merges the shards of a `simulate`, `evaluate`, `falsify` or `certify` run
+    /// (files, or folders of shard-*.json): the unsharded run's output, bit for bit.
     Merge {
         #[arg(required = true)]
         paths: Vec<PathBuf>,
-        /// Where a merged evaluate's evaluate.md, evaluate.json and evaluate.png go.
-        #[arg(long, default_value = "runs/evaluate")]
-        out: PathBuf,
+        /// Where the merged run's files go: evaluate.{md,json,png} (default
+        /// runs/evaluate), certify.{json,md,png} (default runs/certify), falsify.json
+        /// (none by default).
+        #[arg(long)]
+        out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -343,6 +346,15 @@ enum Command {
         record: Option<PathBuf>,
         #[arg(long)]
         json: bool,
+        /// Cut the region into this many equal slabs, each its own branch and bound
+        /// with its share of the boxes, run in parallel (default 1; with --shard, N).
+        #[arg(long)]
+        parts: Option<usize>,
+        /// Run only the parts whose index is K mod N (K/N, or auto/N from
+        /// JOB_COMPLETION_INDEX or SLURM_ARRAY_TASK_ID) and write shard-K-of-N.json
+        /// into --out, for `cbfd merge`.
+        #[arg(long, value_parser = cbfd_clients::shard::parse, conflicts_with = "record")]
+        shard: Option<cbfd_core::simulate::Shard>,
     },
     /// Searches initial states and disturbance signals for a policy's worst case.
     Falsify {
@@ -371,11 +383,22 @@ enum Command {
         /// from which the robust CBF guarantees nothing.
         #[arg(long)]
         anywhere: bool,
-        /// Write the report, with the replay command, to this JSON file.
+        /// Write the report, with the replay command, to this JSON file (with
+        /// --shard: the folder of the shard's result).
         #[arg(long)]
         out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
+        /// Split the budget into this many independent searches, each with its own
+        /// seed and elites; the report keeps the worst of all (default 1; with
+        /// --shard, N).
+        #[arg(long)]
+        islands: Option<usize>,
+        /// Run only the islands whose index is K mod N (K/N, or auto/N from
+        /// JOB_COMPLETION_INDEX or SLURM_ARRAY_TASK_ID) and write shard-K-of-N.json
+        /// into --out, for `cbfd merge`.
+        #[arg(long, value_parser = cbfd_clients::shard::parse, requires = "out")]
+        shard: Option<cbfd_core::simulate::Shard>,
     },
 }
 
@@ -636,8 +659,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                             })
                     })
                     .collect::<anyhow::Result<Vec<_>>>()?;
-                let all = cbfd_daemon::plant::PlantReport::merge(&reports)
-                    .context("no plant ran")?;
+                let all =
+                    cbfd_daemon::plant::PlantReport::merge(&reports).context("no plant ran")?;
                 let mut v = all.to_json(policy.as_str());
                 v["plants"] = plants.into();
                 v["controller_restarts"] = report.controller_restarts.into();
@@ -1022,22 +1045,53 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Merge { paths, out, json } => {
-            let (run, cells) = cbfd_clients::shard::merge(&paths)?;
-            if run.command == "evaluate" {
-                cbfd_clients::evaluate::write(&out, &cells)?;
-            }
-            if json {
-                // As the unsharded command prints it.
-                let v = if run.command == "simulate" && cells.len() == 1 {
-                    serde_json::to_value(&cells[0])?
-                } else {
-                    serde_json::to_value(&cells)?
-                };
-                println!("{}", serde_json::to_string_pretty(&v)?);
-            } else {
-                print!("{}", cbfd_clients::simulate::table(&cells));
-                if run.command == "evaluate" {
-                    eprintln!("wrote {}/evaluate.{{md,json,png}}", out.display());
+            let (run, merged) = cbfd_clients::shard::merge(&paths)?;
+            let config = PathBuf::from(&run.config_path);
+            match merged {
+                Merged::Cells(cells) => {
+                    let out = out.unwrap_or_else(|| "runs/evaluate".into());
+                    if run.command == "evaluate" {
+                        cbfd_clients::evaluate::write(&out, &cells)?;
+                    }
+                    if json {
+                        // As the unsharded command prints it.
+                        let v = if run.command == "simulate" && cells.len() == 1 {
+                            serde_json::to_value(&cells[0])?
+                        } else {
+                            serde_json::to_value(&cells)?
+                        };
+                        println!("{}", serde_json::to_string_pretty(&v)?);
+                    } else {
+                        print!("{}", cbfd_clients::simulate::table(&cells));
+                        if run.command == "evaluate" {
+                            eprintln!("wrote {}/evaluate.{{md,json,png}}", out.display());
+                        }
+                    }
+                }
+                Merged::Falsify(report) => {
+                    let policy: PolicyKind = run.cells[0]
+                        .0
+                        .parse()
+                        .map_err(|e| anyhow::anyhow!("the shards' policy: {e}"))?;
+                    let weights = run.weights_path.as_ref().map(PathBuf::from);
+                    let out = out.map(|d| d.join("falsify.json"));
+                    print_falsify(&config, policy, weights.as_deref(), &report, out, json)?;
+                }
+                Merged::Certify(report) => {
+                    let out = out.unwrap_or_else(|| "runs/certify".into());
+                    // The picture draws the scenario: its file must be the shards' own.
+                    let digest = cbfd_clients::shard::digest_file(&config).with_context(|| {
+                        format!("the certificate's scenario `{}`", config.display())
+                    })?;
+                    if digest != run.config_digest {
+                        anyhow::bail!(
+                            "{}: not the scenario file the shards ran (its digest differs)",
+                            config.display()
+                        );
+                    }
+                    let sc = load(&config)?;
+                    let v = cbfd_clients::certify::write(&config, &sc, &report, &out, None)?;
+                    print_certify(&config, &report, &v, &out, json)?;
                 }
             }
         }
@@ -1051,6 +1105,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             record,
             json,
+            parts,
+            shard,
         } => {
             let sc = load(&config)?;
             let mlp = cbfd_clients::weights::load(&weights, &sc.model)?;
@@ -1059,8 +1115,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 max_boxes,
                 samples_per_box,
                 seed,
+                parts: parts.unwrap_or(shard.map_or(1, |s| s.count)),
                 ..Default::default()
             };
+            if let Some(shard) = shard {
+                let path = cbfd_clients::certify::run_shard(
+                    &config, &sc, &weights, &mlp, region, &settings, shard, &out,
+                )?;
+                eprintln!("wrote {}", path.display());
+                return Ok(());
+            }
             let (report, v) = cbfd_clients::certify::run(
                 &config,
                 &sc,
@@ -1070,12 +1134,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 &out,
                 record.as_deref(),
             )?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&v)?);
-            } else {
-                print!("{}", cbfd_clients::certify::summary(&config, &report));
-                println!("\nwrote {}/certify.{{json,md,png}}", out.display());
-            }
+            print_certify(&config, &report, &v, &out, json)?;
         }
         Command::Falsify {
             config,
@@ -1089,6 +1148,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             anywhere,
             out,
             json,
+            islands,
+            shard,
         } => {
             let sc = load(&config)?;
             let mlp = cbfd_clients::weights::load_opt(weights.as_deref(), &sc.model)?;
@@ -1099,28 +1160,66 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .lipschitz(lipschitz)
                 .elites(elites)
                 .anywhere(anywhere)
+                .islands(islands.unwrap_or(shard.map_or(1, |s| s.count)))
                 .build();
-            let report = cbfd_clients::falsify::run(&sc, policy, mlp.as_ref(), &settings)?;
-            let replay = cbfd_clients::falsify::replay_command(
-                &config,
-                policy,
-                weights.as_deref(),
-                &report.findings[0],
-            );
-            let v = cbfd_clients::falsify::report_json(policy, &report, &replay)?;
-            if let Some(path) = &out {
-                cbfd_clients::files::write_atomic(
-                    path,
-                    serde_json::to_string_pretty(&v)?.as_bytes(),
+            if let (Some(shard), Some(dir)) = (shard, &out) {
+                let path = cbfd_clients::falsify::run_shard(
+                    &config,
+                    &sc,
+                    policy,
+                    weights.as_deref(),
+                    mlp.as_ref(),
+                    &settings,
+                    shard,
+                    dir,
                 )?;
+                eprintln!("wrote {}", path.display());
+                return Ok(());
             }
-            if json {
-                println!("{}", serde_json::to_string_pretty(&v)?);
-            } else {
-                print!("{}", cbfd_clients::falsify::summary(policy, &report));
-                println!("replay: {replay}");
-            }
+            let report = cbfd_clients::falsify::run(&sc, policy, mlp.as_ref(), &settings)?;
+            print_falsify(&config, policy, weights.as_deref(), &report, out, json)?;
         }
+    }
+    Ok(())
+}
+
+/// What `cbfd falsify` prints (and writes to `out`), also for merged shards.
+fn print_falsify(
+    config: &Path,
+    policy: PolicyKind,
+    weights: Option<&Path>,
+    report: &cbfd_core::falsify::FalsifyReport,
+    out: Option<PathBuf>,
+    json: bool,
+) -> anyhow::Result<()> {
+    let replay =
+        cbfd_clients::falsify::replay_command(config, policy, weights, &report.findings[0]);
+    let v = cbfd_clients::falsify::report_json(policy, report, &replay)?;
+    if let Some(path) = &out {
+        cbfd_clients::files::write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        print!("{}", cbfd_clients::falsify::summary(policy, report));
+        println!("replay: {replay}");
+    }
+    Ok(())
+}
+
+/// What `cbfd certify` prints, also for merged shards.
+fn print_certify(
+    config: &Path,
+    report: &cbfd_core::certify::CertifyReport,
+    v: &serde_json::Value,
+    out: &Path,
+    json: bool,
+) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(v)?);
+    } else {
+        print!("{}", cbfd_clients::certify::summary(config, report));
+        println!("\nwrote {}/certify.{{json,md,png}}", out.display());
     }
     Ok(())
 }

@@ -277,3 +277,219 @@ fn bad_shard_arguments_are_refused_with_the_flag_named() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--out"), "{err}");
 }
+
+/// A small fixed network for the water vehicle (8 ReLU units, weights from a formula),
+/// written by `Mlp::to_safetensors` into `dir`: rough enough that the certificate has
+/// boxes of every verdict and the falsifier something to find.
+fn network(dir: &Path) -> PathBuf {
+    use cbfd_core::nn::{Activation, FeatureMap, Layer, Mlp};
+    let sc = cbfd_core::Scenario::from_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("config/water_vehicle.toml"),
+    )
+    .unwrap();
+    let model = &sc.model;
+    let features = FeatureMap::for_model(model);
+    let (inp, hidden) = (features.dim(), 8);
+    let w = |k: usize, a: f32| ((k as f32 * a).sin() * 0.8, (k as f32 * a).cos() * 0.5);
+    let mlp = Mlp {
+        features,
+        activation: Activation::Relu,
+        in_mean: vec![0.0; inp],
+        in_std: vec![1.0; inp],
+        out_mean: vec![0.0],
+        out_std: vec![1.0],
+        layers: vec![
+            Layer::new(
+                inp,
+                hidden,
+                (0..inp * hidden).map(|k| w(k, 1.7).0).collect(),
+                (0..hidden).map(|k| w(k, 0.9).1).collect(),
+            ),
+            Layer::new(
+                hidden,
+                1,
+                (0..hidden).map(|k| w(k, 2.3).0).collect(),
+                vec![0.1],
+            ),
+        ],
+        u_lower: None,
+        u_upper: None,
+        scenario_name: model.name.clone(),
+        scenario_hash: model.hash,
+        iteration: 0,
+        metrics: String::new(),
+    };
+    let path = dir.join("net.safetensors");
+    std::fs::write(&path, mlp.to_safetensors().unwrap()).unwrap();
+    path
+}
+
+/// `base` with `--shard K/3 --out dir` for K = 0, 1, 2, as three processes at once.
+fn three_shards(base: &[&str], dir: &Path) {
+    let out = dir.to_str().unwrap();
+    let children: Vec<_> = (0..3)
+        .map(|k| {
+            Command::new(env!("CARGO_BIN_EXE_cbfd"))
+                .args(with(base, &["--shard", &format!("{k}/3"), "--out", out]))
+                .env_remove("JOB_COMPLETION_INDEX")
+                .env_remove("SLURM_ARRAY_TASK_ID")
+                .current_dir(env!("CARGO_MANIFEST_DIR"))
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .expect("start a shard")
+        })
+        .collect();
+    for c in children {
+        let o = c.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+}
+
+fn json(s: &str) -> serde_json::Value {
+    serde_json::from_str(s).unwrap_or_else(|e| panic!("{e}: {s}"))
+}
+
+#[test]
+fn falsify_islands_sharded_merge_to_the_unsharded_search_bit_for_bit() {
+    let dir = scratch("falsify");
+    let net = scratch("falsify-net");
+    let weights = network(&net);
+    let base = [
+        "falsify",
+        "--config",
+        "config/water_vehicle.toml",
+        "--policy",
+        "nn",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--budget",
+        "61",
+        "--elites",
+        "2",
+        "--seed",
+        "3",
+    ];
+    three_shards(&base, &dir);
+    let merged = json(&run(
+        &with(&["merge", dir.to_str().unwrap(), "--json"], &[]),
+        &[],
+    ));
+    let whole = json(&run(&with(&base, &["--islands", "3", "--json"]), &[]));
+    assert_eq!(merged, whole);
+    assert_eq!(whole["evaluated"], 61);
+    assert_eq!(whole["findings"].as_array().unwrap().len(), 2);
+    // Three islands are another search than one: the shards are not the one-island run.
+    let one = json(&run(&with(&base, &["--json"]), &[]));
+    assert_ne!(one["findings"], whole["findings"]);
+    // A certificate's shard is not one of this run.
+    let other = scratch("falsify-mixed");
+    std::fs::copy(
+        dir.join("shard-0-of-3.json"),
+        other.join("shard-0-of-3.json"),
+    )
+    .unwrap();
+    std::fs::copy(
+        dir.join("shard-1-of-3.json"),
+        other.join("shard-1-of-3.json"),
+    )
+    .unwrap();
+    let (code, _, err) = cbfd(&["merge", other.to_str().unwrap()], &[]);
+    assert_eq!(code, 2);
+    assert!(err.contains("missing shard 2/3"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&other);
+    let _ = std::fs::remove_dir_all(&net);
+    let _ = std::fs::remove_dir_all(&net);
+}
+
+#[test]
+fn certify_parts_sharded_merge_to_the_unsharded_certificate_bit_for_bit() {
+    let dir = scratch("certify");
+    let weights = network(&dir);
+    let base = [
+        "certify",
+        "--config",
+        "config/water_vehicle.toml",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--max-boxes",
+        "900",
+        "--seed",
+        "2",
+    ];
+    three_shards(&base, &dir.join("shards"));
+    let merged_out = dir.join("merged");
+    let whole_out = dir.join("whole");
+    let untimed = |mut v: serde_json::Value| {
+        let o = v.as_object_mut().unwrap();
+        assert!(o.remove("seconds").is_some() && o.remove("boxes_per_second").is_some());
+        v
+    };
+    let merged = untimed(json(&run(
+        &with(
+            &[
+                "merge",
+                dir.join("shards").to_str().unwrap(),
+                "--json",
+                "--out",
+            ],
+            &[merged_out.to_str().unwrap()],
+        ),
+        &[],
+    )));
+    let whole = untimed(json(&run(
+        &with(
+            &base,
+            &[
+                "--parts",
+                "3",
+                "--json",
+                "--out",
+                whole_out.to_str().unwrap(),
+            ],
+        ),
+        &[],
+    )));
+    assert_eq!(merged, whole);
+    let boxes = whole["boxes"].as_u64().unwrap();
+    assert!((300..=900).contains(&boxes), "{boxes} boxes");
+    // Boxes of several verdicts, from every part.
+    assert!(whole["verified"].as_f64().unwrap() > 0.1);
+    assert!(whole["falsified"].as_f64().unwrap() > 0.01);
+    let file = |d: &Path| {
+        untimed(json(
+            &std::fs::read_to_string(d.join("certify.json")).unwrap(),
+        ))
+    };
+    assert_eq!(file(&merged_out), file(&whole_out));
+    assert!(merged_out.join("certify.png").is_file());
+    // A falsifier's shard among them is refused, its file named.
+    let falsify = scratch("certify-foreign");
+    three_shards(
+        &[
+            "falsify",
+            "--config",
+            "config/water_vehicle.toml",
+            "--policy",
+            "exact",
+            "--budget",
+            "6",
+            "--elites",
+            "1",
+        ],
+        &falsify,
+    );
+    std::fs::copy(
+        falsify.join("shard-2-of-3.json"),
+        dir.join("shards").join("shard-2-of-3.json"),
+    )
+    .unwrap();
+    let (code, _, err) = cbfd(&["merge", dir.join("shards").to_str().unwrap()], &[]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("shard-2-of-3.json") && err.contains("command differs"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&falsify);
+}

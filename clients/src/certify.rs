@@ -4,15 +4,16 @@
 use crate::files::write_atomic;
 use crate::plots::certificate;
 use crate::record::{Recorder, Sink};
-use cbfd_core::certify::{certify, scenario_region, CertifyReport, CertifySettings};
+use crate::shard::{Partial, RunId};
+use cbfd_core::certify::{certify, certify_parts, scenario_region, CertifyReport, CertifySettings};
 use cbfd_core::nn::Mlp;
+use cbfd_core::simulate::Shard;
 use cbfd_core::system::BoxSet;
 use cbfd_core::Scenario;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Certifies `mlp` over `region` (default: the scenario's `[certify]` box, else `X0`
-/// widened to the obstacle field) and
-/// writes the report and the picture into `out`.
+/// widened to the obstacle field) and writes the report and the picture into `out`.
 pub fn run(
     config: &Path,
     sc: &Scenario,
@@ -24,7 +25,62 @@ pub fn run(
 ) -> anyhow::Result<(CertifyReport, serde_json::Value)> {
     let region = region.unwrap_or_else(|| scenario_region(sc));
     let report = certify(&sc.model, mlp, &region, settings)?;
-    let mut v = serde_json::to_value(&report)?;
+    let v = write(config, sc, &report, out, record)?;
+    Ok((report, v))
+}
+
+/// The parts of the certificate that `shard` holds, written to `shard-K-of-N.json` in
+/// `dir` for `cbfd merge`; returns its path.
+#[allow(clippy::too_many_arguments)]
+pub fn run_shard(
+    config: &Path,
+    sc: &Scenario,
+    weights_path: &Path,
+    mlp: &Mlp,
+    region: Option<BoxSet>,
+    settings: &CertifySettings,
+    shard: Shard,
+    dir: &Path,
+) -> anyhow::Result<PathBuf> {
+    let region = region.unwrap_or_else(|| scenario_region(sc));
+    let parts = certify_parts(&sc.model, mlp, &region, settings, shard)?;
+    let mut run = RunId::new(
+        "certify",
+        config,
+        sc,
+        Some(weights_path),
+        settings.max_boxes,
+        settings.seed,
+    )?;
+    run.settings = format!(
+        "region {:?}..{:?}, samples per box {}, falsified width {:?}",
+        &region.lower[..region.dim],
+        &region.upper[..region.dim],
+        settings.samples_per_box,
+        settings.falsified_width
+    );
+    run.parts = settings.parts;
+    run.kept = settings.max_witnesses;
+    Partial {
+        run,
+        shard,
+        tallies: Vec::new(),
+        islands: Vec::new(),
+        parts,
+    }
+    .write(dir)
+}
+
+/// Writes `certify.{json,md,png}` of `report` into `out` (and the Rerun layer to
+/// `record`); returns the JSON.
+pub fn write(
+    config: &Path,
+    sc: &Scenario,
+    report: &CertifyReport,
+    out: &Path,
+    record: Option<&Path>,
+) -> anyhow::Result<serde_json::Value> {
+    let mut v = serde_json::to_value(report)?;
     let witnesses: Vec<String> = report
         .witnesses
         .iter()
@@ -42,7 +98,7 @@ pub fn run(
         &out.join("certify.json"),
         serde_json::to_string_pretty(&v)?.as_bytes(),
     )?;
-    write_atomic(&out.join("certify.md"), summary(config, &report).as_bytes())?;
+    write_atomic(&out.join("certify.md"), summary(config, report).as_bytes())?;
     certificate(
         &out.join("certify.png"),
         &format!(
@@ -66,7 +122,7 @@ pub fn run(
         recorder.certificate(&report.leaves, &witnesses)?;
         recorder.finish()?;
     }
-    Ok((report, v))
+    Ok(v)
 }
 
 /// The `cbfd eval` command that shows the rows at a witness state.

@@ -1,11 +1,13 @@
 //! `cbfd falsify`: the falsifier of `cbfd_core::falsify` for a named policy, its
 //! report as text or JSON, and the command that replays the worst case.
 
-use cbfd_core::falsify::{falsify, FalsifyReport, FalsifySettings, Finding};
+use crate::shard::{Partial, RunId};
+use cbfd_core::falsify::{falsify, falsify_islands, FalsifyReport, FalsifySettings, Finding};
 use cbfd_core::nn::{build_policy, Mlp};
 use cbfd_core::policy::PolicyKind;
+use cbfd_core::simulate::Shard;
 use cbfd_core::Scenario;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// Searches for the worst case of `policy` (`nn`, `shielded` need `weights`).
@@ -23,6 +25,57 @@ pub fn run(
         || build_policy(policy, model.clone(), weights.cloned(), 1.0, margin),
         settings,
     )?)
+}
+
+/// The islands of the search that `shard` holds, written to `shard-K-of-N.json` in
+/// `dir` for `cbfd merge`; returns its path.
+#[allow(clippy::too_many_arguments)]
+pub fn run_shard(
+    config: &Path,
+    sc: &Scenario,
+    policy: PolicyKind,
+    weights_path: Option<&Path>,
+    weights: Option<&Arc<Mlp>>,
+    settings: &FalsifySettings,
+    shard: Shard,
+    dir: &Path,
+) -> anyhow::Result<PathBuf> {
+    let model = &sc.model;
+    let margin = sc.run.dagger.label_margin;
+    let islands = falsify_islands(
+        model,
+        sc.run.horizon,
+        || build_policy(policy, model.clone(), weights.cloned(), 1.0, margin),
+        settings,
+        shard,
+    )?;
+    let mut run = RunId::new(
+        "falsify",
+        config,
+        sc,
+        weights_path,
+        settings.budget,
+        settings.seed,
+    )?;
+    run.cells = vec![(policy.as_str().to_string(), String::new())];
+    run.settings = format!(
+        "knot period {:?}, lipschitz {:?}, anywhere {}, random share {:?}, children per elite {}",
+        settings.knot_period,
+        settings.lipschitz,
+        settings.anywhere,
+        settings.random_share,
+        settings.children_per_elite
+    );
+    run.parts = settings.islands;
+    run.kept = settings.elites;
+    Partial {
+        run,
+        shard,
+        tallies: Vec::new(),
+        islands,
+        parts: Vec::new(),
+    }
+    .write(dir)
 }
 
 /// The `cbfd simulate` command that steps `finding` again, bit for bit.

@@ -1,13 +1,18 @@
-//! `--shard K/N` on `simulate` and `evaluate`, and `cbfd merge`: a run split into `N`
-//! processes (or cluster tasks), each flying the episodes whose global index is `K`
-//! mod `N` and writing its tallies to `shard-K-of-N.json`; the merge checks that the
-//! shards are one run, all of it, once each, and gives the unsharded run's summaries,
-//! bit for bit (the tallies are integers and a minimum: see
-//! [`cbfd_core::simulate::Tally`]).
+//! `--shard K/N` and `cbfd merge`: a run split into `N` processes (or cluster tasks).
+//! Shard `K` writes `shard-K-of-N.json`; the merge checks that the shards are one run,
+//! all of it, once each, and gives the unsharded run's result, bit for bit.
+//! - `simulate`, `evaluate`: the episodes whose global index is `K` mod `N`, as
+//!   tallies (integers and a minimum: see [`cbfd_core::simulate::Tally`]);
+//! - `falsify`: the islands of the search whose index is `K` mod `N`
+//!   ([`cbfd_core::falsify::falsify_islands`]);
+//! - `certify`: the parts of the region whose index is `K` mod `N`
+//!   ([`cbfd_core::certify::certify_parts`]).
 
 use crate::files::write_atomic;
 use anyhow::{bail, Context};
+use cbfd_core::certify::{CertifyPart, CertifyReport};
 use cbfd_core::disturbance::DisturbanceSpec;
+use cbfd_core::falsify::FalsifyReport;
 use cbfd_core::nn::Mlp;
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::simulate::{Shard, Summary, Tally};
@@ -78,6 +83,49 @@ pub struct RunId {
     pub dt: f64,
     /// The cells, `(policy, disturbance)`, in the run's order.
     pub cells: Vec<(String, String)>,
+    /// The command's other settings, as text (falsify, certify).
+    #[serde(default)]
+    pub settings: String,
+    /// The islands (falsify) or parts (certify) the run is made of.
+    #[serde(default)]
+    pub parts: usize,
+    /// The findings (falsify's elites) or witnesses (certify) its report keeps.
+    #[serde(default)]
+    pub kept: usize,
+    /// The files as given to the command (not compared: digests are).
+    #[serde(default)]
+    pub config_path: String,
+    #[serde(default)]
+    pub weights_path: Option<String>,
+}
+
+impl RunId {
+    /// The identity of a run of `command` over these files.
+    pub fn new(
+        command: &str,
+        config: &Path,
+        scenario: &Scenario,
+        weights: Option<&Path>,
+        episodes: usize,
+        seed: u64,
+    ) -> anyhow::Result<RunId> {
+        Ok(RunId {
+            command: command.to_string(),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            scenario: scenario.model.name.clone(),
+            config_digest: digest_file(config)?,
+            weights_digest: weights.map(digest_file).transpose()?,
+            episodes,
+            seed,
+            dt: scenario.model.dt,
+            cells: Vec::new(),
+            settings: String::new(),
+            parts: 0,
+            kept: 0,
+            config_path: config.display().to_string(),
+            weights_path: weights.map(|w| w.display().to_string()),
+        })
+    }
 }
 
 /// One shard's result.
@@ -85,8 +133,37 @@ pub struct RunId {
 pub struct Partial {
     pub run: RunId,
     pub shard: Shard,
-    /// One per cell of `run.cells`.
+    /// `simulate`, `evaluate`: one per cell of `run.cells`.
+    #[serde(default)]
     pub tallies: Vec<Tally>,
+    /// `falsify`: the shard's islands, with their indices.
+    #[serde(default)]
+    pub islands: Vec<(usize, FalsifyReport)>,
+    /// `certify`: the shard's parts, with their indices.
+    #[serde(default)]
+    pub parts: Vec<(usize, CertifyPart)>,
+}
+
+impl Partial {
+    /// Writes `shard-K-of-N.json` into `dir`; returns its path.
+    pub fn write(&self, dir: &Path) -> anyhow::Result<PathBuf> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join(format!(
+            "shard-{}-of-{}.json",
+            self.shard.index, self.shard.count
+        ));
+        // Compact: a certificate's shard holds every leaf box.
+        write_atomic(&path, serde_json::to_string(self)?.as_bytes())?;
+        Ok(path)
+    }
+}
+
+/// What a merge gives: the unsharded command's result.
+pub enum Merged {
+    /// `simulate`, `evaluate`: one summary per cell.
+    Cells(Vec<Summary>),
+    Falsify(FalsifyReport),
+    Certify(CertifyReport),
 }
 
 /// FNV-1a of a file's bytes, as hex.
@@ -115,25 +192,24 @@ pub struct Run<'a> {
 
 impl Run<'_> {
     fn id(&self) -> anyhow::Result<RunId> {
-        Ok(RunId {
-            command: self.command.to_string(),
-            version: env!("CARGO_PKG_VERSION").to_string(),
-            scenario: self.scenario.model.name.clone(),
-            config_digest: digest_file(self.config)?,
-            weights_digest: self.weights_path.map(digest_file).transpose()?,
-            episodes: self.episodes,
-            seed: self.seed,
-            dt: self.scenario.model.dt,
-            cells: self
-                .policies
-                .iter()
-                .flat_map(|p| {
-                    self.disturbances
-                        .iter()
-                        .map(move |d| (p.as_str().to_string(), d.to_string()))
-                })
-                .collect(),
-        })
+        let mut id = RunId::new(
+            self.command,
+            self.config,
+            self.scenario,
+            self.weights_path,
+            self.episodes,
+            self.seed,
+        )?;
+        id.cells = self
+            .policies
+            .iter()
+            .flat_map(|p| {
+                self.disturbances
+                    .iter()
+                    .map(move |d| (p.as_str().to_string(), d.to_string()))
+            })
+            .collect();
+        Ok(id)
     }
 
     /// Runs this shard's episodes of every cell and writes `shard-K-of-N.json` into
@@ -154,14 +230,14 @@ impl Run<'_> {
                 )?);
             }
         }
-        let partial = Partial {
+        Partial {
             run: id,
             shard,
             tallies,
-        };
-        let path = dir.join(format!("shard-{}-of-{}.json", shard.index, shard.count));
-        write_atomic(&path, serde_json::to_string_pretty(&partial)?.as_bytes())?;
-        Ok(path)
+            islands: Vec::new(),
+            parts: Vec::new(),
+        }
+        .write(dir)
     }
 }
 
@@ -192,15 +268,16 @@ fn shard_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
 }
 
 /// Reads the shards, checks that they are every shard of one run once, and merges
-/// them: the run's identity and one summary per cell.
-pub fn merge(paths: &[PathBuf]) -> anyhow::Result<(RunId, Vec<Summary>)> {
+/// them: the run's identity and its result.
+pub fn merge(paths: &[PathBuf]) -> anyhow::Result<(RunId, Merged)> {
     let files = shard_files(paths)?;
     let mut shards: Vec<(PathBuf, Partial)> = Vec::with_capacity(files.len());
     for f in files {
         let bytes = std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?;
         let p: Partial = serde_json::from_slice(&bytes)
             .with_context(|| format!("{}: not a cbfd shard result", f.display()))?;
-        if p.tallies.len() != p.run.cells.len() {
+        let tallied = matches!(p.run.command.as_str(), "simulate" | "evaluate");
+        if tallied && p.tallies.len() != p.run.cells.len() {
             bail!(
                 "{}: {} tallies for {} cells",
                 f.display(),
@@ -253,19 +330,51 @@ pub fn merge(paths: &[PathBuf]) -> anyhow::Result<(RunId, Vec<Summary>)> {
         bail!("missing shard {} of the run", missing.join(", "));
     }
     let run = first.run.clone();
-    let summaries = run
-        .cells
-        .iter()
-        .enumerate()
-        .map(|(c, (policy, disturbance))| {
-            let mut t = Tally::default();
-            for (_, p) in &shards {
-                t.merge(&p.tallies[c]);
-            }
-            Summary::from_tally(policy, disturbance, run.seed, run.dt, &t)
-        })
-        .collect();
-    Ok((run, summaries))
+    let indices = |of: &dyn Fn(&Partial) -> Vec<usize>| -> anyhow::Result<()> {
+        let mut all: Vec<usize> = shards.iter().flat_map(|(_, p)| of(p)).collect();
+        all.sort_unstable();
+        if all != (0..run.parts).collect::<Vec<_>>() {
+            bail!(
+                "the shards hold parts {all:?} of the run's {}: not each once",
+                run.parts
+            );
+        }
+        Ok(())
+    };
+    let merged = match run.command.as_str() {
+        "falsify" => {
+            indices(&|p| p.islands.iter().map(|(i, _)| *i).collect())?;
+            let islands: Vec<(usize, FalsifyReport)> = shards
+                .iter()
+                .flat_map(|(_, p)| p.islands.iter().cloned())
+                .collect();
+            Merged::Falsify(FalsifyReport::merge(&islands, run.kept))
+        }
+        "certify" => {
+            indices(&|p| p.parts.iter().map(|(i, _)| *i).collect())?;
+            let parts: Vec<(usize, CertifyPart)> = shards
+                .iter()
+                .flat_map(|(_, p)| p.parts.iter().cloned())
+                .collect();
+            // Compute time over all parts (they may have run on as many hosts).
+            let seconds = parts.iter().map(|(_, p)| p.seconds).sum();
+            Merged::Certify(CertifyReport::from_parts(&parts, run.kept, seconds))
+        }
+        _ => Merged::Cells(
+            run.cells
+                .iter()
+                .enumerate()
+                .map(|(c, (policy, disturbance))| {
+                    let mut t = Tally::default();
+                    for (_, p) in &shards {
+                        t.merge(&p.tallies[c]);
+                    }
+                    Summary::from_tally(policy, disturbance, run.seed, run.dt, &t)
+                })
+                .collect(),
+        ),
+    };
+    Ok((run, merged))
 }
 
 /// The first field in which two runs differ, by name.
@@ -283,6 +392,9 @@ fn differing_field(a: &RunId, b: &RunId) -> Option<&'static str> {
         ("seed", a.seed == b.seed),
         ("dt", a.dt.to_bits() == b.dt.to_bits()),
         ("cells (policies x disturbances)", a.cells == b.cells),
+        ("settings", a.settings == b.settings),
+        ("parts (islands, parts)", a.parts == b.parts),
+        ("kept (elites, witnesses)", a.kept == b.kept),
     ]
     .into_iter()
     .find(|(_, same)| !same)

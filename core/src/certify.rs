@@ -31,13 +31,14 @@ use crate::limits::*;
 use crate::model::Model;
 use crate::nn::Mlp;
 use crate::qp::admits_control;
+use crate::simulate::Shard;
 use crate::system::BoxSet;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use std::time::Instant;
 
 /// What a box came to.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Verdict {
     Verified,
@@ -47,7 +48,7 @@ pub enum Verdict {
 }
 
 /// A decided or undecided box.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Leaf {
     pub lower: Vec<f64>,
     pub upper: Vec<f64>,
@@ -60,7 +61,7 @@ pub struct Leaf {
 
 /// A state where the network violates a robust row (in `infeasible_witnesses`: a state
 /// where every control violates one).
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Witness {
     pub state: Vec<f64>,
     pub barrier: String,
@@ -104,6 +105,10 @@ pub struct CertifySettings {
     pub falsified_width: f64,
     /// Witnesses kept in the report, the worst first.
     pub max_witnesses: usize,
+    /// Independent branch and bounds the region is cut into: equal slabs along the
+    /// side the first split would cut, each with its share of the boxes and its own
+    /// seed, run in parallel. Parts are what `--shard K/N` spreads over processes.
+    pub parts: usize,
 }
 
 impl Default for CertifySettings {
@@ -114,6 +119,7 @@ impl Default for CertifySettings {
             seed: 1,
             falsified_width: 1.0 / 32.0,
             max_witnesses: 10,
+            parts: 1,
         }
     }
 }
@@ -159,38 +165,208 @@ pub fn default_region(model: &Model) -> BoxSet {
     BoxSet::new(&lo[..n], &hi[..n])
 }
 
-/// Branch and bound over `region` (see the module docs).
+/// Branch and bound over `region` (see the module docs): every part of
+/// `settings.parts`, in parallel, as one report ([`CertifyReport::from_parts`]).
 pub fn certify(
     model: &Model,
     mlp: &Mlp,
     region: &BoxSet,
     settings: &CertifySettings,
 ) -> Result<CertifyReport> {
+    let start = Instant::now();
+    let parts = certify_parts(model, mlp, region, settings, Shard::WHOLE)?;
+    Ok(CertifyReport::from_parts(
+        &parts,
+        settings.max_witnesses,
+        start.elapsed().as_secs_f64(),
+    ))
+}
+
+/// One part's branch and bound: its leaves and witnesses, all of them.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct CertifyPart {
+    /// The whole region's, not the part's: volumes are shares of it.
+    pub region_lower: Vec<f64>,
+    pub region_upper: Vec<f64>,
+    pub boxes: usize,
+    pub dropped_outside_safe_set: usize,
+    pub seconds: f64,
+    pub leaves: Vec<Leaf>,
+    pub witnesses: Vec<Witness>,
+    pub infeasible_witnesses: Vec<Witness>,
+}
+
+/// The parts `shard` holds, each with its index, run in parallel. Part `p` of `P`
+/// is the `p`-th of `P` equal slabs of the region, with `max_boxes / P` boxes (the
+/// remainder to the first ones) and its own seed; one part is the whole region with
+/// `settings.seed` itself.
+pub fn certify_parts(
+    model: &Model,
+    mlp: &Mlp,
+    region: &BoxSet,
+    settings: &CertifySettings,
+    shard: Shard,
+) -> Result<Vec<(usize, CertifyPart)>> {
+    use rayon::prelude::*;
     mlp.check_against(model)?;
     let n = model.system.n();
-    let m = model.system.m();
     if region.dim != n {
         return Err(Error::argument(
             "certify region",
             format!("expected {n} bounds per side, got {}", region.dim),
         ));
     }
+    let p_count = settings.parts;
+    if p_count == 0 || settings.max_boxes / p_count == 0 {
+        return Err(Error::argument(
+            "parts",
+            format!(
+                "must be >= 1, with at least one box each ({} boxes for {p_count})",
+                settings.max_boxes
+            ),
+        ));
+    }
     let tape = RowsTape::new(&model.system, &model.barriers)
         .map_err(|e| Error::argument("config", format!("the rows over intervals: {e}")))?;
-    let features = mlp.features.bounds()?;
-    let w_box = &model.system.w_box;
     let width: Vec<f64> = (0..n)
         .map(|i| (region.upper[i] - region.lower[i]).max(1e-12))
         .collect();
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(settings.seed);
+    let axis = widest_side(&region.lower[..n], &region.upper[..n], &width);
+    let held: Vec<usize> = (0..p_count).filter(|p| shard.holds(*p)).collect();
+    held.par_iter()
+        .map(|&p| {
+            let (mut lo, mut hi) = (region.lower[..n].to_vec(), region.upper[..n].to_vec());
+            if p_count > 1 {
+                let (a, b) = (region.lower[axis], region.upper[axis]);
+                let at = |k: usize| a + (b - a) * k as f64 / p_count as f64;
+                lo[axis] = at(p);
+                hi[axis] = if p + 1 == p_count { b } else { at(p + 1) };
+            }
+            let part = PartSettings {
+                max_boxes: settings.max_boxes / p_count
+                    + usize::from(p < settings.max_boxes % p_count),
+                seed: if p_count == 1 {
+                    settings.seed
+                } else {
+                    crate::simulate::episode_seed(settings.seed, p)
+                },
+            };
+            let mut r = branch_and_bound(model, mlp, &tape, &width, lo, hi, settings, &part)?;
+            r.region_lower = region.lower[..n].to_vec();
+            r.region_upper = region.upper[..n].to_vec();
+            Ok((p, r))
+        })
+        .collect()
+}
+
+/// The side of `[lo, hi]` widest relative to the region (the last of equals).
+fn widest_side(lo: &[f64], hi: &[f64], width: &[f64]) -> usize {
+    (0..lo.len())
+        .max_by(|a, b| ((hi[*a] - lo[*a]) / width[*a]).total_cmp(&((hi[*b] - lo[*b]) / width[*b])))
+        .unwrap_or(0)
+}
+
+/// What differs between the parts of one certificate.
+struct PartSettings {
+    max_boxes: usize,
+    seed: u64,
+}
+
+impl CertifyReport {
+    /// The parts of one certificate, in their order, as one report: shares of the
+    /// safe volume of all their leaves, counts added, the worst `max_witnesses` of
+    /// each kind (the earlier part's first on a tie). One part's report is its own.
+    pub fn from_parts(
+        parts: &[(usize, CertifyPart)],
+        max_witnesses: usize,
+        seconds: f64,
+    ) -> CertifyReport {
+        let mut order: Vec<&(usize, CertifyPart)> = parts.iter().collect();
+        order.sort_by_key(|(p, _)| *p);
+        let (region_lower, region_upper) = order
+            .first()
+            .map(|(_, r)| (r.region_lower.clone(), r.region_upper.clone()))
+            .unwrap_or_default();
+        let n = region_lower.len();
+        let width: Vec<f64> = (0..n)
+            .map(|i| (region_upper[i] - region_lower[i]).max(1e-12))
+            .collect();
+        let leaves: Vec<Leaf> = order
+            .iter()
+            .flat_map(|(_, r)| r.leaves.iter().cloned())
+            .collect();
+        let volume = |l: &Leaf| -> f64 {
+            (0..n)
+                .map(|i| (l.upper[i] - l.lower[i]) / width[i])
+                .product::<f64>()
+                * l.safe_share
+        };
+        let total: f64 = leaves.iter().map(volume).sum();
+        let share = |v: Verdict| -> f64 {
+            if total <= 0.0 {
+                return 0.0;
+            }
+            leaves
+                .iter()
+                .filter(|l| l.verdict == v)
+                .map(volume)
+                .sum::<f64>()
+                / total
+                // An empty sum is -0.0.
+                + 0.0
+        };
+        let worst = |pick: fn(&CertifyPart) -> &Vec<Witness>| {
+            let mut w: Vec<Witness> = order.iter().flat_map(|(_, r)| pick(r).clone()).collect();
+            w.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
+            w.truncate(max_witnesses);
+            w
+        };
+        let boxes = order.iter().map(|(_, r)| r.boxes).sum();
+        CertifyReport {
+            verified: share(Verdict::Verified),
+            falsified: share(Verdict::Falsified),
+            infeasible: share(Verdict::Infeasible),
+            undecided: share(Verdict::Undecided),
+            worst_certified_bound: leaves
+                .iter()
+                .filter(|l| l.verdict == Verdict::Verified)
+                .map(|l| l.bound)
+                .reduce(f64::min),
+            boxes,
+            dropped_outside_safe_set: order.iter().map(|(_, r)| r.dropped_outside_safe_set).sum(),
+            seconds,
+            boxes_per_second: boxes as f64 / seconds.max(1e-9),
+            witnesses: worst(|r| &r.witnesses),
+            infeasible_witnesses: worst(|r| &r.infeasible_witnesses),
+            region_lower,
+            region_upper,
+            leaves,
+        }
+    }
+}
+
+/// One part's branch and bound over `[lo, hi]`.
+#[allow(clippy::too_many_arguments)]
+fn branch_and_bound(
+    model: &Model,
+    mlp: &Mlp,
+    tape: &RowsTape,
+    width: &[f64],
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+    settings: &CertifySettings,
+    part: &PartSettings,
+) -> Result<CertifyPart> {
+    let n = model.system.n();
+    let m = model.system.m();
+    let features = mlp.features.bounds()?;
+    let w_box = &model.system.w_box;
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(part.seed);
     let start = Instant::now();
     // Breadth first: boxes are refined generation by generation, so a budget that runs
     // out leaves the region evenly split, not one corner finely and the rest whole.
     let mut queue: std::collections::VecDeque<(Vec<f64>, Vec<f64>)> =
-        std::collections::VecDeque::from([(
-            region.lower[..n].to_vec(),
-            region.upper[..n].to_vec(),
-        )]);
+        std::collections::VecDeque::from([(lo, hi)]);
     let (mut boxes, mut dropped) = (0usize, 0usize);
     let mut leaves = Vec::new();
     let mut witnesses: Vec<Witness> = Vec::new();
@@ -271,7 +447,7 @@ pub fn certify(
         // A witness decides a small box; a large one is split further, so that the
         // falsified volume is where the witnesses are, not the box they were found in.
         let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
-        let budget_left = boxes + queue.len() + 2 <= settings.max_boxes;
+        let budget_left = boxes + queue.len() + 2 <= part.max_boxes;
         let verdict = if bound >= 0.0 {
             Verdict::Verified
         } else if let Some(w) = witness.take().filter(|_| small || !budget_left) {
@@ -282,11 +458,7 @@ pub fn certify(
             Verdict::Infeasible
         } else if budget_left {
             // Split along the widest side, relative to the region.
-            let i = (0..n)
-                .max_by(|a, b| {
-                    ((hi[*a] - lo[*a]) / width[*a]).total_cmp(&((hi[*b] - lo[*b]) / width[*b]))
-                })
-                .unwrap_or(0);
+            let i = widest_side(&lo, &hi, width);
             let mid = 0.5 * (lo[i] + hi[i]);
             let (mut hi_left, mut lo_right) = (hi.clone(), lo.clone());
             hi_left[i] = mid;
@@ -305,50 +477,15 @@ pub fn certify(
             safe_share,
         });
     }
-    let volume = |l: &Leaf| -> f64 {
-        (0..n)
-            .map(|i| (l.upper[i] - l.lower[i]) / width[i])
-            .product::<f64>()
-            * l.safe_share
-    };
-    let total: f64 = leaves.iter().map(volume).sum();
-    let share = |v: Verdict| -> f64 {
-        if total <= 0.0 {
-            return 0.0;
-        }
-        leaves
-            .iter()
-            .filter(|l| l.verdict == v)
-            .map(volume)
-            .sum::<f64>()
-            / total
-            // An empty sum is -0.0.
-            + 0.0
-    };
-    let seconds = start.elapsed().as_secs_f64();
-    witnesses.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
-    witnesses.truncate(settings.max_witnesses);
-    infeasible_witnesses.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
-    infeasible_witnesses.truncate(settings.max_witnesses);
-    Ok(CertifyReport {
-        region_lower: region.lower[..n].to_vec(),
-        region_upper: region.upper[..n].to_vec(),
-        verified: share(Verdict::Verified),
-        falsified: share(Verdict::Falsified),
-        infeasible: share(Verdict::Infeasible),
-        undecided: share(Verdict::Undecided),
-        worst_certified_bound: leaves
-            .iter()
-            .filter(|l| l.verdict == Verdict::Verified)
-            .map(|l| l.bound)
-            .reduce(f64::min),
+    Ok(CertifyPart {
+        region_lower: Vec::new(),
+        region_upper: Vec::new(),
         boxes,
         dropped_outside_safe_set: dropped,
-        seconds,
-        boxes_per_second: boxes as f64 / seconds.max(1e-9),
+        seconds: start.elapsed().as_secs_f64(),
+        leaves,
         witnesses,
         infeasible_witnesses,
-        leaves,
     })
 }
 

@@ -436,14 +436,19 @@ impl FalsifyReport {
         let mut worst_row: Option<Finding> = None;
         for (_, r) in &order {
             if let Some(f) = &r.worst_row {
-                if worst_row.as_ref().is_none_or(|w| {
-                    f.outcome.max_row_violation > w.outcome.max_row_violation
-                }) {
+                if worst_row
+                    .as_ref()
+                    .is_none_or(|w| f.outcome.max_row_violation > w.outcome.max_row_violation)
+                {
                     worst_row = Some(f.clone());
                 }
             }
         }
-        let stages = order.iter().map(|(_, r)| r.progress.len()).max().unwrap_or(0);
+        let stages = order
+            .iter()
+            .map(|(_, r)| r.progress.len())
+            .max()
+            .unwrap_or(0);
         let progress = (0..stages)
             .map(|k| {
                 order
