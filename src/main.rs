@@ -79,6 +79,9 @@ enum Command {
         /// the one controller (DAgger spreads its rollouts over them).
         #[arg(long, default_value_t = 1)]
         plants: usize,
+        /// Controller processes; plant k asks controller k mod M (at most --plants).
+        #[arg(long, default_value_t = 1)]
+        controllers: usize,
     },
     /// The plant process: steps the disturbed dynamics, talks to the controller.
     Plant {
@@ -91,6 +94,9 @@ enum Command {
         /// index is its index mod N.
         #[arg(long, default_value_t = 1)]
         plants: usize,
+        /// Which controller of `up --controllers M` it asks.
+        #[arg(long, default_value_t = 0)]
+        controller_index: usize,
         #[command(flatten)]
         run: PlantRun,
         #[arg(long)]
@@ -137,6 +143,9 @@ enum Command {
         state_limit: f64,
         #[command(flatten)]
         rt: RtArgs,
+        /// Which controller of `up --controllers M` this is (its own services).
+        #[arg(long, default_value_t = 0)]
+        controller_index: usize,
     },
     /// Algorithm 1 of the paper: trains the NN to imitate the expert with DAgger.
     Dagger {
@@ -171,6 +180,9 @@ enum Command {
         /// `up --plants N` when none serves the instance).
         #[arg(long, default_value_t = 1)]
         plants: usize,
+        /// Controller processes serving them (`up --controllers M`).
+        #[arg(long, default_value_t = 1)]
+        controllers: usize,
         #[arg(long)]
         json: bool,
     },
@@ -591,11 +603,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             json,
             plant_args,
             plants,
+            controllers,
         } => {
             let sc = load(&common.config)?;
             let episodes = run.episodes;
             if plants == 0 {
                 anyhow::bail!("argument `--plants`: must be >= 1");
+            }
+            if controllers == 0 || controllers > plants {
+                anyhow::bail!(
+                    "argument `--controllers`: between 1 and --plants ({plants}), got {controllers}"
+                );
             }
             if plants > 1 && (record.is_some() || record_connect.is_some()) {
                 anyhow::bail!("argument `--plants`: the recorder follows one plant");
@@ -618,14 +636,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     instance: cbfd_daemon::services::Instance::new(&common.instance)?,
                     common: common.spec(),
                     controller: ControllerSpec {
+                        index: 0,
                         policy,
                         weights,
                         spin,
                         realtime: realtime.clone(),
                     },
+                    controllers,
                     plant: PlantSpec {
                         index: 0,
                         count: plants,
+                        controller: 0,
                         run: run.spec(),
                         spin,
                         realtime,
@@ -663,6 +684,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     cbfd_daemon::plant::PlantReport::merge(&reports).context("no plant ran")?;
                 let mut v = all.to_json(policy.as_str());
                 v["plants"] = plants.into();
+                v["controllers"] = controllers.into();
                 v["controller_restarts"] = report.controller_restarts.into();
                 v["stale_nodes_cleaned"] = report.stale_nodes_cleaned.into();
                 if json {
@@ -682,6 +704,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             common,
             plant_index,
             plants,
+            controller_index,
             run,
             spin,
             deadline,
@@ -711,6 +734,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 instance: cbfd_daemon::services::Instance::new(&common.instance)?,
                 index: plant_index,
                 plants,
+                controller: controller_index,
                 model: sc.model.clone(),
                 horizon: sc.run.horizon,
                 clock: parse_clock(&clock),
@@ -751,6 +775,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             spin,
             state_limit,
             rt,
+            controller_index,
         } => {
             let sc = load(&common.config)?;
             cbfd_daemon::rt::apply(&rt.options(), "controller");
@@ -766,6 +791,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     weights,
                     beta,
                     spin,
+                    index: controller_index,
                     state_limit,
                 },
                 &factory,
@@ -782,6 +808,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             certify,
             record,
             plants,
+            controllers,
             json,
         } => {
             let (dir, resuming) = match (out, resume) {
@@ -804,6 +831,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 quiet: json,
                 record,
                 plants,
+                controllers,
             })?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&reports)?);
@@ -1278,6 +1306,7 @@ mod tests {
             mlockall: true,
         };
         let controller = ControllerSpec {
+            index: 2,
             policy: PolicyKind::Shielded,
             weights: Some("runs/x/best.safetensors".into()),
             spin: true,
@@ -1290,10 +1319,12 @@ mod tests {
                 weights,
                 spin,
                 rt: r,
+                controller_index,
                 ..
             } => {
                 assert_eq!(c.spec(), common());
                 let back = ControllerSpec {
+                    index: controller_index,
                     policy,
                     weights,
                     spin,
@@ -1314,6 +1345,7 @@ mod tests {
         let plant = PlantSpec {
             index: 3,
             count: 4,
+            controller: 1,
             run: run_spec(),
             spin: true,
             realtime: rt.clone(),
@@ -1324,6 +1356,7 @@ mod tests {
                 common: c,
                 plant_index,
                 plants,
+                controller_index,
                 run,
                 spin,
                 rt: r,
@@ -1331,7 +1364,7 @@ mod tests {
                 ..
             } => {
                 assert_eq!(c.spec(), common());
-                assert_eq!((plant_index, plants), (3, 4));
+                assert_eq!((plant_index, plants, controller_index), (3, 4, 1));
                 assert_eq!(run.spec(), plant.run);
                 assert_eq!((spin, r.options(), timeout_ms), (true, rt.clone(), 70));
             }
@@ -1368,6 +1401,7 @@ mod tests {
         }
         let up = UpSpec {
             plants: 1,
+            controllers: 1,
             controller: ControllerSpec {
                 realtime: cbfd_daemon::children::up_realtime(),
                 ..controller
@@ -1425,11 +1459,16 @@ mod tests {
         }
         let many = UpSpec {
             plants: 4,
+            controllers: 2,
             record: None,
             ..streaming
         };
         match parse(&ChildSpec::Up(common(), many)) {
-            Command::Up { plants, .. } => assert_eq!(plants, 4),
+            Command::Up {
+                plants,
+                controllers,
+                ..
+            } => assert_eq!((plants, controllers), (4, 2)),
             _ => panic!("not up"),
         }
     }

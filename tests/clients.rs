@@ -459,7 +459,7 @@ fn dagger_on_every_scenario_written_in_the_file_through_the_daemon_equals_in_pro
 /// are spread over the plants and end in any order, and the table and the dataset are
 /// the in-process ones, number for number and byte for byte.
 #[test]
-fn dagger_over_three_plants_equals_in_process() {
+fn dagger_over_three_plants_and_two_controllers_equals_in_process() {
     let d = Domain::new("dagplants");
     let dir = d.temp_dir();
     let cfg = quick_dagger_config("water_vehicle", &dir);
@@ -473,7 +473,15 @@ fn dagger_over_three_plants_equals_in_process() {
             "--json",
         ];
         match plants {
-            Some(n) => args.extend(["--instance", &d.instance, "--plants", n]),
+            // Three plants on two controllers: every swap confirmed by both.
+            Some(n) => args.extend([
+                "--instance",
+                &d.instance,
+                "--plants",
+                n,
+                "--controllers",
+                "2",
+            ]),
             None => args.push("--inproc"),
         }
         let (code, stdout, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(300));
@@ -496,21 +504,26 @@ fn dagger_over_three_plants_equals_in_process() {
         std::fs::read(plants.join("dataset.safetensors")).unwrap(),
         std::fs::read(inproc.join("dataset.safetensors")).unwrap()
     );
-    // No plant count the CLI cannot honour.
-    let (code, _, err) = Proc::spawn(d.command(&[
-        "up",
-        "--config",
-        "config/water_vehicle.toml",
-        "--instance",
-        &d.instance,
-        "--plants",
-        "2",
-        "--episodes",
-        "3",
-    ]))
-    .finish(Duration::from_secs(30));
-    assert_eq!(code, Some(2), "{err}");
-    assert!(err.contains("--plants"), "{err}");
+    // No plant or controller count the CLI cannot honour.
+    for (more, flag) in [
+        (["--plants", "2", "--controllers", "3"], "--controllers"),
+        (["--plants", "2", "--controllers", "0"], "--controllers"),
+        (["--plants", "2", "--record", "x.rrd"], "--plants"),
+    ] {
+        let mut args = vec![
+            "up",
+            "--config",
+            "config/water_vehicle.toml",
+            "--instance",
+            &d.instance,
+            "--episodes",
+            "3",
+        ];
+        args.extend(more);
+        let (code, _, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(30));
+        assert_eq!(code, Some(2), "{more:?}: {err}");
+        assert!(err.contains(flag), "{more:?}: {err}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }

@@ -82,8 +82,8 @@ fn lockstep_episode_through_two_processes_equals_simulate() {
 
 #[test]
 fn episodes_over_three_plants_sum_to_the_simulate_summary() {
-    // Plant k flies the episodes whose index is k mod 3, each seeded from its index:
-    // the merged counts are `cbfd simulate`'s, field for field.
+    // Plant k flies the episodes whose index is k mod 3, each seeded from its index,
+    // asking controller k mod 2: the merged counts are `cbfd simulate`'s, field for field.
     let d = Domain::new("plants3");
     let args = up_args(
         &d,
@@ -101,6 +101,8 @@ fn episodes_over_three_plants_sum_to_the_simulate_summary() {
             "random",
             "--plants",
             "3",
+            "--controllers",
+            "2",
             "--json",
         ],
     );
@@ -137,7 +139,10 @@ fn episodes_over_three_plants_sum_to_the_simulate_summary() {
     ] {
         assert_eq!(up[field], sim[field], "{field}");
     }
-    assert_eq!(up["plants"], 3);
+    assert_eq!(
+        (up["plants"].clone(), up["controllers"].clone()),
+        (3.into(), 2.into())
+    );
     assert_eq!(up["deadline_misses"], 0);
     assert_eq!(up["round_trip_us"]["n"], sim["steps"]);
     assert!(up["steps_per_s"].as_f64().unwrap() > 0.0);

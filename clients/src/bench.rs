@@ -173,6 +173,7 @@ fn round_trip(
         Responder::Controller(policy) => ChildSpec::Controller(
             common,
             ControllerSpec {
+                index: 0,
                 policy,
                 weights: weights.map(|w| w.display().to_string()),
                 spin,

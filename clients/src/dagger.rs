@@ -48,6 +48,8 @@ pub struct DaggerOptions {
     pub record: Option<PathBuf>,
     /// Plant processes the daemon's rollouts are spread over.
     pub plants: usize,
+    /// Controller processes serving them.
+    pub controllers: usize,
 }
 
 /// Files of a run folder.
@@ -260,6 +262,13 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
                 "argument `--plants`: at least 1, and 1 with --record (the recorder follows one plant)"
             );
         }
+        if opts.controllers == 0 || opts.controllers > opts.plants {
+            anyhow::bail!(
+                "argument `--controllers`: between 1 and --plants ({}), got {}",
+                opts.plants,
+                opts.controllers
+            );
+        }
         let mut env = DaemonEnv::connect(
             &sc,
             &opts.config,
@@ -267,6 +276,7 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
             &opts.out,
             opts.record.as_deref(),
             opts.plants,
+            opts.controllers,
         )?;
         if opts.record.is_some() {
             let node = env.inst.node("dagger-progress")?;
@@ -358,7 +368,8 @@ struct DaemonEnv {
     /// Every plant announces its episodes here, and raises `episode_event` after.
     episodes: Sub<EpisodeMsg>,
     episode_event: services::IpcListener,
-    state_event: services::IpcNotifier,
+    /// Each controller's state event (a swap command wakes them).
+    state_events: Vec<services::IpcNotifier>,
     started: StartedDaemon,
     dir: PathBuf,
     seq: u64,
@@ -392,6 +403,7 @@ impl DaemonEnv {
         dir: &Path,
         record: Option<&Path>,
         plants: usize,
+        controllers: usize,
     ) -> anyhow::Result<Self> {
         let rollouts = Rollouts::new(sc)?;
         let l = sc.model.system.l();
@@ -428,7 +440,7 @@ impl DaemonEnv {
                     &inst,
                     node,
                     topic::CONTROLLER_COMMAND,
-                )? > 0)
+                )? >= controllers)
         };
         if !serving(&node)? {
             let up = ChildSpec::Up(
@@ -438,7 +450,9 @@ impl DaemonEnv {
                 },
                 UpSpec {
                     plants,
+                    controllers,
                     controller: ControllerSpec {
+                        index: 0,
                         policy: PolicyKind::Mix,
                         weights: None,
                         spin: false,
@@ -503,7 +517,11 @@ impl DaemonEnv {
             ctrl_status: services::subscriber(&inst, &node, topic::CONTROLLER_STATUS)?,
             episodes: services::subscriber(&inst, &node, topic::EPISODES)?,
             episode_event: services::listener(&inst, &node, topic::EPISODE_EVENT)?,
-            state_event: services::notifier(&inst, &node, topic::STATE_EVENT)?,
+            state_events: (0..controllers)
+                .map(|j| {
+                    services::notifier(&inst, &node, &topic::of_controller(topic::STATE_EVENT, j))
+                })
+                .collect::<anyhow::Result<_>>()?,
             rollouts,
             inst,
             _node: node,
@@ -532,22 +550,31 @@ impl DaemonEnv {
             &self.ctrl_cmd,
             ControllerCommand::set_policy(seq, PolicyKind::Mix, beta, path.as_deref()),
         )?;
+        // Every controller confirms.
+        let mut confirmed = vec![false; self.state_events.len()];
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(10) {
-            let _ = self.state_event.notify();
+            for e in &self.state_events {
+                let _ = e.notify();
+            }
             while let Ok(Some(s)) = self.ctrl_status.receive() {
                 if s.command_seq == seq {
                     let msg =
                         String::from_utf8_lossy(&s.message[..s.message_len as usize]).into_owned();
-                    if s.ok == 1 {
-                        return Ok(());
+                    if s.ok != 1 {
+                        anyhow::bail!("controller {} refused the policy: {msg}", s.controller);
                     }
-                    anyhow::bail!("the controller refused the policy: {msg}");
+                    if let Some(c) = confirmed.get_mut(s.controller as usize) {
+                        *c = true;
+                    }
                 }
+            }
+            if confirmed.iter().all(|c| *c) {
+                return Ok(());
             }
             std::thread::sleep(Duration::from_millis(2));
         }
-        anyhow::bail!("the controller did not confirm the policy swap")
+        anyhow::bail!("a controller did not confirm the policy swap")
     }
 
     fn shutdown(&mut self) {

@@ -128,6 +128,7 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         record: Some(dir.join("dagger.rrd")),
         // One plant: the recorder follows one plant's telemetry.
         plants: 1,
+        controllers: 1,
     })?;
     let best_path = dagger_dir.join("best.safetensors");
     let mlp = weights::load(&best_path, &sc.model)?;

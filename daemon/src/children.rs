@@ -23,6 +23,8 @@ pub struct CommonSpec {
 /// `cbfd controller`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ControllerSpec {
+    /// Which controller of `up --controllers M` (0 for the only one).
+    pub index: usize,
     pub policy: PolicyKind,
     pub weights: Option<String>,
     pub spin: bool,
@@ -47,6 +49,8 @@ pub struct PlantSpec {
     pub index: usize,
     /// N: with `--episodes`, this plant flies the episodes whose index is `index` mod N.
     pub count: usize,
+    /// The controller of `up --controllers M` it asks.
+    pub controller: usize,
     pub run: PlantRunSpec,
     pub spin: bool,
     pub realtime: RtOptions,
@@ -75,8 +79,9 @@ pub enum RecordTarget {
 /// `cbfd up`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct UpSpec {
-    /// Plant processes served by the one controller (`--plants`).
+    /// Plant processes (`--plants`), served by `controllers` controllers.
     pub plants: usize,
+    pub controllers: usize,
     pub controller: ControllerSpec,
     pub run: PlantRunSpec,
     pub spin: bool,
@@ -161,6 +166,9 @@ impl ChildSpec {
             ChildSpec::Controller(common, c) => {
                 v.push("controller".into());
                 common.render(&mut v);
+                if c.index > 0 {
+                    push(&mut v, "--controller-index", c.index.to_string());
+                }
                 c.render_choice(&mut v);
                 if c.spin {
                     v.push("--spin".into());
@@ -175,6 +183,9 @@ impl ChildSpec {
                 }
                 if p.count > 1 {
                     push(&mut v, "--plants", p.count.to_string());
+                }
+                if p.controller > 0 {
+                    push(&mut v, "--controller-index", p.controller.to_string());
                 }
                 p.run.render(&mut v);
                 if p.spin {
@@ -207,6 +218,9 @@ impl ChildSpec {
                 common.render(&mut v);
                 if u.plants > 1 {
                     push(&mut v, "--plants", u.plants.to_string());
+                }
+                if u.controllers > 1 {
+                    push(&mut v, "--controllers", u.controllers.to_string());
                 }
                 u.controller.render_choice(&mut v);
                 u.run.render(&mut v);

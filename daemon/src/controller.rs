@@ -22,6 +22,9 @@ pub struct ControllerOptions {
     pub weights: Option<String>,
     pub beta: f64,
     pub spin: bool,
+    /// Which controller of `up --controllers M` this is: its own state and control
+    /// services ([`topic::of_controller`]); commands reach every controller.
+    pub index: usize,
     /// States with an entry beyond this magnitude are refused.
     pub state_limit: f64,
 }
@@ -49,10 +52,11 @@ fn serve(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()>
         policy: factory(opts.policy, opts.weights.as_deref(), opts.beta)?,
     };
     let node = inst.node("controller")?;
-    let state_sub: Sub<StateMsg> = services::subscriber(inst, &node, topic::STATE)?;
-    let control_pub: Pub<ControlMsg> = services::publisher(inst, &node, topic::CONTROL)?;
-    let state_listener = services::listener(inst, &node, topic::STATE_EVENT)?;
-    let control_notifier = services::notifier(inst, &node, topic::CONTROL_EVENT)?;
+    let of = |base| topic::of_controller(base, opts.index);
+    let state_sub: Sub<StateMsg> = services::subscriber(inst, &node, &of(topic::STATE))?;
+    let control_pub: Pub<ControlMsg> = services::publisher(inst, &node, &of(topic::CONTROL))?;
+    let state_listener = services::listener(inst, &node, &of(topic::STATE_EVENT))?;
+    let control_notifier = services::notifier(inst, &node, &of(topic::CONTROL_EVENT))?;
     let episodes: Sub<EpisodeMsg> = services::subscriber(inst, &node, topic::EPISODES)?;
     let commands: Sub<ControllerCommand> =
         services::subscriber(inst, &node, topic::CONTROLLER_COMMAND)?;
@@ -113,7 +117,8 @@ fn serve(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()>
                 continue;
             }
             status_seq += 1;
-            let st = swap_policy(&cmd, status_seq, &mut active, factory);
+            let mut st = swap_policy(&cmd, status_seq, &mut active, factory);
+            st.controller = opts.index as u32;
             let _ = services::send(&status_pub, st);
         }
         // Episode announcements come before the states they precede.
@@ -161,7 +166,7 @@ fn swap_policy(
         ok: 0,
         policy: policy_code(active.kind),
         message_len: 0,
-        _pad: 0,
+        controller: 0,
         message: [0; 256],
     };
     let msg = match result {

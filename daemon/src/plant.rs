@@ -61,6 +61,8 @@ pub struct PlantOptions {
     /// How many plants share `episodes`: this one flies those whose index is `index`
     /// mod `plants`, each seeded from its index as if one plant flew them all.
     pub plants: usize,
+    /// The controller of `up --controllers M` it asks (its services).
+    pub controller: usize,
     pub model: Arc<Model>,
     /// Episode length in steps of the model's `dt` (a reset may ask for another).
     pub horizon: usize,
@@ -189,11 +191,12 @@ fn serve(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
     rt::apply(&opts.realtime, "plant");
     let inst = &opts.instance;
     let node = inst.node("plant")?;
+    let ctl = |base| topic::of_controller(base, opts.controller);
     let ports = Ports {
-        state: services::publisher(inst, &node, topic::STATE)?,
-        state_event: services::notifier(inst, &node, topic::STATE_EVENT)?,
-        control: services::subscriber(inst, &node, topic::CONTROL)?,
-        control_event: services::listener(inst, &node, topic::CONTROL_EVENT)?,
+        state: services::publisher(inst, &node, &ctl(topic::STATE))?,
+        state_event: services::notifier(inst, &node, &ctl(topic::STATE_EVENT))?,
+        control: services::subscriber(inst, &node, &ctl(topic::CONTROL))?,
+        control_event: services::listener(inst, &node, &ctl(topic::CONTROL_EVENT))?,
         telemetry: services::publisher(
             inst,
             &node,

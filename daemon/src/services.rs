@@ -173,6 +173,16 @@ pub mod topic {
             format!("{base}-plant{index}")
         }
     }
+
+    /// Controller `index`'s own service of `base` (states, controls and their
+    /// events, `up --controllers M`): `base` itself for the first controller.
+    pub fn of_controller(base: &str, index: usize) -> String {
+        if index == 0 {
+            base.to_string()
+        } else {
+            format!("{base}-controller{index}")
+        }
+    }
 }
 
 /// Telemetry buffers this many steps per subscriber before the oldest is overwritten.
@@ -259,7 +269,7 @@ fn buffer_of(topic: &str) -> usize {
         topic::EPISODES => 256,
         // Every plant of `up --plants N` sees every reply: room for the others' while
         // it is descheduled (a lost reply is recovered by resending, but costs a timeout).
-        topic::CONTROL => 256,
+        t if t == topic::CONTROL || t.starts_with(&format!("{}-controller", topic::CONTROL)) => 256,
         _ => 16,
     }
 }
@@ -304,12 +314,19 @@ pub struct ControllerPorts {
 }
 
 impl ControllerPorts {
+    /// The first (or only) controller's.
     pub fn open(inst: &Instance, node: &Node<Svc>) -> anyhow::Result<Self> {
+        Self::open_for(inst, node, 0)
+    }
+
+    /// Controller `index`'s of `up --controllers M`.
+    pub fn open_for(inst: &Instance, node: &Node<Svc>, index: usize) -> anyhow::Result<Self> {
+        let of = |base| topic::of_controller(base, index);
         Ok(ControllerPorts {
-            state: publisher(inst, node, topic::STATE)?,
-            state_event: notifier(inst, node, topic::STATE_EVENT)?,
-            control: subscriber(inst, node, topic::CONTROL)?,
-            control_event: listener(inst, node, topic::CONTROL_EVENT)?,
+            state: publisher(inst, node, &of(topic::STATE))?,
+            state_event: notifier(inst, node, &of(topic::STATE_EVENT))?,
+            control: subscriber(inst, node, &of(topic::CONTROL))?,
+            control_event: listener(inst, node, &of(topic::CONTROL_EVENT))?,
         })
     }
 }

@@ -17,8 +17,12 @@ pub struct UpOptions {
     pub instance: Instance,
     /// The config and instance every child is told.
     pub common: CommonSpec,
+    /// The first controller; `controllers` of them are started, controller `j` with
+    /// index `j`.
     pub controller: ControllerSpec,
-    /// The first plant; `plants` of them are started, plant `k` with index `k`.
+    pub controllers: usize,
+    /// The first plant; `plants` of them are started, plant `k` with index `k`,
+    /// asking controller `k mod controllers`.
     pub plant: PlantSpec,
     pub plants: usize,
     /// A recorder, started before the plant (so it sees the first step), stopped last.
@@ -37,15 +41,16 @@ pub struct UpReport {
     pub stale_nodes_cleaned: usize,
 }
 
-/// Asks the controller for a control until it answers: then it is serving.
+/// Asks controller `index` for a control until it answers: then it is serving.
 fn wait_ready(
     inst: &Instance,
+    index: usize,
     scenario_n: usize,
     timeout: Duration,
     child: &mut Child,
 ) -> anyhow::Result<()> {
     let node = inst.node("supervisor")?;
-    let ports = ControllerPorts::open(inst, &node)?;
+    let ports = ControllerPorts::open_for(inst, &node, index)?;
     let start = Instant::now();
     let mut seq = 0;
     let x = vec![0.0; scenario_n];
@@ -107,6 +112,15 @@ fn terminate(children: &mut [&mut Child], grace: Duration) {
     }
 }
 
+/// Controller `j` in the log (the only one is "controller").
+fn controller_name(j: usize) -> String {
+    if j == 0 {
+        "controller".into()
+    } else {
+        format!("controller {j}")
+    }
+}
+
 /// Runs the supervisor until the plant finishes (finite runs) or a signal arrives.
 pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
     signals::install();
@@ -115,25 +129,47 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
     if stale > 0 {
         eprintln!("[up] removed the resources of {stale} dead iceoryx2 node(s)");
     }
-    let controller_spec = ChildSpec::Controller(opts.common.clone(), opts.controller.clone());
+    let controllers_n = opts.controllers.max(1);
+    let controller_specs: Vec<ChildSpec> = (0..controllers_n)
+        .map(|index| {
+            ChildSpec::Controller(
+                opts.common.clone(),
+                ControllerSpec {
+                    index,
+                    ..opts.controller.clone()
+                },
+            )
+        })
+        .collect();
     let plant_specs: Vec<ChildSpec> = (0..opts.plants.max(1))
         .map(|index| {
             ChildSpec::Plant(
                 opts.common.clone(),
                 PlantSpec {
                     index,
+                    controller: index % controllers_n,
                     ..opts.plant.clone()
                 },
             )
         })
         .collect();
-    let mut controller = controller_spec.spawn(Stdio::inherit(), false)?;
-    eprintln!("[up] controller started (pid {})", controller.id());
-    if let Err(e) = wait_ready(inst, state_dim, opts.ready_timeout, &mut controller) {
-        terminate(&mut [&mut controller], Duration::from_millis(500));
-        inst.remove_stale_resources();
-        inst.remove_domain_if_unused();
-        return Err(e);
+    let mut controllers: Vec<Child> = Vec::with_capacity(controllers_n);
+    for (j, spec) in controller_specs.iter().enumerate() {
+        let started = spec.spawn(Stdio::inherit(), false).and_then(|mut c| {
+            eprintln!("[up] {} started (pid {})", controller_name(j), c.id());
+            let ready = wait_ready(inst, j, state_dim, opts.ready_timeout, &mut c);
+            controllers.push(c);
+            ready
+        });
+        if let Err(e) = started {
+            terminate(
+                &mut controllers.iter_mut().collect::<Vec<_>>(),
+                Duration::from_millis(500),
+            );
+            inst.remove_stale_resources();
+            inst.remove_domain_if_unused();
+            return Err(e);
+        }
     }
     // Observers (the recorder) first, so they see the first step.
     let mut extras: Vec<Child> = Vec::new();
@@ -172,7 +208,7 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
             Err(e) => {
                 // Nothing of this run outlives it: what started is stopped.
                 let mut started: Vec<&mut Child> = plants.iter_mut().collect();
-                started.push(&mut controller);
+                started.extend(controllers.iter_mut());
                 started.extend(extras.iter_mut());
                 terminate(&mut started, Duration::from_millis(800));
                 inst.remove_stale_resources();
@@ -219,24 +255,33 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
             plant_status = ended.iter().flatten().last().copied();
             break;
         }
-        if let Some(st) = controller.try_wait()? {
-            // Its node died without cleaning up: clean, then start a new one.
-            inst.remove_stale_resources();
-            restarts += 1;
-            eprintln!("[up] controller exited ({st}); restarting (#{restarts})");
-            // Back off when it keeps dying at once (bad weights, bad config).
-            let since = last_restart.elapsed();
-            if since < Duration::from_millis(500) {
-                std::thread::sleep(Duration::from_millis(500) - since);
+        for (j, controller) in controllers.iter_mut().enumerate() {
+            if let Some(st) = controller.try_wait()? {
+                // Its node died without cleaning up: clean, then start a new one.
+                inst.remove_stale_resources();
+                restarts += 1;
+                eprintln!(
+                    "[up] {} exited ({st}); restarting (#{restarts})",
+                    controller_name(j)
+                );
+                // Back off when it keeps dying at once (bad weights, bad config).
+                let since = last_restart.elapsed();
+                if since < Duration::from_millis(500) {
+                    std::thread::sleep(Duration::from_millis(500) - since);
+                }
+                last_restart = Instant::now();
+                *controller = controller_specs[j].spawn(Stdio::inherit(), false)?;
+                eprintln!(
+                    "[up] {} started (pid {})",
+                    controller_name(j),
+                    controller.id()
+                );
             }
-            last_restart = Instant::now();
-            controller = controller_spec.spawn(Stdio::inherit(), false)?;
-            eprintln!("[up] controller started (pid {})", controller.id());
         }
         std::thread::sleep(Duration::from_millis(2));
     }
     let mut children: Vec<&mut Child> = plants.iter_mut().collect();
-    children.push(&mut controller);
+    children.extend(controllers.iter_mut());
     terminate(&mut children, Duration::from_millis(800));
     // Observers last: they drain what the plant sent before they flush.
     terminate(

@@ -428,7 +428,8 @@ pub struct ControllerStatus {
     pub ok: u32,
     pub policy: u32,
     pub message_len: u32,
-    pub _pad: u32,
+    /// Which controller of `up --controllers M` answers.
+    pub controller: u32,
     pub message: [u8; 256],
 }
 
