@@ -671,7 +671,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     .iter()
                     .enumerate()
                     .map(|(k, out)| {
-                        serde_json::from_str::<cbfd_daemon::plant::PlantReport>(out.trim())
+                        serde_json::from_str::<serde_json::Value>(out.trim())
+                            .ok()
+                            .and_then(|v| serde_json::from_value(v["report"].clone()).ok())
                             .with_context(|| {
                                 format!(
                                     "plant {k} ended ({:?}) without a summary",
@@ -756,8 +758,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 other => other.into(),
             })?;
-            let summary = cbfd_daemon::plant::run(options)?;
-            if let Some(v) = summary {
+            if let Some(report) = cbfd_daemon::plant::run(options)? {
+                // The summary, and the exact report `up` merges over its plants.
+                let mut v = report.to_json("daemon");
+                v["report"] = serde_json::to_value(&report)?;
                 println!("{}", serde_json::to_string(&v)?);
             }
         }
