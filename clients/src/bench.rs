@@ -353,7 +353,13 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
     if !over_raw.is_empty() {
         let parts: Vec<String> = over_raw
             .iter()
-            .map(|(k, v)| format!("{k} {}", fmt_ratio(v)))
+            // Two decimals: the targets (1.3x, 1.5x) are that close.
+            .map(|(k, v)| {
+                format!(
+                    "{k} {}",
+                    v.as_f64().map_or("-".into(), |r| format!("{r:.2}x"))
+                )
+            })
             .collect();
         text += &format!(
             "round trip over the raw transport (p50): {}\n",
