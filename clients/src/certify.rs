@@ -62,11 +62,8 @@ pub fn run_shard(
     run.parts = settings.parts;
     run.kept = settings.max_witnesses;
     Partial {
-        run,
-        shard,
-        tallies: Vec::new(),
-        islands: Vec::new(),
         parts,
+        ..Partial::new(run, shard)
     }
     .write(dir)
 }

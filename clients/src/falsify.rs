@@ -69,11 +69,8 @@ pub fn run_shard(
     run.parts = settings.islands;
     run.kept = settings.elites;
     Partial {
-        run,
-        shard,
-        tallies: Vec::new(),
         islands,
-        parts: Vec::new(),
+        ..Partial::new(run, shard)
     }
     .write(dir)
 }

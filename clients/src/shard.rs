@@ -145,6 +145,17 @@ pub struct Partial {
 }
 
 impl Partial {
+    /// A shard of `run` with nothing in it yet.
+    pub fn new(run: RunId, shard: Shard) -> Partial {
+        Partial {
+            run,
+            shard,
+            tallies: Vec::new(),
+            islands: Vec::new(),
+            parts: Vec::new(),
+        }
+    }
+
     /// Writes `shard-K-of-N.json` into `dir`; returns its path.
     pub fn write(&self, dir: &Path) -> anyhow::Result<PathBuf> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -231,11 +242,8 @@ impl Run<'_> {
             }
         }
         Partial {
-            run: id,
-            shard,
             tallies,
-            islands: Vec::new(),
-            parts: Vec::new(),
+            ..Partial::new(id, shard)
         }
         .write(dir)
     }
