@@ -176,7 +176,7 @@ impl PlantOptions {
     }
 }
 
-/// Runs the plant. With `episodes`, returns the summary of those episodes as JSON.
+/// Runs the plant. With `episodes`, returns the report of the episodes it flew.
 /// The last process of its domain to leave removes the domain's segment.
 pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
     let inst = opts.instance.clone();
