@@ -97,9 +97,9 @@ fn serve(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()>
             break;
         }
         let slept = waiting.wait(&state_listener);
-        // The hot path reads the states and the episodes: commands are read after a
-        // sleep, every 1024 idle polls, and on one poll in 64 that brings a state (a
-        // client waits for a swap's status before it relies on the swap).
+        // The hot path reads the states only: commands and episode announcements are
+        // read after a sleep, every 1024 idle polls, and on one poll in 64 that brings
+        // a state (a client waits for a swap's status before it relies on the swap).
         let first = state_sub.receive().ok().flatten().map(|s| *s);
         idle_polls = idle_polls.wrapping_add(1);
         if first.is_none() && !slept && !idle_polls.is_multiple_of(1024) {
@@ -121,8 +121,12 @@ fn serve(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()>
             st.controller = opts.index as u32;
             let _ = services::send(&status_pub, st);
         }
-        // Episode announcements come before the states they precede.
-        drain_episodes(&mut running);
+        // A state of an episode not known to run has the announcements read at once
+        // (below); ends wait for this (an ended episode's late state may be answered
+        // until then).
+        if read_commands {
+            drain_episodes(&mut running);
+        }
         let mut next = first;
         let mut answered = false;
         while let Some(req) = next {
@@ -215,7 +219,9 @@ fn answer(
     if error == ReplyError::None {
         let t0 = now_ns();
         let control = active.policy.control(x, &mut reply.u[..m]);
-        reply.compute_ns = now_ns() - t0;
+        // One clock read for the compute time and the reply's stamp.
+        reply.stamp_ns = now_ns();
+        reply.compute_ns = reply.stamp_ns - t0;
         reply.status = status_code(control.status);
         reply.intervened = control.intervened as u32;
         reply.filtered = control.filtered as u32;
@@ -228,8 +234,8 @@ fn answer(
         }
     } else {
         reply.error = error as u32;
+        reply.stamp_ns = now_ns();
     }
-    reply.stamp_ns = now_ns();
     if reply.error == ReplyError::None as u32 {
         match slot {
             Some(k) => last[k] = (req.client, req.seq, reply),
