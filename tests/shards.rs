@@ -493,3 +493,27 @@ fn certify_parts_sharded_merge_to_the_unsharded_certificate_bit_for_bit() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&falsify);
 }
+
+/// Shard files carry floats (minima, leaf bounds, findings) that the merge must read
+/// back to the same bits. serde_json parses some shortest decimal forms an ulp off
+/// unless its `float_roundtrip` feature is on (the workspace turns it on).
+#[test]
+fn shard_files_read_every_float_back_to_the_same_bits() {
+    for v in [
+        97.45365320034685_f64,
+        0.30000000000000004,
+        5e-324,
+        1.7976931348623157e308,
+    ] {
+        let text = serde_json::to_string(&v).unwrap();
+        let back: f64 = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.to_bits(), v.to_bits(), "{text}");
+    }
+    let tally = cbfd_core::simulate::Tally {
+        min_h: Some(97.45365320034685),
+        ..Default::default()
+    };
+    let back: cbfd_core::simulate::Tally =
+        serde_json::from_str(&serde_json::to_string(&tally).unwrap()).unwrap();
+    assert_eq!(back, tally);
+}
