@@ -151,9 +151,34 @@ fn episodes_over_three_plants_sum_to_the_simulate_summary() {
 
 #[test]
 fn killed_controller_is_restarted_and_the_plant_keeps_stepping() {
-    let d = Domain::new("kill");
+    kill_a_controller_mid_run("kill", 1, 1, 60, "controller started");
+}
+
+#[test]
+fn of_two_controllers_the_killed_one_is_restarted_and_both_plants_finish() {
+    // Enough episodes that the second plant is still flying when its controller dies.
+    kill_a_controller_mid_run("kill2", 2, 2, 800, "controller 1 started");
+}
+
+/// `up --plants P --controllers C` flying `episodes` lockstep episodes; the controller
+/// whose start line reads `started_line` is killed while the plants step. It is
+/// restarted, its plant counts the gap as misses and control resumes, and every
+/// episode is flown.
+fn kill_a_controller_mid_run(
+    tag: &str,
+    plants: usize,
+    controllers: usize,
+    episodes: usize,
+    started_line: &str,
+) {
+    let d = Domain::new(tag);
     // Lockstep runs ~1000 steps per episode as fast as the round trip allows: enough
     // episodes that the kill lands mid-run.
+    let (p, c, e) = (
+        plants.to_string(),
+        controllers.to_string(),
+        episodes.to_string(),
+    );
     let args = up_args(
         &d,
         &[
@@ -162,15 +187,19 @@ fn killed_controller_is_restarted_and_the_plant_keeps_stepping() {
             "--clock",
             "lockstep",
             "--episodes",
-            "60",
+            &e,
             "--seed",
             "3",
+            "--plants",
+            &p,
+            "--controllers",
+            &c,
             "--json",
         ],
     );
     let mut up = Proc::spawn(d.command(&args));
     let line = up
-        .wait_for_line("controller started", Duration::from_secs(20))
+        .wait_for_line(started_line, Duration::from_secs(20))
         .expect("controller start line");
     let controller = pid_in(&line);
     up.wait_for_line("plant started", Duration::from_secs(20))
@@ -180,7 +209,7 @@ fn killed_controller_is_restarted_and_the_plant_keeps_stepping() {
         d.wait_for_steps(10, Duration::from_secs(60)),
         "the plant never stepped"
     );
-    // SAFETY: kill(2) on the controller of the supervisor this test started.
+    // SAFETY: kill(2) on a controller of the supervisor this test started.
     unsafe { libc::kill(controller, libc::SIGKILL) };
     let restarted = up
         .wait_for_line("restarting", Duration::from_secs(10))
@@ -194,7 +223,7 @@ fn killed_controller_is_restarted_and_the_plant_keeps_stepping() {
     assert!(misses >= 1, "the gap was not noticed: {v}");
     // Control resumed: the misses are the gap, not the rest of the run.
     assert!(misses < 200, "{v}");
-    assert_eq!(v["episodes"], 60);
+    assert_eq!(v["episodes"], episodes);
     assert_eq!(v["collisions"], 0, "{v}");
     assert!(!alive(controller));
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
