@@ -112,6 +112,41 @@ fn terminate(children: &mut [&mut Child], grace: Duration) {
     }
 }
 
+/// Restarts every controller that has exited: its dead node's resources removed, a
+/// new process started (backing off when they keep dying at once).
+fn restart_dead(
+    inst: &Instance,
+    controllers: &mut [Child],
+    specs: &[ChildSpec],
+    restarts: &mut u32,
+    last_restart: &mut Instant,
+) -> anyhow::Result<()> {
+    for (j, controller) in controllers.iter_mut().enumerate() {
+        if let Some(st) = controller.try_wait()? {
+            // Its node died without cleaning up: clean, then start a new one.
+            inst.remove_stale_resources();
+            *restarts += 1;
+            eprintln!(
+                "[up] {} exited ({st}); restarting (#{restarts})",
+                controller_name(j)
+            );
+            // Back off when it keeps dying at once (bad weights, bad config).
+            let since = last_restart.elapsed();
+            if since < Duration::from_millis(500) {
+                std::thread::sleep(Duration::from_millis(500) - since);
+            }
+            *last_restart = Instant::now();
+            *controller = specs[j].spawn(Stdio::inherit(), false)?;
+            eprintln!(
+                "[up] {} started (pid {})",
+                controller_name(j),
+                controller.id()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Controller `j` in the log (the only one is "controller").
 fn controller_name(j: usize) -> String {
     if j == 0 {
@@ -237,6 +272,7 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
     let mut restarts = 0u32;
     let mut plant_status = None;
     let mut last_restart = Instant::now() - Duration::from_secs(10);
+    let mut failure = None;
     loop {
         if signals::stop_requested() {
             break;
@@ -255,28 +291,16 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
             plant_status = ended.iter().flatten().last().copied();
             break;
         }
-        for (j, controller) in controllers.iter_mut().enumerate() {
-            if let Some(st) = controller.try_wait()? {
-                // Its node died without cleaning up: clean, then start a new one.
-                inst.remove_stale_resources();
-                restarts += 1;
-                eprintln!(
-                    "[up] {} exited ({st}); restarting (#{restarts})",
-                    controller_name(j)
-                );
-                // Back off when it keeps dying at once (bad weights, bad config).
-                let since = last_restart.elapsed();
-                if since < Duration::from_millis(500) {
-                    std::thread::sleep(Duration::from_millis(500) - since);
-                }
-                last_restart = Instant::now();
-                *controller = controller_specs[j].spawn(Stdio::inherit(), false)?;
-                eprintln!(
-                    "[up] {} started (pid {})",
-                    controller_name(j),
-                    controller.id()
-                );
-            }
+        if let Err(e) = restart_dead(
+            inst,
+            &mut controllers,
+            &controller_specs,
+            &mut restarts,
+            &mut last_restart,
+        ) {
+            // Stopped like any other run below, then reported.
+            failure = Some(e);
+            break;
         }
         std::thread::sleep(Duration::from_millis(2));
     }
@@ -300,6 +324,9 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
         eprintln!("[up] removed the resources of {cleaned} node(s) that did not exit cleanly");
     }
     inst.remove_domain_if_unused();
+    if let Some(e) = failure {
+        return Err(e);
+    }
     Ok(UpReport {
         plant_outputs,
         plant_status,
