@@ -244,7 +244,7 @@ impl Drop for BenchController {
 
 fn ipc_round_trip(c: &mut Criterion) {
     use cbfd_daemon::services::{self, ControllerPorts, Instance};
-    use cbfd_daemon::wire::StateMsg;
+    use cbfd_daemon::wire::{now_ns, StateMsg};
     let name = format!("crit{}", std::process::id());
     // The binary of this very build (a fixed path may hold a stale one).
     let child = std::process::Command::new(env!("CARGO_BIN_EXE_cbfd"))
@@ -274,15 +274,10 @@ fn ipc_round_trip(c: &mut Criterion) {
     let mut ask = |wait_ms: u64| -> bool {
         seq += 1;
         services::send(&ports.state, StateMsg::new(9, seq, 0, &x)).unwrap();
-        let end = std::time::Instant::now() + std::time::Duration::from_millis(wait_ms);
-        while std::time::Instant::now() < end {
-            if let Ok(Some(r)) = ports.control.receive() {
-                if r.seq == seq {
-                    return true;
-                }
-            }
-        }
-        false
+        // Spinning: the controller spins too.
+        ports
+            .await_reply(9, seq, now_ns() + wait_ms * 1_000_000, true)
+            .is_some()
     };
     let t0 = std::time::Instant::now();
     while !ask(50) {

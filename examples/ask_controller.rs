@@ -39,31 +39,23 @@ fn main() -> anyhow::Result<()> {
         let sent = request.stamp_ns;
         services::send(&ports.state, request)?;
         ports.state_event.notify()?;
-        let wait_until = Instant::now() + Duration::from_millis(100);
-        while Instant::now() < wait_until {
-            while let Some(reply) = ports.control.receive()? {
-                if reply.client != CLIENT || reply.seq != seq {
-                    continue;
-                }
-                let error = ReplyError::from_code(reply.error);
-                if error != ReplyError::None {
-                    anyhow::bail!("the controller refused the state: {error:?}");
-                }
-                let u = &reply.u[..reply.m as usize];
-                println!(
-                    "{}",
-                    serde_json::json!({
-                        "u": u,
-                        "status": reply.status,
-                        "compute_ns": reply.compute_ns,
-                        "round_trip_ns": now_ns() - sent,
-                    })
-                );
-                return Ok(());
+        // Polls for 30 us, then sleeps on the control event, for up to 100 ms.
+        if let Some(reply) = ports.await_reply(CLIENT, seq, now_ns() + 100_000_000, false) {
+            let error = ReplyError::from_code(reply.error);
+            if error != ReplyError::None {
+                anyhow::bail!("the controller refused the state: {error:?}");
             }
-            let _ = ports
-                .control_event
-                .timed_wait(|_| {}, Duration::from_millis(5));
+            let u = &reply.u[..reply.m as usize];
+            println!(
+                "{}",
+                serde_json::json!({
+                    "u": u,
+                    "status": reply.status,
+                    "compute_ns": reply.compute_ns,
+                    "round_trip_ns": now_ns() - sent,
+                })
+            );
+            return Ok(());
         }
         if Instant::now() > give_up {
             anyhow::bail!("no controller answered on instance `{instance}`");

@@ -607,17 +607,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let sc = load(&common.config)?;
             let episodes = run.episodes;
-            if plants == 0 {
-                anyhow::bail!("argument `--plants`: must be >= 1");
-            }
-            if controllers == 0 || controllers > plants {
-                anyhow::bail!(
-                    "argument `--controllers`: between 1 and --plants ({plants}), got {controllers}"
-                );
-            }
-            if plants > 1 && (record.is_some() || record_connect.is_some()) {
-                anyhow::bail!("argument `--plants`: the recorder follows one plant");
-            }
+            cbfd_daemon::children::check_counts(
+                plants,
+                controllers,
+                record.is_some() || record_connect.is_some(),
+            )?;
             // Fail here, with the real message, rather than in a restart loop.
             cbfd_daemon::policies::build(
                 policy,

@@ -156,8 +156,9 @@ fn killed_controller_is_restarted_and_the_plant_keeps_stepping() {
 
 #[test]
 fn of_two_controllers_the_killed_one_is_restarted_and_both_plants_finish() {
-    // Enough episodes that the second plant is still flying when its controller dies.
-    kill_a_controller_mid_run("kill2", 2, 2, 800, "controller 1 started");
+    // Enough episodes that the second plant is still flying when its controller dies,
+    // also when this test is starved by the ones running beside it.
+    kill_a_controller_mid_run("kill2", 2, 2, 2000, "controller 1 started");
 }
 
 /// `up --plants P --controllers C` flying `episodes` lockstep episodes; the controller
@@ -204,9 +205,10 @@ fn kill_a_controller_mid_run(
     let controller = pid_in(&line);
     up.wait_for_line("plant started", Duration::from_secs(20))
         .expect("plant start");
-    // The kill lands while the plant steps.
+    // The kill lands while the killed controller's plant (plant j of controller j)
+    // steps.
     assert!(
-        d.wait_for_steps(10, Duration::from_secs(60)),
+        d.wait_for_steps_of(controllers - 1, 10, Duration::from_secs(60)),
         "the plant never stepped"
     );
     // SAFETY: kill(2) on a controller of the supervisor this test started.

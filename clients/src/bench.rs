@@ -196,25 +196,9 @@ fn round_trip(
             let sent = msg.stamp_ns;
             services::send(&ports.state, msg).ok()?;
             let _ = ports.state_event.notify();
-            let end = Instant::now() + timeout;
-            let poll_until = now_ns() + 30_000;
-            loop {
-                while let Ok(Some(r)) = ports.control.receive() {
-                    if r.client == client && r.seq == seq {
-                        return Some(now_ns() - sent);
-                    }
-                }
-                if Instant::now() > end {
-                    return None;
-                }
-                if spin || now_ns() < poll_until {
-                    std::hint::spin_loop();
-                } else {
-                    let _ = ports
-                        .control_event
-                        .timed_wait(|_| {}, Duration::from_millis(5));
-                }
-            }
+            // Waits as the plant does.
+            ports.await_reply(client, seq, sent + timeout.as_nanos() as u64, spin)?;
+            Some(now_ns() - sent)
         };
         // Ready when it answers.
         let t0 = Instant::now();

@@ -257,18 +257,7 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
         }
         st
     } else {
-        if opts.plants == 0 || (opts.plants > 1 && opts.record.is_some()) {
-            anyhow::bail!(
-                "argument `--plants`: at least 1, and 1 with --record (the recorder follows one plant)"
-            );
-        }
-        if opts.controllers == 0 || opts.controllers > opts.plants {
-            anyhow::bail!(
-                "argument `--controllers`: between 1 and --plants ({}), got {}",
-                opts.plants,
-                opts.controllers
-            );
-        }
+        cbfd_daemon::children::check_counts(opts.plants, opts.controllers, opts.record.is_some())?;
         let mut env = DaemonEnv::connect(
             &sc,
             &opts.config,

@@ -242,15 +242,9 @@ pub fn certify_parts(
                 lo[axis] = at(p);
                 hi[axis] = if p + 1 == p_count { b } else { at(p + 1) };
             }
-            let part = PartSettings {
-                max_boxes: settings.max_boxes / p_count
-                    + usize::from(p < settings.max_boxes % p_count),
-                seed: if p_count == 1 {
-                    settings.seed
-                } else {
-                    crate::simulate::episode_seed(settings.seed, p)
-                },
-            };
+            let (max_boxes, seed) =
+                crate::simulate::piece(settings.max_boxes, settings.seed, p_count, p);
+            let part = PartSettings { max_boxes, seed };
             let mut r = branch_and_bound(model, mlp, &tape, &width, lo, hi, settings, &part)?;
             r.region_lower = region.lower[..n].to_vec();
             r.region_upper = region.upper[..n].to_vec();

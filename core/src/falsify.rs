@@ -14,7 +14,7 @@ use crate::error::{Error, Result};
 use crate::limits::*;
 use crate::model::Model;
 use crate::policy::Policy;
-use crate::simulate::{episode_seed, run_episode, EpisodeEnd, Shard};
+use crate::simulate::{piece, run_episode, EpisodeEnd, Shard};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use rayon::prelude::*;
@@ -404,13 +404,10 @@ pub fn falsify_islands<P: Policy>(
     (0..n)
         .filter(|i| shard.holds(*i))
         .map(|i| {
+            let (budget, seed) = piece(settings.budget, settings.seed, n, i);
             let island = FalsifySettings {
-                budget: settings.budget / n + usize::from(i < settings.budget % n),
-                seed: if n == 1 {
-                    settings.seed
-                } else {
-                    episode_seed(settings.seed, i)
-                },
+                budget,
+                seed,
                 islands: 1,
                 ..settings.clone()
             };

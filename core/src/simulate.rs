@@ -370,6 +370,20 @@ impl Shard {
     }
 }
 
+/// Piece `p` of a search split into `pieces` independent ones (the falsifier's
+/// islands, the certificate's parts): its share of `budget` (the remainder to the
+/// first pieces) and its seed (`seed` itself when there is one piece, so that one
+/// piece is the unsplit search).
+pub fn piece(budget: usize, seed: u64, pieces: usize, p: usize) -> (usize, u64) {
+    let share = budget / pieces + usize::from(p < budget % pieces);
+    let seed = if pieces == 1 {
+        seed
+    } else {
+        episode_seed(seed, p)
+    };
+    (share, seed)
+}
+
 /// The disturbance seed of episode `i` of a run seeded with `seed`.
 pub fn episode_seed(seed: u64, i: usize) -> u64 {
     seed.wrapping_mul(0x9e37_79b9_7f4a_7c15)

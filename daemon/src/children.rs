@@ -89,6 +89,23 @@ pub struct UpSpec {
     pub json: bool,
 }
 
+/// Refuses process counts `up` cannot honour, naming the flag: at least one plant,
+/// between 1 and `plants` controllers, and one plant for a recorder (it follows one
+/// plant's telemetry).
+pub fn check_counts(plants: usize, controllers: usize, recording: bool) -> anyhow::Result<()> {
+    if plants == 0 || (plants > 1 && recording) {
+        anyhow::bail!(
+            "argument `--plants`: at least 1, and 1 with a recorder (it follows one plant), got {plants}"
+        );
+    }
+    if controllers == 0 || controllers > plants {
+        anyhow::bail!(
+            "argument `--controllers`: between 1 and --plants ({plants}), got {controllers}"
+        );
+    }
+    Ok(())
+}
+
 /// A process of this binary, by its spec.
 #[derive(Clone, Debug, PartialEq)]
 pub enum ChildSpec {

@@ -5,7 +5,7 @@
 //! subscriber can stall.
 
 use crate::rt;
-use crate::services::{self, topic, Instance, Pub, Sub};
+use crate::services::{self, topic, ControllerPorts, Instance, Pub, Sub};
 use crate::signals;
 use crate::wire::*;
 use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
@@ -89,10 +89,8 @@ pub struct PlantOptions {
 }
 
 struct Ports {
-    state: Pub<StateMsg>,
-    state_event: iceoryx2::port::notifier::Notifier<services::Svc>,
-    control: Sub<ControlMsg>,
-    control_event: iceoryx2::port::listener::Listener<services::Svc>,
+    /// Its controller's (`up --controllers M`).
+    controller: ControllerPorts,
     telemetry: Pub<TelemetryMsg>,
     episodes: Pub<EpisodeMsg>,
     /// Raised after every episode announcement: a client waiting for an episode's
@@ -191,12 +189,8 @@ fn serve(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
     rt::apply(&opts.realtime, "plant");
     let inst = &opts.instance;
     let node = inst.node("plant")?;
-    let ctl = |base| topic::of_controller(base, opts.controller);
     let ports = Ports {
-        state: services::publisher(inst, &node, &ctl(topic::STATE))?,
-        state_event: services::notifier(inst, &node, &ctl(topic::STATE_EVENT))?,
-        control: services::subscriber(inst, &node, &ctl(topic::CONTROL))?,
-        control_event: services::listener(inst, &node, &ctl(topic::CONTROL_EVENT))?,
+        controller: ControllerPorts::open_for(inst, &node, opts.controller)?,
         telemetry: services::publisher(
             inst,
             &node,
@@ -244,8 +238,8 @@ fn serve(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
         None => None,
     };
     let mut stats = PlantStats {
-        lateness: Histogram::new_with_bounds(1, 60_000_000_000, 3)?,
-        round_trip: Histogram::new_with_bounds(1, 60_000_000_000, 3)?,
+        lateness: histogram(&[]),
+        round_trip: histogram(&[]),
         deadline_misses: 0,
         refused: 0,
         steps: 0,
@@ -374,6 +368,7 @@ fn counts(h: &Histogram<u64>) -> Vec<(u64, u64)> {
         .collect()
 }
 
+/// A histogram of ns up to a minute, with `counts` recorded.
 fn histogram(counts: &[(u64, u64)]) -> Histogram<u64> {
     let mut h = Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds");
     for &(v, c) in counts {
@@ -685,16 +680,22 @@ impl Policy for RemotePolicy<'_> {
         };
         let reply = loop {
             let req = StateMsg::new(plant_client(self.opts.index), info.seq, self.episode, x);
-            if services::send(&self.ports.state, req).is_err() {
+            if services::send(&self.ports.controller.state, req).is_err() {
                 break None;
             }
-            let _ = self.ports.state_event.notify();
+            let _ = self.ports.controller.state_event.notify();
             let wait_until = if self.strict {
                 now_ns() + self.opts.lockstep_timeout.as_nanos() as u64
             } else {
                 deadline_ns
             };
-            match self.await_reply(info.seq, wait_until) {
+            let reply = self.ports.controller.await_reply(
+                plant_client(self.opts.index),
+                info.seq,
+                wait_until,
+                self.opts.spin,
+            );
+            match reply {
                 Some(r) => break Some(r),
                 None if self.strict && now_ns() < give_up_ns && !signals::stop_requested() => {
                     let _ = self.ports.episodes.update_connections();
@@ -739,41 +740,6 @@ impl Policy for RemotePolicy<'_> {
 
     fn expert_label(&self) -> Option<[f64; MAX_INPUTS]> {
         self.info.get().label
-    }
-}
-
-impl RemotePolicy<'_> {
-    /// The reply to `seq`, or `None` once the deadline has passed. Event-driven, it
-    /// polls for a short while first: a reply within that window costs no wake-up.
-    fn await_reply(&self, seq: u64, deadline_ns: u64) -> Option<ControlMsg> {
-        const POLL_FIRST_NS: u64 = 30_000;
-        let poll_until = now_ns() + POLL_FIRST_NS;
-        loop {
-            while let Ok(Some(sample)) = self.ports.control.receive() {
-                let r = *sample;
-                if r.client == plant_client(self.opts.index) && r.seq == seq {
-                    return Some(r);
-                }
-            }
-            let now = now_ns();
-            if now >= deadline_ns || signals::stop_requested() {
-                return None;
-            }
-            if self.opts.spin {
-                std::hint::spin_loop();
-            } else if now < poll_until {
-                // Polling, but giving the core to the controller (or another plant)
-                // when it is runnable here: on two cores, three pollers otherwise
-                // take turns by the scheduler's time slice.
-                std::thread::yield_now();
-            } else {
-                let left = Duration::from_nanos(deadline_ns - now);
-                let _ = self
-                    .ports
-                    .control_event
-                    .timed_wait(|_| {}, left.min(Duration::from_millis(100)));
-            }
-        }
     }
 }
 

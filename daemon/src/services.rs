@@ -319,6 +319,39 @@ impl ControllerPorts {
         Self::open_for(inst, node, 0)
     }
 
+    /// Waits for the reply to `client`'s request `seq` (other replies are skipped)
+    /// until `deadline_ns` (monotonic) or a stop signal. Spinning, or event-driven: it
+    /// polls for [`crate::waiting::POLL_WINDOW`] before it sleeps on the control event,
+    /// so a reply within the window costs no wake-up.
+    pub fn await_reply(
+        &self,
+        client: u64,
+        seq: u64,
+        deadline_ns: u64,
+        spin: bool,
+    ) -> Option<ControlMsg> {
+        let poll_until = now_ns() + crate::waiting::POLL_WINDOW.as_nanos() as u64;
+        loop {
+            while let Ok(Some(sample)) = self.control.receive() {
+                if sample.client == client && sample.seq == seq {
+                    return Some(*sample);
+                }
+            }
+            let now = now_ns();
+            if now >= deadline_ns || crate::signals::stop_requested() {
+                return None;
+            }
+            if spin || now < poll_until {
+                crate::waiting::pause(spin);
+            } else {
+                let left = std::time::Duration::from_nanos(deadline_ns - now);
+                let _ = self
+                    .control_event
+                    .timed_wait(|_| {}, left.min(std::time::Duration::from_millis(100)));
+            }
+        }
+    }
+
     /// Controller `index`'s of `up --controllers M`.
     pub fn open_for(inst: &Instance, node: &Node<Svc>, index: usize) -> anyhow::Result<Self> {
         let of = |base| topic::of_controller(base, index);

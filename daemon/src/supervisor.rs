@@ -64,14 +64,11 @@ fn wait_ready(
         seq += 1;
         crate::services::send(&ports.state, StateMsg::new(PROBE_CLIENT, seq, 0, &x))?;
         let _ = ports.state_event.notify();
-        let until = Instant::now() + Duration::from_millis(50);
-        while Instant::now() < until {
-            while let Ok(Some(r)) = ports.control.receive() {
-                if r.client == PROBE_CLIENT {
-                    return Ok(());
-                }
-            }
-            std::thread::sleep(Duration::from_micros(200));
+        if ports
+            .await_reply(PROBE_CLIENT, seq, now_ns() + 50_000_000, false)
+            .is_some()
+        {
+            return Ok(());
         }
     }
     anyhow::bail!("the controller did not answer within {timeout:?}")

@@ -1,15 +1,30 @@
-//! How a responder (the controller, and the bench's raw [`echo`](crate::echo)) waits
-//! for the next state: spinning, or event-driven. Event-driven, it polls for a short
-//! while after each answer before it sleeps on the state event: a lockstep plant's
-//! next state (or another plant's) usually comes within it and costs no wake-up.
-//! The two responders share this so the bench compares like with like.
+//! How cbfd's processes wait on each other: spinning, or event-driven. Event-driven,
+//! a responder (the controller, and the bench's raw [`echo`](crate::echo)) polls for
+//! [`POLL_WINDOW`] after each answer before it sleeps on the state event, and a client
+//! (the plant, the bench; [`ControllerPorts::await_reply`]) polls as long for its reply
+//! before it sleeps on the control event: in lockstep the other side's next message
+//! usually comes within it and costs no wake-up. Both responders share [`Waiting`] so
+//! the bench compares like with like.
+//!
+//! [`ControllerPorts::await_reply`]: crate::services::ControllerPorts::await_reply
 
 use crate::services::IpcListener;
 use crate::wire::now_ns;
 use std::time::Duration;
 
-/// How long an event-driven responder polls after an answer.
-pub const POLL_AFTER_ANSWER: Duration = Duration::from_micros(30);
+/// How long an event-driven process polls before it sleeps on an event.
+pub const POLL_WINDOW: Duration = Duration::from_micros(30);
+
+/// One poll's pause: a spin hint, or (event-driven) the core handed to whatever is
+/// runnable here first: on two cores, three pollers otherwise take turns by the
+/// scheduler's time slice.
+pub fn pause(spin: bool) {
+    if spin {
+        std::hint::spin_loop();
+    } else {
+        std::thread::yield_now();
+    }
+}
 
 /// The waiting half of a responder's loop: [`Waiting::wait`] before reading the
 /// states, [`Waiting::answered`] after.
@@ -30,7 +45,7 @@ impl Waiting {
     /// every 100 ms to see signals. Drains every pending event. Whether it slept.
     pub fn wait(&self, states: &IpcListener) -> bool {
         let sleep = !self.spin
-            && now_ns().saturating_sub(self.last_answer_ns) > POLL_AFTER_ANSWER.as_nanos() as u64;
+            && now_ns().saturating_sub(self.last_answer_ns) > POLL_WINDOW.as_nanos() as u64;
         if sleep {
             let _ = states.timed_wait(|_| {}, Duration::from_millis(100));
         }
@@ -41,12 +56,8 @@ impl Waiting {
     pub fn answered(&mut self, any: bool) {
         if any {
             self.last_answer_ns = now_ns();
-        } else if self.spin {
-            std::hint::spin_loop();
         } else {
-            // Polling, but a runnable plant gets the core first: on two cores, three
-            // pollers otherwise take turns by the scheduler's time slice.
-            std::thread::yield_now();
+            pause(self.spin);
         }
     }
 }

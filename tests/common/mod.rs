@@ -64,11 +64,16 @@ impl Domain {
     /// Waits until the domain's plant has published `steps` steps of telemetry
     /// (counted from now); false when `timeout` passes first.
     pub fn wait_for_steps(&self, steps: usize, timeout: Duration) -> bool {
+        self.wait_for_steps_of(0, steps, timeout)
+    }
+
+    /// [`Domain::wait_for_steps`] for plant `plant` of `up --plants N`.
+    pub fn wait_for_steps_of(&self, plant: usize, steps: usize, timeout: Duration) -> bool {
         use cbfd_daemon::services::{self, topic};
         let inst = self.instance();
         let node = inst.node("test-watch").unwrap();
         let telemetry: services::Sub<cbfd_daemon::wire::TelemetryMsg> =
-            services::subscriber(&inst, &node, topic::TELEMETRY).unwrap();
+            services::subscriber(&inst, &node, &topic::of_plant(topic::TELEMETRY, plant)).unwrap();
         let end = Instant::now() + timeout;
         let mut seen = 0;
         while Instant::now() < end {
