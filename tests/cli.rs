@@ -56,6 +56,28 @@ fn eval_prints_the_constraint_terms() {
             + b["p_opt"].as_f64().unwrap();
         assert!(robust >= -1e-7, "{b}");
     }
+    // The window of safe controls: every row holds at its ends and the QP's u lies in
+    // it (the paper's water vehicle has no input bound, so the rows alone bound it).
+    assert_eq!(v["admits_control"], true);
+    let window: Vec<Option<f64>> = v["safe_controls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_f64())
+        .collect();
+    let (lo, hi) = (
+        window[0].unwrap_or(f64::NEG_INFINITY),
+        window[1].unwrap_or(f64::INFINITY),
+    );
+    assert!(lo <= u && u <= hi, "{window:?} {u}");
+    for end in [lo, hi].into_iter().filter(|e| e.is_finite()) {
+        for b in v["barriers"].as_array().unwrap() {
+            let row = b["lg_lf_h"][0].as_f64().unwrap() * end
+                + b["psi_x"].as_f64().unwrap()
+                + b["p_opt"].as_f64().unwrap();
+            assert!(row >= -1e-7, "{b} at {end}");
+        }
+    }
 }
 
 #[test]
@@ -323,6 +345,21 @@ fn eval_without_json_prints_a_table_of_the_same_terms() {
         );
     }
     assert!(table.contains(v["status"].as_str().unwrap()));
+    assert!(table.contains("safe controls ["), "{table}");
+    // Where no control meets every row (heading at obstacle 3's centre from close by),
+    // the table says so.
+    let (code, table, err) = cbfd(&[
+        "eval",
+        "--config",
+        "config/water_vehicle.toml",
+        "--state",
+        "7.8,4.75,3.141592653589793",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        table.contains("relaxed") && table.contains("no control in U meets every robust row"),
+        "{table}"
+    );
 }
 
 /// Same numbers on any machine: the falsifier's and the evaluation's JSON do not

@@ -159,8 +159,11 @@ pub fn summary(config: &Path, r: &CertifyReport) -> String {
     ];
     for (kind, witnesses) in kinds {
         for w in witnesses {
+            let safe = w.safe_controls.map_or(String::new(), |(lo, hi)| {
+                format!(" (safe controls {})", crate::eval::window(lo, hi))
+            });
             s += &format!(
-                "\n{kind}: {} violated by {:.3e} at the network's control {:?}: {}\n",
+                "\n{kind}: {} violated by {:.3e} at the network's control {:?}{safe}: {}\n",
                 w.barrier,
                 w.row_value,
                 w.control,

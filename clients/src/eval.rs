@@ -3,6 +3,7 @@
 use anyhow::Context;
 use cbfd_core::limits::*;
 use cbfd_core::policy::{ExpertPolicy, Policy, PolicyKind};
+use cbfd_core::qp::{admits_control, safe_window};
 use cbfd_core::Model;
 use serde_json::{json, Value};
 use std::sync::Arc;
@@ -32,6 +33,8 @@ pub fn eval(scenario: &Arc<Model>, x: &[f64], w: Option<&[f64]>) -> anyhow::Resu
     let mut expert = ExpertPolicy::new(scenario.clone(), PolicyKind::Qp)?;
     let mut u = [0.0; MAX_INPUTS];
     let control = expert.control(x, &mut u[..m]);
+    let rows = scenario.rows(x, true);
+    let admits = admits_control(&rows, sys.u_box.as_ref(), m);
     let mut barriers: Vec<Value> = Vec::new();
     scenario.for_each_row(x, |i, row| {
         let b = &scenario.barriers[i];
@@ -54,6 +57,10 @@ pub fn eval(scenario: &Arc<Model>, x: &[f64], w: Option<&[f64]>) -> anyhow::Resu
         "u_ref": &u_ref[..m],
         "status": control.status.as_str(),
         "u_qp": &u[..m],
+        "admits_control": admits,
+        // One input: the interval of controls in U that meet every robust row (an
+        // infinite side is null); null when there is none.
+        "safe_controls": (m == 1).then(|| safe_window(&rows, sys.u_box.as_ref())).flatten(),
         "barriers": barriers,
     }))
 }
@@ -74,6 +81,18 @@ pub fn table(v: &Value) -> String {
         nums(&v["u_qp"]),
         v["status"].as_str().unwrap_or("?"),
     );
+    out += &match (&v["safe_controls"], v["admits_control"].as_bool()) {
+        // JSON writes an infinite side as null.
+        (Value::Array(w), _) => format!(
+            "safe controls {}\n\n",
+            window(
+                w[0].as_f64().unwrap_or(f64::NEG_INFINITY),
+                w[1].as_f64().unwrap_or(f64::INFINITY)
+            )
+        ),
+        (_, Some(false)) => "no control in U meets every robust row\n\n".to_string(),
+        _ => String::new(),
+    };
     let rows: Vec<Vec<String>> = v["barriers"]
         .as_array()
         .map(|bs| {
@@ -109,6 +128,11 @@ pub fn table(v: &Value) -> String {
         &rows,
     );
     out
+}
+
+/// A window of safe controls for people: `[lo, hi] (width w)`.
+pub(crate) fn window(lo: f64, hi: f64) -> String {
+    format!("[{lo:.6}, {hi:.6}] (width {:.6})", hi - lo)
 }
 
 fn num(v: &Value) -> String {

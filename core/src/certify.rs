@@ -30,7 +30,7 @@ use crate::interval::Interval;
 use crate::limits::*;
 use crate::model::Model;
 use crate::nn::Mlp;
-use crate::qp::admits_control;
+use crate::qp::{admits_control, safe_window};
 use crate::simulate::Shard;
 use crate::system::BoxSet;
 use rand::rngs::Xoshiro256PlusPlus;
@@ -68,6 +68,11 @@ pub struct Witness {
     /// `a . pi(x) - b` of the violated row (negative).
     pub row_value: f64,
     pub control: Vec<f64>,
+    /// One input: the controls in `U` that meet every robust row there
+    /// ([`safe_window`]; `None`: none does, or several inputs). How narrow it is, and
+    /// how far the network's control lies from it, says why the network fails there.
+    #[serde(default)]
+    pub safe_controls: Option<(f64, f64)>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -429,6 +434,9 @@ fn branch_and_bound(
                     barrier: model.barriers[i].name.clone(),
                     row_value,
                     control,
+                    safe_controls: (m == 1)
+                        .then(|| safe_window(&rows, model.system.u_box.as_ref()))
+                        .flatten(),
                 };
                 if admits_control(&rows, model.system.u_box.as_ref(), m) {
                     witness = Some(found);

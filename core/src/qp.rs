@@ -48,26 +48,14 @@ impl QpStatus {
 }
 
 /// Closed-form solution for one input: the rows are bounds on `u`, so the QP is a
-/// clamp of `u_ref` to their intersection with `U`. Allocation-free.
+/// clamp of `u_ref` to their intersection with `U` ([`safe_window`]). Allocation-free.
 pub fn solve_exact(u_ref: f64, rows: &RowSet, u_box: Option<&BoxSet>) -> (f64, QpStatus) {
+    if let Some((lo, hi)) = safe_window(rows, u_box) {
+        return (u_ref.clamp(lo, hi), QpStatus::Solved);
+    }
     let (box_lo, box_hi) = u_box.map_or((f64::NEG_INFINITY, f64::INFINITY), |b| {
         (b.lower[0], b.upper[0])
     });
-    let (mut lo, mut hi) = (box_lo, box_hi);
-    let mut feasible = true;
-    for c in rows.rows() {
-        let a = c.a[0];
-        if a > ZERO_GAIN {
-            lo = lo.max(c.b / a);
-        } else if a < -ZERO_GAIN {
-            hi = hi.min(c.b / a);
-        } else if c.b > 0.0 {
-            feasible = false;
-        }
-    }
-    if feasible && lo <= hi {
-        return (u_ref.clamp(lo, hi), QpStatus::Solved);
-    }
     let u = relaxed_1d(u_ref, rows).clamp(box_lo, box_hi);
     if u.is_finite() {
         (u, QpStatus::Relaxed)
@@ -76,11 +64,31 @@ pub fn solve_exact(u_ref: f64, rows: &RowSet, u_box: Option<&BoxSet>) -> (f64, Q
     }
 }
 
+/// The controls of one input that meet every row and lie in `U`: the interval
+/// `[lo, hi]` (a side may be infinite), or `None` when no control does. Each row
+/// `a u >= b` bounds `u` from one side, by `b / a`.
+pub fn safe_window(rows: &RowSet, u_box: Option<&BoxSet>) -> Option<(f64, f64)> {
+    let (mut lo, mut hi) = u_box.map_or((f64::NEG_INFINITY, f64::INFINITY), |b| {
+        (b.lower[0], b.upper[0])
+    });
+    for c in rows.rows() {
+        let a = c.a[0];
+        if a > ZERO_GAIN {
+            lo = lo.max(c.b / a);
+        } else if a < -ZERO_GAIN {
+            hi = hi.min(c.b / a);
+        } else if c.b > 0.0 {
+            return None;
+        }
+    }
+    (lo <= hi).then_some((lo, hi))
+}
+
 /// Whether some `u` in `U` meets every row: the expert's problem is then solved, not
 /// relaxed. Where it is not, no controller meets the robust CBF condition.
 pub fn admits_control(rows: &RowSet, u_box: Option<&BoxSet>, m: usize) -> bool {
     if m == 1 {
-        return solve_exact(0.0, rows, u_box).1 == QpStatus::Solved;
+        return safe_window(rows, u_box).is_some();
     }
     let mut u = [0.0; MAX_INPUTS];
     solve_exact_inputs(&[0.0; MAX_INPUTS][..m], rows, u_box, &mut u[..m]).is_some()

@@ -226,6 +226,12 @@ fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
         mlp.forward(&w.state, &mut u);
         let c = sc.rows(&w.state, true).rows()[0];
         assert!(c.a[0] * u[0] - c.b < 0.0, "{w:?}");
+        // The witness's window of safe controls: the row holds at its finite end, and
+        // the network's control lies outside it.
+        let (lo, hi) = w.safe_controls.expect("one input, a control meets the row");
+        assert!(u[0] < lo || u[0] > hi, "{w:?}");
+        let end = if lo.is_finite() { lo } else { hi };
+        assert!(c.a[0] * end - c.b >= -1e-9 * (1.0 + c.b.abs()), "{w:?}");
     }
     // Every verified box holds: no state drawn in one violates the row.
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(9);

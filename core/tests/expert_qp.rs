@@ -2,7 +2,7 @@
 
 use cbfd_core::disturbance::Disturbance;
 use cbfd_core::prelude::*;
-use cbfd_core::qp::{solve_exact, ClarabelQp};
+use cbfd_core::qp::{safe_window, solve_exact, ClarabelQp};
 use cbfd_core::simulate::{run_episode, simulate, EpisodeEnd, Summary};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -74,6 +74,28 @@ fn exact_equals_clarabel_where_both_are_feasible() {
             let sq = clarabel.solve(&u_ref, &rows, sc.system.u_box.as_ref(), &mut uc);
             assert_ne!(sq, QpStatus::Infeasible, "Clarabel failed at {x:?}");
             assert_eq!(se, sq, "{name}: statuses differ at {x:?}");
+            // The window of safe controls is empty exactly where the QP is relaxed; its
+            // finite ends meet every row, and a step beyond either end does not.
+            let window = safe_window(&rows, sc.system.u_box.as_ref());
+            assert_eq!(window.is_some(), se == QpStatus::Solved, "{x:?}");
+            if let Some((lo, hi)) = window {
+                assert!(lo <= ue && ue <= hi, "{ue} outside [{lo}, {hi}] at {x:?}");
+                for (end, beyond) in [(lo, -1.0), (hi, 1.0)] {
+                    if end.is_finite() {
+                        assert!(rows.violation(&[end]) <= 1e-9, "{end} at {x:?}");
+                        let out = end + beyond * 1e-6 * (1.0 + end.abs());
+                        let outside_u = sc
+                            .system
+                            .u_box
+                            .as_ref()
+                            .is_some_and(|b| out < b.lower[0] || out > b.upper[0]);
+                        assert!(
+                            rows.violation(&[out]) > 0.0 || outside_u,
+                            "{out} at {x:?}"
+                        );
+                    }
+                }
+            }
             if se == QpStatus::Solved {
                 assert!(
                     (ue - uc[0]).abs() <= 1e-6,
