@@ -99,7 +99,7 @@ pub fn write(
     certificate(
         &out.join("certify.png"),
         &format!(
-            "certificate: verified {:.1}%, falsified {:.1}%, infeasible {:.1}%, undecided {:.1}%",
+            "certificate: verified {:.2}%, falsified {:.2}%, infeasible {:.2}%, undecided {:.2}%",
             100.0 * report.verified,
             100.0 * report.falsified,
             100.0 * report.infeasible,

@@ -383,3 +383,46 @@ fn the_lookup_proves_only_states_of_verified_boxes() {
     // Outside the region, or NaN: never proven.
     assert!(!cert.verified(&[10.0, 0.0]) && !cert.verified(&[f64::NAN, 0.0]));
 }
+
+/// The turn-limited water vehicle (`config/water_vehicle_turn_limited.toml`) keeps the
+/// paper's robust safe set: `alpha_2` and `U` do not enter `h` or `psi_1`.
+#[test]
+fn the_turn_limited_water_vehicle_has_the_papers_robust_safe_set() {
+    let (paper, limited) = (
+        model("water_vehicle.toml"),
+        model("water_vehicle_turn_limited.toml"),
+    );
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(4);
+    for _ in 0..10_000 {
+        let x: Vec<f64> = vec![
+            rng.random_range(0.0..10.0),
+            rng.random_range(0.0..12.0),
+            rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+        ];
+        assert_eq!(
+            paper.safe_set_margin(&x).to_bits(),
+            limited.safe_set_margin(&x).to_bits(),
+            "{x:?}"
+        );
+    }
+}
+
+/// The obstruction of docs/certify.md: on the line `x1 = 8, x2 = 5.95` of `X0`, heading
+/// almost at obstacle 3's centre, the states a little to the right of it need a hard
+/// right turn and those a little to the left a hard left turn, with states between
+/// where no control in `U` meets obstacle 3's row. A continuous controller cannot jump
+/// between the two, so next to such a band it misses one side.
+#[test]
+fn next_to_heading_at_an_obstacle_the_safe_turn_changes_sign() {
+    use cbfd_core::qp::safe_window;
+    let sc = model("water_vehicle_turn_limited.toml");
+    let window = |theta: f64| {
+        let x = [8.0, 5.95, theta];
+        assert!(sc.safe_set_margin(&x) > 0.0, "{x:?} outside the safe set");
+        safe_window(&sc.rows(&x, true), sc.system.u_box.as_ref())
+    };
+    let (_, right_hi) = window(-2.30).expect("a control meets the rows");
+    let (left_lo, _) = window(-2.22).expect("a control meets the rows");
+    assert!(right_hi < -3.0 && left_lo > 2.5, "{right_hi} {left_lo}");
+    assert!(window(-2.27).is_none());
+}

@@ -89,10 +89,7 @@ fn exact_equals_clarabel_where_both_are_feasible() {
                             .u_box
                             .as_ref()
                             .is_some_and(|b| out < b.lower[0] || out > b.upper[0]);
-                        assert!(
-                            rows.violation(&[out]) > 0.0 || outside_u,
-                            "{out} at {x:?}"
-                        );
+                        assert!(rows.violation(&[out]) > 0.0 || outside_u, "{out} at {x:?}");
                     }
                 }
             }
