@@ -44,7 +44,7 @@ fn policies(c: &mut Criterion) {
                 continue;
             }
             let weights = mlp.clone().filter(|_| kind.needs_weights());
-            let mut p = build_policy(kind, sc.clone(), weights, 1.0, 0.0).expect("policy");
+            let mut p = build_policy(kind, sc.clone(), weights, None, 1.0, 0.0).expect("policy");
             let (mut i, m) = (0, sc.system.m());
             group.bench_function(BenchmarkId::from_parameter(kind), |b| {
                 b.iter(|| {
@@ -101,7 +101,8 @@ fn water_vehicle_by_hand(x: &[f64]) -> f64 {
 fn exact_against_by_hand(c: &mut Criterion) {
     let sc = scenario("water_vehicle");
     let states = sc.sample_initial_states(256, 5);
-    let mut exact = build_policy(PolicyKind::Exact, sc.clone(), None, 1.0, 0.0).expect("exact");
+    let mut exact =
+        build_policy(PolicyKind::Exact, sc.clone(), None, None, 1.0, 0.0).expect("exact");
     // Where the rows admit no `u` the expert solves the relaxed problem, which the
     // reference does not: both are timed where the rows admit one.
     let states: Vec<Vec<f64>> = states
@@ -159,7 +160,7 @@ fn certified_shield(c: &mut Criterion) {
         ..Default::default()
     };
     let report = certify(&sc, &mlp, &sc.initial, &settings).expect("certify");
-    let cert = Arc::new(Certificate::new(&report, 22));
+    let cert = Arc::new(Certificate::new(&report, &sc, &mlp, 22));
     let states = sc.sample_initial_states(256, 5);
     let proven = states.iter().filter(|x| cert.verified(x)).count();
     eprintln!(

@@ -49,6 +49,9 @@ enum Command {
         policy: PolicyKind,
         #[arg(long)]
         weights: Option<String>,
+        /// The network's certificate, for --policy certified.
+        #[arg(long)]
+        certificate: Option<String>,
         #[command(flatten)]
         run: PlantRun,
         /// Busy-poll in both processes (lowest latency, one core each).
@@ -133,6 +136,10 @@ enum Command {
         policy: PolicyKind,
         #[arg(long)]
         weights: Option<String>,
+        /// The network's certificate (`cbfd certify --out DIR` writes
+        /// DIR/certificate.safetensors), for --policy certified.
+        #[arg(long)]
+        certificate: Option<String>,
         /// DAgger's beta, for --policy mix.
         #[arg(long, default_value_t = 1.0)]
         beta: f64,
@@ -192,6 +199,9 @@ enum Command {
         config: PathBuf,
         #[arg(long)]
         weights: Option<PathBuf>,
+        /// The network's certificate, for the `certified` policy.
+        #[arg(long)]
+        certificate: Option<PathBuf>,
         /// Comma-separated policies.
         #[arg(long, default_value = "qp,exact,nn,shielded", value_delimiter = ',')]
         policies: Vec<PolicyKind>,
@@ -593,6 +603,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             common,
             policy,
             weights,
+            certificate,
             run,
             spin,
             rt,
@@ -617,6 +628,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 policy,
                 sc.model.clone(),
                 weights.as_deref(),
+                certificate.as_deref(),
                 1.0,
                 sc.run.dagger.label_margin,
             )?;
@@ -633,6 +645,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         index: 0,
                         policy,
                         weights,
+                        certificate,
                         spin,
                         realtime: realtime.clone(),
                     },
@@ -769,6 +782,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             common,
             policy,
             weights,
+            certificate,
             beta,
             spin,
             state_limit,
@@ -779,7 +793,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cbfd_daemon::rt::apply(&rt.options(), "controller");
             let (model, margin) = (sc.model.clone(), sc.run.dagger.label_margin);
             let factory = move |kind, weights: Option<&str>, beta| {
-                cbfd_daemon::policies::build(kind, model.clone(), weights, beta, margin)
+                let certificate = certificate.as_deref();
+                cbfd_daemon::policies::build(
+                    kind,
+                    model.clone(),
+                    weights,
+                    certificate,
+                    beta,
+                    margin,
+                )
             };
             cbfd_daemon::controller::run(
                 cbfd_daemon::controller::ControllerOptions {
@@ -845,6 +867,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench {
             config,
             weights,
+            certificate,
             policies,
             samples,
             no_round_trip,
@@ -854,6 +877,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let (report, text) = cbfd_clients::bench::run(&cbfd_clients::bench::BenchOptions {
                 config,
                 weights,
+                certificate,
                 policies,
                 samples,
                 round_trip: !no_round_trip,
@@ -1116,8 +1140,33 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         );
                     }
                     let sc = load(&config)?;
-                    let v = cbfd_clients::certify::write(&config, &sc, &report, &out, None)?;
-                    print_certify(&config, &report, &v, &out, json)?;
+                    // The lookup file needs the network: the shards' weights file, if it
+                    // is still the one they certified.
+                    let mlp = match (&run.weights_path, &run.weights_digest) {
+                        (Some(path), Some(digest))
+                            if cbfd_clients::shard::digest_file(Path::new(path))
+                                .ok()
+                                .as_ref()
+                                == Some(digest) =>
+                        {
+                            Some(cbfd_clients::weights::load(Path::new(path), &sc.model)?)
+                        }
+                        _ => {
+                            eprintln!(
+                                "no certificate.safetensors: the shards' weights file is gone or changed"
+                            );
+                            None
+                        }
+                    };
+                    let v = cbfd_clients::certify::write(
+                        &config,
+                        &sc,
+                        mlp.as_deref(),
+                        &report,
+                        &out,
+                        None,
+                    )?;
+                    print_certify(&config, &report, &v, &out, mlp.is_some(), json)?;
                 }
             }
         }
@@ -1160,7 +1209,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 &out,
                 record.as_deref(),
             )?;
-            print_certify(&config, &report, &v, &out, json)?;
+            print_certify(&config, &report, &v, &out, true, json)?;
         }
         Command::Falsify {
             config,
@@ -1239,13 +1288,19 @@ fn print_certify(
     report: &cbfd_core::certify::CertifyReport,
     v: &serde_json::Value,
     out: &Path,
+    wrote_lookup: bool,
     json: bool,
 ) -> anyhow::Result<()> {
     if json {
         println!("{}", serde_json::to_string_pretty(v)?);
     } else {
         print!("{}", cbfd_clients::certify::summary(config, report));
-        println!("\nwrote {}/certify.{{json,md,png}}", out.display());
+        let lookup = if wrote_lookup {
+            " and certificate.safetensors"
+        } else {
+            ""
+        };
+        println!("\nwrote {}/certify.{{json,md,png}}{lookup}", out.display());
     }
     Ok(())
 }
@@ -1305,8 +1360,9 @@ mod tests {
         };
         let controller = ControllerSpec {
             index: 2,
-            policy: PolicyKind::Shielded,
+            policy: PolicyKind::Certified,
             weights: Some("runs/x/best.safetensors".into()),
+            certificate: Some("runs/x/certificate.safetensors".into()),
             spin: true,
             realtime: rt.clone(),
         };
@@ -1315,6 +1371,7 @@ mod tests {
                 common: c,
                 policy,
                 weights,
+                certificate,
                 spin,
                 rt: r,
                 controller_index,
@@ -1325,6 +1382,7 @@ mod tests {
                     index: controller_index,
                     policy,
                     weights,
+                    certificate,
                     spin,
                     realtime: r.options(),
                 };
@@ -1414,6 +1472,7 @@ mod tests {
                 common: c,
                 policy,
                 weights,
+                certificate,
                 run,
                 spin,
                 rt,
@@ -1425,8 +1484,12 @@ mod tests {
             } => {
                 assert_eq!(c.spec(), common());
                 assert_eq!(
-                    (policy, weights),
-                    (up.controller.policy, up.controller.weights.clone())
+                    (policy, weights, certificate),
+                    (
+                        up.controller.policy,
+                        up.controller.weights.clone(),
+                        up.controller.certificate.clone()
+                    )
                 );
                 assert_eq!(run.spec(), up.run);
                 assert!(spin && rt && json && record_no_footer);

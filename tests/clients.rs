@@ -214,6 +214,89 @@ fn bench_json_has_every_field() {
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }
 
+/// `cbfd certify --out` writes the lookup of its verified boxes, and `certified` runs
+/// on it in process and in real controller processes (the bench's round trips); a
+/// controller without it, or with a corrupt one, refuses to start and names it.
+#[test]
+fn certified_runs_on_the_certificate_that_certify_writes() {
+    let d = Domain::new("cert");
+    let dir = d.temp_dir();
+    let cfg = small_config(&dir);
+    let out = dir.join("run");
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "dagger",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--inproc",
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    let weights = out.join("best.safetensors");
+    let cert_dir = dir.join("cert");
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "certify",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
+        "--max-boxes",
+        "2000",
+        "--out",
+        cert_dir.to_str().unwrap(),
+    ]))
+    .finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let lookup = cert_dir.join("certificate.safetensors");
+    let bytes = std::fs::read(&lookup).unwrap();
+    let cert = cbfd_core::certify::Certificate::from_safetensors(&bytes).unwrap();
+    let model = cbfd_core::Scenario::from_file(&cfg).unwrap().model;
+    let mlp = cbfd_core::nn::Mlp::from_safetensors(&std::fs::read(&weights).unwrap()).unwrap();
+    cert.check_against(&model, &mlp).unwrap();
+    let (code, stdout, err) = Proc::spawn(d.command(&[
+        "bench",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
+        "--certificate",
+        lookup.to_str().unwrap(),
+        "--policies",
+        "shielded,certified",
+        "--samples",
+        "60",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&stdout).unwrap();
+    for key in ["certified/spin", "certified/event", "shielded/spin"] {
+        assert_eq!(v["round_trip_ns"][key]["n"], 60, "{key}: {v}");
+    }
+    assert_eq!(v["compute_ns"]["certified"]["n"], 60, "{v}");
+    // Refused at start, with the certificate named: none, and a truncated one.
+    let truncated = dir.join("truncated.safetensors");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    for extra in [vec![], vec!["--certificate", truncated.to_str().unwrap()]] {
+        let mut args = vec![
+            "controller",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--policy",
+            "certified",
+            "--weights",
+            weights.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        let (code, _, err) = Proc::spawn(d.command(&args)).finish(Duration::from_secs(30));
+        assert_ne!(code, Some(0));
+        assert!(err.contains("certificate"), "{err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
 #[test]
 fn a_running_controller_refuses_bad_weights_and_keeps_its_policy() {
     use cbfd_core::policy::PolicyKind;

@@ -13,6 +13,7 @@ use crate::files::write_atomic;
 use crate::plots::LatencySeries;
 use crate::table::markdown;
 use anyhow::Context;
+use cbfd_core::certify::Certificate;
 use cbfd_core::disturbance::Disturbance;
 use cbfd_core::disturbance::DisturbanceSpec;
 use cbfd_core::nn::{build_policy, Mlp};
@@ -32,6 +33,8 @@ use std::time::{Duration, Instant};
 pub struct BenchOptions {
     pub config: PathBuf,
     pub weights: Option<PathBuf>,
+    /// The network's certificate, for `certified`.
+    pub certificate: Option<PathBuf>,
     pub policies: Vec<PolicyKind>,
     pub samples: usize,
     pub round_trip: bool,
@@ -106,12 +109,14 @@ pub fn compute(
     sc: &Scenario,
     policy: PolicyKind,
     mlp: Option<&Arc<Mlp>>,
+    certificate: Option<&Arc<Certificate>>,
     states: &[Vec<f64>],
     passes: usize,
 ) -> anyhow::Result<(Histogram<u64>, Vec<u64>)> {
     let m = sc.model.system.m();
     let margin = sc.run.dagger.label_margin;
-    let mut p = build_policy(policy, sc.model.clone(), mlp.cloned(), 1.0, margin)?;
+    let (mlp, certificate) = (mlp.cloned(), certificate.cloned());
+    let mut p = build_policy(policy, sc.model.clone(), mlp, certificate, 1.0, margin)?;
     let mut u = [0.0; cbfd_core::limits::MAX_INPUTS];
     // Warm-up: caches, branch predictors, lazy allocations.
     for x in states.iter().take(200) {
@@ -156,6 +161,7 @@ fn round_trip(
     config: &Path,
     responder: Responder,
     weights: Option<&Path>,
+    certificate: Option<&Path>,
     spin: bool,
     states: &[Vec<f64>],
 ) -> anyhow::Result<(Histogram<u64>, Vec<u64>)> {
@@ -176,6 +182,9 @@ fn round_trip(
                 index: 0,
                 policy,
                 weights: weights.map(|w| w.display().to_string()),
+                certificate: certificate
+                    .filter(|_| policy == PolicyKind::Certified)
+                    .map(|c| c.display().to_string()),
                 spin,
                 realtime: Default::default(),
             },
@@ -232,6 +241,27 @@ fn round_trip(
 pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
     let sc = Scenario::from_file(&opts.config)?;
     let mlp = crate::weights::load_opt(opts.weights.as_deref(), &sc.model)?;
+    let certificate = opts
+        .certificate
+        .as_deref()
+        .map(|path| -> anyhow::Result<Arc<Certificate>> {
+            let bytes = std::fs::read(path)
+                .with_context(|| format!("argument `--certificate`: `{}`", path.display()))?;
+            let c = Certificate::from_safetensors(&bytes)
+                .with_context(|| format!("argument `--certificate`: `{}`", path.display()))?;
+            Ok(Arc::new(c))
+        })
+        .transpose()?;
+    // A policy that cannot run here is skipped, and says why.
+    let skip = |p: PolicyKind| {
+        if p.needs_weights() && mlp.is_none() {
+            Some("no --weights")
+        } else if p == PolicyKind::Certified && certificate.is_none() {
+            Some("no --certificate")
+        } else {
+            None
+        }
+    };
     let states = bench_states(&sc, opts.samples.max(10), 42)?;
     let passes = 1;
     let overhead = timer_overhead();
@@ -242,11 +272,11 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
     let mut cdf = Vec::new();
     let mut p50 = std::collections::HashMap::new();
     for &p in &opts.policies {
-        if p.needs_weights() && mlp.is_none() {
-            eprintln!("[bench] {p}: skipped (no --weights)");
+        if let Some(why) = skip(p) {
+            eprintln!("[bench] {p}: skipped ({why})");
             continue;
         }
-        let (h, raw) = compute(&sc, p, mlp.as_ref(), &states, passes)?;
+        let (h, raw) = compute(&sc, p, mlp.as_ref(), certificate.as_ref(), &states, passes)?;
         p50.insert(p, h.value_at_quantile(0.5));
         rows.push(row(&format!("{p} (compute)"), &h));
         compute_json.insert(p.to_string(), percentiles(&h));
@@ -265,7 +295,7 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
         let responders = std::iter::once(("raw", Responder::Raw)).chain(
             opts.policies
                 .iter()
-                .filter(|p| !(p.needs_weights() && mlp.is_none()))
+                .filter(|p| skip(**p).is_none())
                 .map(|p| (p.as_str(), Responder::Controller(*p))),
         );
         for (name, responder) in responders {
@@ -275,6 +305,7 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
                     &opts.config,
                     responder,
                     opts.weights.as_deref(),
+                    opts.certificate.as_deref(),
                     spin,
                     &rt_states,
                 )?;

@@ -5,7 +5,9 @@ use crate::files::write_atomic;
 use crate::plots::certificate;
 use crate::record::{Recorder, Sink};
 use crate::shard::{Partial, RunId};
-use cbfd_core::certify::{certify, certify_parts, scenario_region, CertifyReport, CertifySettings};
+use cbfd_core::certify::{
+    certify, certify_parts, scenario_region, Certificate, CertifyReport, CertifySettings,
+};
 use cbfd_core::nn::Mlp;
 use cbfd_core::simulate::Shard;
 use cbfd_core::system::BoxSet;
@@ -25,7 +27,7 @@ pub fn run(
 ) -> anyhow::Result<(CertifyReport, serde_json::Value)> {
     let region = region.unwrap_or_else(|| scenario_region(sc));
     let report = certify(&sc.model, mlp, &region, settings)?;
-    let v = write(config, sc, &report, out, record)?;
+    let v = write(config, sc, Some(mlp), &report, out, record)?;
     Ok((report, v))
 }
 
@@ -68,11 +70,16 @@ pub fn run_shard(
     .write(dir)
 }
 
-/// Writes `certify.{json,md,png}` of `report` into `out` (and the Rerun layer to
-/// `record`); returns the JSON.
+/// Cells of the lookup in `certificate.safetensors`: `2^24`, 2 MiB of bits.
+pub const CERTIFICATE_BITS: u32 = 24;
+
+/// Writes `certify.{json,md,png}` of `report` into `out`, with `mlp` (the network it
+/// certifies) the lookup of its verified boxes, `certificate.safetensors`, that the
+/// `certified` policy reads (and the Rerun layer to `record`); returns the JSON.
 pub fn write(
     config: &Path,
     sc: &Scenario,
+    mlp: Option<&Mlp>,
     report: &CertifyReport,
     out: &Path,
     record: Option<&Path>,
@@ -96,6 +103,13 @@ pub fn write(
         serde_json::to_string_pretty(&v)?.as_bytes(),
     )?;
     write_atomic(&out.join("certify.md"), summary(config, report).as_bytes())?;
+    if let Some(mlp) = mlp {
+        let lookup = Certificate::new(report, &sc.model, mlp, CERTIFICATE_BITS);
+        write_atomic(
+            &out.join("certificate.safetensors"),
+            &lookup.to_safetensors()?,
+        )?;
+    }
     certificate(
         &out.join("certify.png"),
         &format!(

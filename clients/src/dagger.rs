@@ -444,6 +444,7 @@ impl DaemonEnv {
                         index: 0,
                         policy: PolicyKind::Mix,
                         weights: None,
+                        certificate: None,
                         spin: false,
                         realtime: RtOptions::default(),
                     },

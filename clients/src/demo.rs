@@ -49,7 +49,7 @@ fn tracks(
     x0s: &[Vec<f64>],
 ) -> anyhow::Result<Vec<Track>> {
     let sc = &scenario.model;
-    let mut p = build_policy(policy, sc.clone(), mlp.cloned(), 1.0, 0.0)?;
+    let mut p = build_policy(policy, sc.clone(), mlp.cloned(), None, 1.0, 0.0)?;
     let mut out = Vec::new();
     for (i, x0) in x0s.iter().enumerate() {
         let d = Disturbance::new(spec, &sc.system.w_box, episode_seed(99, i))?;
@@ -141,6 +141,7 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
     let (_, bench_text) = bench::run(&bench::BenchOptions {
         config: config.clone(),
         weights: Some(best_path.clone()),
+        certificate: None,
         policies: vec![
             PolicyKind::Qp,
             PolicyKind::Exact,

@@ -22,7 +22,7 @@ pub fn run(
     Ok(falsify(
         model,
         sc.run.horizon,
-        || build_policy(policy, model.clone(), weights.cloned(), 1.0, margin),
+        || build_policy(policy, model.clone(), weights.cloned(), None, 1.0, margin),
         settings,
     )?)
 }
@@ -45,7 +45,7 @@ pub fn run_shard(
     let islands = falsify_islands(
         model,
         sc.run.horizon,
-        || build_policy(policy, model.clone(), weights.cloned(), 1.0, margin),
+        || build_policy(policy, model.clone(), weights.cloned(), None, 1.0, margin),
         settings,
         shard,
     )?;

@@ -54,7 +54,7 @@ pub fn run_shard(
     Ok(simulate_shard(
         model,
         scenario.run.horizon,
-        || build_policy(policy, model.clone(), weights.cloned(), 1.0, margin),
+        || build_policy(policy, model.clone(), weights.cloned(), None, 1.0, margin),
         disturbance,
         episodes,
         seed,
@@ -78,7 +78,7 @@ pub fn serial(
     let model = &scenario.model;
     let sys = &model.system;
     let margin = scenario.run.dagger.label_margin;
-    let mut p = build_policy(policy, model.clone(), weights.cloned(), 1.0, margin)?;
+    let mut p = build_policy(policy, model.clone(), weights.cloned(), None, 1.0, margin)?;
     for (i, x0) in model
         .sample_initial_states(episodes, seed)
         .iter()

@@ -496,16 +496,28 @@ fn branch_and_bound(
 /// verified box (so a set bit is a proof; a cell that only partly overlaps one is not
 /// set). The grid is as fine as the smallest verified box on each axis, at most
 /// `2^max_bits` cells in all (coarser otherwise: fewer cells set, never a wrong one).
-#[derive(Clone, Debug)]
+///
+/// It is bound to the model whose rows it proves and to the network it proves them
+/// for ([`Certificate::check_against`]): a certificate of other weights would let the
+/// shield skip the check where nothing was proven.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Certificate {
     lower: Vec<f64>,
     cell: Vec<f64>,
     cells: Vec<usize>,
     bits: Vec<u64>,
+    model_hash: u64,
+    network_digest: u64,
 }
 
+/// The format tag in a certificate file's safetensors metadata.
+const CERTIFICATE_FORMAT: &str = "cbfd-certificate-v1";
+/// Most cells a certificate file may hold (`2^32`: 512 MiB of bits).
+const MAX_CERTIFICATE_BITS: u32 = 32;
+
 impl Certificate {
-    pub fn new(report: &CertifyReport, max_bits: u32) -> Certificate {
+    /// The lookup of `report`, a certificate of `mlp` against `model`'s rows.
+    pub fn new(report: &CertifyReport, model: &Model, mlp: &Mlp, max_bits: u32) -> Certificate {
         let n = report.region_lower.len();
         let width: Vec<f64> = (0..n)
             .map(|i| (report.region_upper[i] - report.region_lower[i]).max(1e-12))
@@ -535,6 +547,8 @@ impl Certificate {
             cell,
             cells,
             bits: vec![0; total.div_ceil(64)],
+            model_hash: model.hash,
+            network_digest: mlp.digest(),
         };
         for l in verified {
             // The cells wholly inside the box (rounded inward).
@@ -579,6 +593,166 @@ impl Certificate {
             .zip(&self.cells)
             .rev()
             .fold(0, |acc, (i, n)| acc * n + i)
+    }
+
+    /// Refuses a certificate of another model or another network.
+    pub fn check_against(&self, model: &Model, mlp: &Mlp) -> Result<()> {
+        if self.model_hash != model.hash {
+            return Err(Error::argument(
+                "certificate",
+                format!(
+                    "proven for another scenario ({:016x}), not this `{}` ({:016x})",
+                    self.model_hash, model.name, model.hash
+                ),
+            ));
+        }
+        if self.network_digest != mlp.digest() {
+            return Err(Error::argument(
+                "certificate",
+                format!(
+                    "proven for another network ({:016x}), not these weights ({:016x})",
+                    self.network_digest,
+                    mlp.digest()
+                ),
+            ));
+        }
+        if self.lower.len() != model.system.n() {
+            return Err(Error::argument(
+                "certificate",
+                "its grid does not have the system's dimension",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The certificate as safetensors bytes: the grid's `lower` corner, `cell` sizes,
+    /// `cells` per axis and `bits`, with the model hash and network digest it is bound
+    /// to in the metadata.
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        use safetensors::tensor::{Dtype, TensorView};
+        let n = self.lower.len();
+        let f64s = |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let cells: Vec<u8> = self
+            .cells
+            .iter()
+            .flat_map(|c| (*c as u64).to_le_bytes())
+            .collect();
+        let bits: Vec<u8> = self.bits.iter().flat_map(|w| w.to_le_bytes()).collect();
+        let named = [
+            ("lower", Dtype::F64, vec![n], f64s(&self.lower)),
+            ("cell", Dtype::F64, vec![n], f64s(&self.cell)),
+            ("cells", Dtype::U64, vec![n], cells),
+            ("bits", Dtype::U64, vec![self.bits.len()], bits),
+        ];
+        let views: Vec<(String, TensorView)> = named
+            .iter()
+            .map(|(name, dtype, shape, bytes)| {
+                TensorView::new(*dtype, shape.clone(), bytes)
+                    .map(|v| (name.to_string(), v))
+                    .map_err(|e| Error::argument("certificate", e.to_string()))
+            })
+            .collect::<Result<_>>()?;
+        let meta = std::collections::HashMap::from([
+            ("format".to_string(), CERTIFICATE_FORMAT.to_string()),
+            (
+                "scenario_hash".to_string(),
+                format!("{:016x}", self.model_hash),
+            ),
+            (
+                "network_digest".to_string(),
+                format!("{:016x}", self.network_digest),
+            ),
+        ]);
+        safetensors::serialize(views, Some(meta))
+            .map_err(|e| Error::argument("certificate", e.to_string()))
+    }
+
+    /// Parses and validates bytes written by [`Certificate::to_safetensors`].
+    pub fn from_safetensors(bytes: &[u8]) -> Result<Certificate> {
+        use safetensors::{Dtype, SafeTensors};
+        let bad = |m: String| Error::argument("certificate", m);
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| bad(format!("corrupt or truncated ({e})")))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        let get = |k: &str| {
+            meta.get(k)
+                .cloned()
+                .ok_or_else(|| bad(format!("metadata `{k}` missing")))
+        };
+        if get("format")? != CERTIFICATE_FORMAT {
+            return Err(bad(format!(
+                "format `{}` is not {CERTIFICATE_FORMAT}",
+                get("format")?
+            )));
+        }
+        let hex = |k: &str| -> Result<u64> {
+            u64::from_str_radix(&get(k)?, 16).map_err(|_| bad(format!("bad `{k}`")))
+        };
+        let words = |name: &str, dtype: Dtype| -> Result<Vec<[u8; 8]>> {
+            let t = st
+                .tensor(name)
+                .map_err(|_| bad(format!("tensor `{name}` missing")))?;
+            if t.dtype() != dtype || t.shape().len() != 1 {
+                return Err(bad(format!("tensor `{name}` is not a vector of {dtype:?}")));
+            }
+            Ok(t.data()
+                .chunks_exact(8)
+                .map(|c| c.try_into().expect("chunks of 8"))
+                .collect())
+        };
+        let lower: Vec<f64> = words("lower", Dtype::F64)?
+            .into_iter()
+            .map(f64::from_le_bytes)
+            .collect();
+        let cell: Vec<f64> = words("cell", Dtype::F64)?
+            .into_iter()
+            .map(f64::from_le_bytes)
+            .collect();
+        let cells: Vec<u64> = words("cells", Dtype::U64)?
+            .into_iter()
+            .map(u64::from_le_bytes)
+            .collect();
+        let bits: Vec<u64> = words("bits", Dtype::U64)?
+            .into_iter()
+            .map(u64::from_le_bytes)
+            .collect();
+        let n = lower.len();
+        if n == 0 || n > MAX_STATES || cell.len() != n || cells.len() != n {
+            return Err(bad(format!(
+                "grid of {n} lower, {} cell and {} cells entries",
+                cell.len(),
+                cells.len()
+            )));
+        }
+        if lower.iter().any(|v| !v.is_finite()) || cell.iter().any(|c| !(c.is_finite() && *c > 0.0))
+        {
+            return Err(bad(
+                "grid corner or cell size not finite and positive".into()
+            ));
+        }
+        // Each axis a power of two, and at most 2^MAX_CERTIFICATE_BITS cells in all.
+        if cells.iter().any(|c| !c.is_power_of_two())
+            || cells.iter().map(|c| c.trailing_zeros()).sum::<u32>() > MAX_CERTIFICATE_BITS
+        {
+            return Err(bad(format!("cells per axis {cells:?}")));
+        }
+        let total: u64 = cells.iter().product();
+        if bits.len() as u64 != total.div_ceil(64) {
+            return Err(bad(format!(
+                "{} words of bits for {total} cells",
+                bits.len()
+            )));
+        }
+        Ok(Certificate {
+            lower,
+            cell,
+            cells: cells.into_iter().map(|c| c as usize).collect(),
+            bits,
+            model_hash: hex("scenario_hash")?,
+            network_digest: hex("network_digest")?,
+        })
     }
 
     /// Whether `x` lies in a cell proven by the certificate. No allocation.

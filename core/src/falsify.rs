@@ -588,7 +588,7 @@ mod tests {
     }
 
     fn expert(kind: PolicyKind, model: &Arc<Model>) -> Result<Box<dyn Policy>> {
-        build_policy(kind, model.clone(), None, 1.0, 0.0)
+        build_policy(kind, model.clone(), None, None, 1.0, 0.0)
     }
 
     #[test]

@@ -362,6 +362,41 @@ impl Mlp {
         Ok(())
     }
 
+    /// FNV-1a of everything the deployed kernel's answer depends on (features,
+    /// activation, parameters, normalization, saturation), and nothing else: what a
+    /// [`crate::certify::Certificate`] is bound to.
+    pub fn digest(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |bytes: &[u8]| {
+            for b in bytes {
+                h ^= *b as u64;
+                h = h.wrapping_mul(0x0100_0000_01b3);
+            }
+        };
+        eat(self.features.name().as_bytes());
+        eat(self.activation.name().as_bytes());
+        let none: &[f32] = &[];
+        let bounds = [&self.u_lower, &self.u_upper].map(|b| b.as_deref().unwrap_or(none));
+        let slices = self
+            .layers
+            .iter()
+            .flat_map(|l| [&l.w[..], &l.b[..]])
+            .chain([
+                &self.in_mean[..],
+                &self.in_std[..],
+                &self.out_mean[..],
+                &self.out_std[..],
+            ])
+            .chain(bounds);
+        for v in slices {
+            eat(&(v.len() as u64).to_le_bytes());
+            for x in v {
+                eat(&x.to_bits().to_le_bytes());
+            }
+        }
+        h
+    }
+
     /// The safetensors bytes, metadata included.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         use safetensors::tensor::{Dtype, TensorView};
@@ -932,6 +967,7 @@ pub fn build_policy(
     kind: PolicyKind,
     model: Arc<Model>,
     mlp: Option<Arc<Mlp>>,
+    certificate: Option<Arc<crate::certify::Certificate>>,
     beta: f64,
     label_margin: f64,
 ) -> Result<Box<dyn Policy>> {
@@ -949,6 +985,17 @@ pub fn build_policy(
     Ok(match kind {
         PolicyKind::Nn => Box::new(NnPolicy { mlp: need(mlp)? }),
         PolicyKind::Shielded => Box::new(ShieldedPolicy::new(need(mlp)?, model)),
+        PolicyKind::Certified => {
+            let mlp = need(mlp)?;
+            let certificate = certificate.ok_or_else(|| {
+                Error::argument(
+                    "certificate",
+                    "policy `certified` needs the network's certificate: none given",
+                )
+            })?;
+            certificate.check_against(&model, &mlp)?;
+            Box::new(ShieldedPolicy::new(mlp, model).with_certificate(certificate))
+        }
         PolicyKind::Mix => Box::new(MixPolicy::new(
             Arc::new(model.with_label_margin(label_margin)),
             mlp,

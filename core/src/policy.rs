@@ -23,17 +23,21 @@ pub enum PolicyKind {
     Nn,
     /// The network, projected onto the robust rows when it violates one.
     Shielded,
+    /// The shield that trusts the network where its certificate proves it (no rows
+    /// built there), and checks it everywhere else.
+    Certified,
     /// DAgger's mixture `beta pi* + (1 - beta) pi^`, labelled by the teacher.
     Mix,
 }
 
 impl PolicyKind {
-    pub const ALL: [PolicyKind; 6] = [
+    pub const ALL: [PolicyKind; 7] = [
         PolicyKind::Qp,
         PolicyKind::Exact,
         PolicyKind::NominalQp,
         PolicyKind::Nn,
         PolicyKind::Shielded,
+        PolicyKind::Certified,
         PolicyKind::Mix,
     ];
 
@@ -44,13 +48,17 @@ impl PolicyKind {
             PolicyKind::NominalQp => "nominal-qp",
             PolicyKind::Nn => "nn",
             PolicyKind::Shielded => "shielded",
+            PolicyKind::Certified => "certified",
             PolicyKind::Mix => "mix",
         }
     }
 
     /// Whether the policy runs a trained network (and so needs weights).
     pub fn needs_weights(&self) -> bool {
-        matches!(self, PolicyKind::Nn | PolicyKind::Shielded)
+        matches!(
+            self,
+            PolicyKind::Nn | PolicyKind::Shielded | PolicyKind::Certified
+        )
     }
 }
 
@@ -63,7 +71,7 @@ impl FromStr for PolicyKind {
             .ok_or_else(|| {
                 Error::argument(
                     "policy",
-                    format!("unknown policy `{s}` (qp, exact, nominal-qp, nn, shielded, mix)"),
+                    format!("unknown policy `{s}` (qp, exact, nominal-qp, nn, shielded, certified, mix)"),
                 )
             })
     }

@@ -352,7 +352,7 @@ fn the_lookup_proves_only_states_of_verified_boxes() {
     use cbfd_core::policy::Policy;
     use std::sync::Arc;
     let (sc, mlp, report) = planted();
-    let cert = Arc::new(Certificate::new(&report, 20));
+    let cert = Arc::new(Certificate::new(&report, &sc, &mlp, 20));
     assert!(cert.proven_share() > 0.1, "{}", cert.proven_share());
     let model = Arc::new(sc.clone());
     let mlp = Arc::new(mlp);
@@ -425,4 +425,48 @@ fn next_to_heading_at_an_obstacle_the_safe_turn_changes_sign() {
     let (left_lo, _) = window(-2.22).expect("a control meets the rows");
     assert!(right_hi < -3.0 && left_lo > 2.5, "{right_hi} {left_lo}");
     assert!(window(-2.27).is_none());
+}
+
+/// The lookup as a file: it reads back equal, it is refused for another network or
+/// another model (the shield would otherwise skip the check where nothing was
+/// proven), and corrupt or truncated bytes are refused with the certificate named,
+/// never a panic.
+#[test]
+fn a_certificate_file_reads_back_and_is_refused_for_other_weights() {
+    use cbfd_core::certify::Certificate;
+    let (sc, mlp, report) = planted();
+    let cert = Certificate::new(&report, &sc, &mlp, 20);
+    let bytes = cert.to_safetensors().unwrap();
+    let back = Certificate::from_safetensors(&bytes).unwrap();
+    assert_eq!(back, cert);
+    back.check_against(&sc, &mlp).unwrap();
+    // One weight changed by one ulp is another network.
+    let mut other = mlp.clone();
+    other.layers[0].w[0] = f32::from_bits(other.layers[0].w[0].to_bits() + 1);
+    let err = back.check_against(&sc, &other).unwrap_err().to_string();
+    assert!(
+        err.contains("certificate") && err.contains("another network"),
+        "{err}"
+    );
+    // The same network against another model's rows.
+    let mut moved = sc.clone();
+    moved.hash ^= 1;
+    let err = back.check_against(&moved, &mlp).unwrap_err().to_string();
+    assert!(err.contains("another scenario"), "{err}");
+    for cut in [0, 8, bytes.len() / 2, bytes.len() - 1] {
+        let err = Certificate::from_safetensors(&bytes[..cut])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("certificate"), "{err}");
+    }
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
+    for _ in 0..2000 {
+        let mut flipped = bytes.clone();
+        let i = rng.random_range(0..flipped.len());
+        flipped[i] ^= 1 << rng.random_range(0..8);
+        // Either refused, or a well-formed grid (a flip in the bits or a hash).
+        if let Ok(c) = Certificate::from_safetensors(&flipped) {
+            c.verified(&[1.0, 0.0]);
+        }
+    }
 }

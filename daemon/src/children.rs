@@ -27,6 +27,8 @@ pub struct ControllerSpec {
     pub index: usize,
     pub policy: PolicyKind,
     pub weights: Option<String>,
+    /// The network's certificate, for `certified`.
+    pub certificate: Option<String>,
     pub spin: bool,
     pub realtime: RtOptions,
 }
@@ -171,6 +173,9 @@ impl ControllerSpec {
         push(v, "--policy", self.policy.as_str());
         if let Some(w) = &self.weights {
             push(v, "--weights", w);
+        }
+        if let Some(c) = &self.certificate {
+            push(v, "--certificate", c);
         }
     }
 }

@@ -102,7 +102,8 @@ impl ReplyError {
     }
 }
 
-/// A [`PolicyKind`] on the wire (1..=6); 0 and unknown codes are none.
+/// A [`PolicyKind`] on the wire (1..=6 and 8; 7 is [`FALLBACK_CODE`]); 0 and unknown
+/// codes are none.
 pub fn policy_code(kind: PolicyKind) -> u32 {
     match kind {
         PolicyKind::Qp => 1,
@@ -111,6 +112,7 @@ pub fn policy_code(kind: PolicyKind) -> u32 {
         PolicyKind::Nn => 4,
         PolicyKind::Shielded => 5,
         PolicyKind::Mix => 6,
+        PolicyKind::Certified => 8,
     }
 }
 

@@ -183,6 +183,7 @@ fn weights_round_trip_and_bad_files_are_refused() {
         PolicyKind::Nn,
         di.model.clone(),
         Some(Arc::new(mlp)),
+        None,
         1.0,
         0.0
     )
@@ -199,6 +200,7 @@ fn shielded_never_violates_a_robust_row() {
         PolicyKind::Shielded,
         sc.clone(),
         Some(mlp.clone()),
+        None,
         1.0,
         0.0,
     )
@@ -391,7 +393,7 @@ fn configured_features_train_round_trip_and_are_checked() {
 fn the_row_loss_pulls_the_network_inside_the_rows() {
     let sc = scenario("double_integrator.toml");
     let model = &sc.model;
-    let mut expert = build_policy(PolicyKind::Exact, model.clone(), None, 1.0, 0.0).unwrap();
+    let mut expert = build_policy(PolicyKind::Exact, model.clone(), None, None, 1.0, 0.0).unwrap();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(4);
     let mut d = Dataset::new(2, 1);
     let mut states = Vec::new();
