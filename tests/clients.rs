@@ -275,6 +275,8 @@ fn certified_runs_on_the_certificate_that_certify_writes() {
         assert_eq!(v["round_trip_ns"][key]["n"], 60, "{key}: {v}");
     }
     assert_eq!(v["compute_ns"]["certified"]["n"], 60, "{v}");
+    let share = v["certificate_proven_share"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&share), "{v}");
     // Refused at start, with the certificate named: none, and a truncated one.
     let truncated = dir.join("truncated.safetensors");
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();

@@ -341,7 +341,12 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
         }
     };
     let nn_macs = mlp.as_ref().map(|m| m.macs());
+    // Where `certified` passes the network through: the bench's states it proves.
+    let proven_share = certificate.as_ref().map(|c| {
+        states.iter().filter(|x| c.verified(x)).count() as f64 / states.len().max(1) as f64
+    });
     let report = json!({
+        "certificate_proven_share": proven_share,
         "machine": machine(),
         "states": states.len(),
         "timer_overhead_ns": overhead,
@@ -365,6 +370,12 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
         fmt_ratio(&report["ratios_p50"]["nn_over_exact"]),
         fmt_ratio(&report["ratios_p50"]["qp_over_exact"]),
     );
+    if let Some(share) = proven_share {
+        text += &format!(
+            "the certificate proves {:.1}% of the bench's states\n",
+            100.0 * share
+        );
+    }
     if !over_raw.is_empty() {
         let parts: Vec<String> = over_raw
             .iter()

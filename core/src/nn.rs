@@ -990,7 +990,8 @@ pub fn build_policy(
             let certificate = certificate.ok_or_else(|| {
                 Error::argument(
                     "certificate",
-                    "policy `certified` needs the network's certificate: none given",
+                    "policy `certified` needs the network's certificate: none given \
+                     (`--certificate`, which `controller`, `up` and `bench` take)",
                 )
             })?;
             certificate.check_against(&model, &mlp)?;
