@@ -31,6 +31,22 @@ fn small_config(dir: &std::path::Path) -> PathBuf {
     p
 }
 
+/// `cbfd dagger --out OUT --inproc`; its reports.
+fn dagger_inproc(d: &Domain, cfg: &std::path::Path, out: &std::path::Path) -> Value {
+    let (code, stdout, err) = Proc::spawn(d.command(&[
+        "dagger",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--inproc",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    serde_json::from_str(&stdout).unwrap()
+}
+
 /// `cbfd dagger --resume OUT --inproc`; its reports.
 fn resume_inproc(d: &Domain, cfg: &std::path::Path, out: &std::path::Path) -> Value {
     let (code, stdout, err) = Proc::spawn(d.command(&[
@@ -83,18 +99,7 @@ fn dagger_through_the_daemon_writes_every_artifact_and_resumes() {
     // In process, the same algorithm gives the same table, number for number: the
     // daemon's rollouts are the same function of their seeds (only wall times differ).
     let inproc = dir.join("inproc");
-    let (code, stdout, err) = Proc::spawn(d.command(&[
-        "dagger",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        inproc.to_str().unwrap(),
-        "--inproc",
-        "--json",
-    ]))
-    .finish(Duration::from_secs(300));
-    assert_eq!(code, Some(0), "{err}");
-    let local: Value = serde_json::from_str(&stdout).unwrap();
+    let local = dagger_inproc(&d, &cfg, &inproc);
     let without_wall = |v: &Value| -> Vec<Value> {
         v.as_array()
             .unwrap()
@@ -223,16 +228,7 @@ fn certified_runs_on_the_certificate_that_certify_writes() {
     let dir = d.temp_dir();
     let cfg = small_config(&dir);
     let out = dir.join("run");
-    let (code, _, err) = Proc::spawn(d.command(&[
-        "dagger",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--inproc",
-    ]))
-    .finish(Duration::from_secs(300));
-    assert_eq!(code, Some(0), "{err}");
+    dagger_inproc(&d, &cfg, &out);
     let weights = out.join("best.safetensors");
     let cert_dir = dir.join("cert");
     let (code, _, err) = Proc::spawn(d.command(&[
@@ -310,17 +306,7 @@ fn a_running_controller_refuses_bad_weights_and_keeps_its_policy() {
     // A real network: one DAgger iteration in process.
     let cfg = small_config(&dir);
     let out = dir.join("run");
-    let (code, _, err) = Proc::spawn(d.command(&[
-        "dagger",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--inproc",
-        "--json",
-    ]))
-    .finish(Duration::from_secs(300));
-    assert_eq!(code, Some(0), "{err}");
+    dagger_inproc(&d, &cfg, &out);
     let good = out.join("best.safetensors");
     let truncated = dir.join("truncated.safetensors");
     let bytes = std::fs::read(&good).unwrap();

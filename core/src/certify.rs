@@ -669,26 +669,14 @@ impl Certificate {
 
     /// Parses and validates bytes written by [`Certificate::to_safetensors`].
     pub fn from_safetensors(bytes: &[u8]) -> Result<Certificate> {
-        use safetensors::{Dtype, SafeTensors};
+        use safetensors::Dtype;
         let bad = |m: String| Error::argument("certificate", m);
-        let (_, header) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
-        let st = SafeTensors::deserialize(bytes)
-            .map_err(|e| bad(format!("corrupt or truncated ({e})")))?;
-        let meta = header.metadata().clone().unwrap_or_default();
-        let get = |k: &str| {
-            meta.get(k)
-                .cloned()
-                .ok_or_else(|| bad(format!("metadata `{k}` missing")))
-        };
-        if get("format")? != CERTIFICATE_FORMAT {
-            return Err(bad(format!(
-                "format `{}` is not {CERTIFICATE_FORMAT}",
-                get("format")?
-            )));
-        }
+        let (st, meta) = crate::nn::open_tagged(bytes, "certificate", CERTIFICATE_FORMAT)?;
         let hex = |k: &str| -> Result<u64> {
-            u64::from_str_radix(&get(k)?, 16).map_err(|_| bad(format!("bad `{k}`")))
+            let v = meta
+                .get(k)
+                .ok_or_else(|| bad(format!("metadata `{k}` missing")))?;
+            u64::from_str_radix(v, 16).map_err(|_| bad(format!("bad `{k}`")))
         };
         let words = |name: &str, dtype: Dtype| -> Result<Vec<[u8; 8]>> {
             let t = st
@@ -702,22 +690,20 @@ impl Certificate {
                 .map(|c| c.try_into().expect("chunks of 8"))
                 .collect())
         };
-        let lower: Vec<f64> = words("lower", Dtype::F64)?
-            .into_iter()
-            .map(f64::from_le_bytes)
-            .collect();
-        let cell: Vec<f64> = words("cell", Dtype::F64)?
-            .into_iter()
-            .map(f64::from_le_bytes)
-            .collect();
-        let cells: Vec<u64> = words("cells", Dtype::U64)?
-            .into_iter()
-            .map(u64::from_le_bytes)
-            .collect();
-        let bits: Vec<u64> = words("bits", Dtype::U64)?
-            .into_iter()
-            .map(u64::from_le_bytes)
-            .collect();
+        let floats = |name: &str| -> Result<Vec<f64>> {
+            Ok(words(name, Dtype::F64)?
+                .into_iter()
+                .map(f64::from_le_bytes)
+                .collect())
+        };
+        let integers = |name: &str| -> Result<Vec<u64>> {
+            Ok(words(name, Dtype::U64)?
+                .into_iter()
+                .map(u64::from_le_bytes)
+                .collect())
+        };
+        let (lower, cell) = (floats("lower")?, floats("cell")?);
+        let (cells, bits) = (integers("cells")?, integers("bits")?);
         let n = lower.len();
         if n == 0 || n > MAX_STATES || cell.len() != n || cells.len() != n {
             return Err(bad(format!(

@@ -464,21 +464,13 @@ impl Mlp {
 
     /// Parses and validates safetensors bytes written by [`Mlp::to_safetensors`].
     pub fn from_safetensors(bytes: &[u8]) -> Result<Mlp> {
-        use safetensors::SafeTensors;
         let bad = |m: String| Error::argument("weights", m);
-        let (_, header) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
-        let st = SafeTensors::deserialize(bytes)
-            .map_err(|e| bad(format!("corrupt or truncated ({e})")))?;
-        let meta = header.metadata().clone().unwrap_or_default();
+        let (st, meta) = open_tagged(bytes, "weights", FORMAT)?;
         let get = |k: &str| {
             meta.get(k)
                 .cloned()
                 .ok_or_else(|| bad(format!("metadata `{k}` missing")))
         };
-        if get("format")? != FORMAT {
-            return Err(bad(format!("format `{}` is not {FORMAT}", get("format")?)));
-        }
         let features = {
             let s = get("features")?;
             FeatureMap::parse(&s).ok_or_else(|| bad(format!("unknown feature map `{s}`")))?
@@ -822,6 +814,27 @@ impl Mlp {
                 .collect();
         }
         c.lo
+    }
+}
+
+/// Opens safetensors bytes of one of cbfd's own formats (`what` names the file in
+/// every error): the tensors and the metadata, its `format` tag checked.
+pub(crate) fn open_tagged<'a>(
+    bytes: &'a [u8],
+    what: &'static str,
+    format: &str,
+) -> Result<(safetensors::SafeTensors<'a>, HashMap<String, String>)> {
+    use safetensors::SafeTensors;
+    let bad = |m: String| Error::argument(what, m);
+    let (_, header) = SafeTensors::read_metadata(bytes)
+        .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+    let st =
+        SafeTensors::deserialize(bytes).map_err(|e| bad(format!("corrupt or truncated ({e})")))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    match meta.get("format") {
+        Some(f) if f == format => Ok((st, meta)),
+        Some(f) => Err(bad(format!("format `{f}` is not {format}"))),
+        None => Err(bad("metadata `format` missing".into())),
     }
 }
 
