@@ -71,8 +71,24 @@ pub struct Witness {
     /// One input: the controls in `U` that meet every robust row there
     /// ([`safe_window`]; `None`: none does, or several inputs). How narrow it is, and
     /// how far the network's control lies from it, says why the network fails there.
-    #[serde(default)]
+    #[serde(default, with = "window_json")]
     pub safe_controls: Option<(f64, f64)>,
+}
+
+/// A window's infinite side is `null` in JSON (which has no infinity), and reads back
+/// as infinite: a shard's witnesses survive `cbfd merge`.
+mod window_json {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(w: &Option<(f64, f64)>, s: S) -> Result<S::Ok, S::Error> {
+        w.map(|(lo, hi)| [lo.is_finite().then_some(lo), hi.is_finite().then_some(hi)])
+            .serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<(f64, f64)>, D::Error> {
+        let w: Option<[Option<f64>; 2]> = Option::deserialize(d)?;
+        Ok(w.map(|[lo, hi]| (lo.unwrap_or(f64::NEG_INFINITY), hi.unwrap_or(f64::INFINITY))))
+    }
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
