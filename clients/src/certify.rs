@@ -167,6 +167,15 @@ pub fn summary(config: &Path, r: &CertifyReport) -> String {
         "\n(shares of the robust safe volume of the region {:?} .. {:?})\n",
         r.region_lower, r.region_upper
     );
+    if let Some(gap) = r.falsified_gap {
+        s += &format!(
+            "\nfalsified apart from the states where no control meets every row: {:.2}% \
+             (in boxes that neither hold nor touch one); the farthest falsified box lies \
+             {:.2}% of the region's side from one\n",
+            100.0 * r.falsified_apart,
+            100.0 * gap
+        );
+    }
     let kinds = [
         ("witness", &r.witnesses),
         ("no control meets every row", &r.infeasible_witnesses),

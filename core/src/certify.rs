@@ -57,6 +57,10 @@ pub struct Leaf {
     pub bound: f64,
     /// The estimated share of the box in the robust safe set.
     pub safe_share: f64,
+    /// A state drawn in the box has no control in `U` that meets every robust row
+    /// (looked for in infeasible and falsified boxes).
+    #[serde(default)]
+    pub no_control_seen: bool,
 }
 
 /// A state where the network violates a robust row (in `infeasible_witnesses`: a state
@@ -100,6 +104,14 @@ pub struct CertifyReport {
     pub falsified: f64,
     pub infeasible: f64,
     pub undecided: f64,
+    /// The share of falsified boxes that neither hold nor touch a state where no
+    /// control in `U` meets every row: the failures that the obstruction next to
+    /// those states (docs/certify.md) does not explain.
+    pub falsified_apart: f64,
+    /// How far the farthest falsified box lies from a box with a state where no
+    /// control meets every row: the largest gap along a side, as a share of the
+    /// region's side (1 when there is no such state; `None`: nothing falsified).
+    pub falsified_gap: Option<f64>,
     /// The smallest lower bound among verified boxes (`None`: none verified).
     pub worst_certified_bound: Option<f64>,
     pub boxes: usize,
@@ -317,19 +329,39 @@ impl CertifyReport {
                 * l.safe_share
         };
         let total: f64 = leaves.iter().map(volume).sum();
-        let share = |v: Verdict| -> f64 {
+        let share_of = |pick: &dyn Fn(&Leaf) -> bool| -> f64 {
             if total <= 0.0 {
                 return 0.0;
             }
-            leaves
-                .iter()
-                .filter(|l| l.verdict == v)
-                .map(volume)
-                .sum::<f64>()
-                / total
+            leaves.iter().filter(|l| pick(l)).map(volume).sum::<f64>() / total
                 // An empty sum is -0.0.
                 + 0.0
         };
+        let share = |v: Verdict| share_of(&|l: &Leaf| l.verdict == v);
+        // Closed boxes: sharing a face or a corner is touching.
+        let touches = |a: &Leaf, b: &Leaf| {
+            (0..n).all(|i| a.lower[i] <= b.upper[i] && b.lower[i] <= a.upper[i])
+        };
+        let no_control: Vec<&Leaf> = leaves.iter().filter(|l| l.no_control_seen).collect();
+        let falsified_apart = share_of(&|l: &Leaf| {
+            l.verdict == Verdict::Falsified && !no_control.iter().any(|b| touches(l, b))
+        });
+        // 0 where boxes touch (or overlap), the widest gap between them otherwise.
+        let gap = |a: &Leaf, b: &Leaf| {
+            (0..n)
+                .map(|i| {
+                    (b.lower[i] - a.upper[i])
+                        .max(a.lower[i] - b.upper[i])
+                        .max(0.0)
+                        / width[i]
+                })
+                .fold(0.0, f64::max)
+        };
+        let falsified_gap = leaves
+            .iter()
+            .filter(|l| l.verdict == Verdict::Falsified)
+            .map(|l| no_control.iter().map(|b| gap(l, b)).fold(1.0, f64::min))
+            .reduce(f64::max);
         let worst = |pick: fn(&CertifyPart) -> &Vec<Witness>| {
             let mut w: Vec<Witness> = order.iter().flat_map(|(_, r)| pick(r).clone()).collect();
             w.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
@@ -342,6 +374,8 @@ impl CertifyReport {
             falsified: share(Verdict::Falsified),
             infeasible: share(Verdict::Infeasible),
             undecided: share(Verdict::Undecided),
+            falsified_apart,
+            falsified_gap,
             worst_certified_bound: leaves
                 .iter()
                 .filter(|l| l.verdict == Verdict::Verified)
@@ -413,8 +447,15 @@ fn branch_and_bound(
                         a.min(b)
                     }
                 });
-        // States drawn in the box: the safe share, and a witness if there is one.
+        // A witness decides a small box; a large one is split further, so that the
+        // falsified volume is where the witnesses are, not the box they were found in.
+        let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
+        let budget_left = boxes + queue.len() + 2 <= part.max_boxes;
+        let deciding = small || !budget_left;
+        // States drawn in the box: the safe share, a witness if there is one, and (in
+        // a box a witness decides) whether a state has no control that meets the rows.
         let mut safe = 0usize;
+        let mut no_control_seen = false;
         let mut witness = None;
         let mut infeasible = None;
         for k in 0..settings.samples_per_box {
@@ -433,7 +474,7 @@ fn branch_and_bound(
                 continue;
             }
             safe += 1;
-            if bound >= 0.0 || witness.is_some() {
+            if bound >= 0.0 || (witness.is_some() && (no_control_seen || !deciding)) {
                 continue;
             }
             let mut control = vec![0.0; m];
@@ -445,6 +486,11 @@ fn branch_and_bound(
                 (value < -1e-9 * (1.0 + c.b.abs())).then_some((i, value))
             });
             if let Some((i, row_value)) = violated {
+                let feasible = admits_control(&rows, model.system.u_box.as_ref(), m);
+                no_control_seen |= !feasible;
+                if feasible && witness.is_some() {
+                    continue;
+                }
                 let found = Witness {
                     state: s,
                     barrier: model.barriers[i].name.clone(),
@@ -454,7 +500,7 @@ fn branch_and_bound(
                         .then(|| safe_window(&rows, model.system.u_box.as_ref()))
                         .flatten(),
                 };
-                if admits_control(&rows, model.system.u_box.as_ref(), m) {
+                if feasible {
                     witness = Some(found);
                 } else if infeasible.is_none() {
                     infeasible = Some(found);
@@ -462,16 +508,12 @@ fn branch_and_bound(
             }
         }
         let safe_share = safe as f64 / settings.samples_per_box.max(1) as f64;
-        // A witness decides a small box; a large one is split further, so that the
-        // falsified volume is where the witnesses are, not the box they were found in.
-        let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
-        let budget_left = boxes + queue.len() + 2 <= part.max_boxes;
         let verdict = if bound >= 0.0 {
             Verdict::Verified
-        } else if let Some(w) = witness.take().filter(|_| small || !budget_left) {
+        } else if let Some(w) = witness.take().filter(|_| deciding) {
             witnesses.push(w);
             Verdict::Falsified
-        } else if let Some(w) = infeasible.take().filter(|_| small || !budget_left) {
+        } else if let Some(w) = infeasible.take().filter(|_| deciding) {
             infeasible_witnesses.push(w);
             Verdict::Infeasible
         } else if budget_left {
@@ -493,6 +535,7 @@ fn branch_and_bound(
             verdict,
             bound,
             safe_share,
+            no_control_seen,
         });
     }
     Ok(CertifyPart {

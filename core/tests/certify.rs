@@ -217,6 +217,10 @@ fn planted() -> (Model, Mlp, cbfd_core::certify::CertifyReport) {
 fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
     let (sc, mlp, r) = planted();
     assert!(r.falsified > 0.0 && !r.witnesses.is_empty(), "{r:?}");
+    // With `U` unbounded a control meets the one row everywhere: every falsified box
+    // is apart from states without one.
+    assert_eq!(r.infeasible, 0.0);
+    assert_eq!(r.falsified_apart, r.falsified);
     for w in &r.witnesses {
         assert!(
             w.state[0] < 1.8,
@@ -294,6 +298,14 @@ fn where_no_control_meets_the_rows_the_box_is_infeasible_not_falsified() {
     }
     let worst = certify(&sc, &constant(-0.125), &region, &settings).unwrap();
     assert!(worst.falsified > 0.0, "{worst:?}");
+    // The falsified states (where `0.125` meets the row) border the infeasible ones:
+    // the boxes along the border touch them, those further off do not.
+    assert!(
+        0.0 < worst.falsified_apart && worst.falsified_apart < worst.falsified,
+        "{} of {}",
+        worst.falsified_apart,
+        worst.falsified
+    );
     for w in &worst.witnesses {
         let c = sc.rows(&w.state, true).rows()[0];
         assert!(
@@ -469,4 +481,67 @@ fn a_certificate_file_reads_back_and_is_refused_for_other_weights() {
             c.verified(&[1.0, 0.0]);
         }
     }
+}
+
+/// `falsified_apart` by hand, over two parts of `[0, 6]` cut at 3: of the falsified
+/// boxes `[0, 1]` touches the infeasible `[1, 2]`, `[3, 4]` has a state without a
+/// control itself, and only `[5, 6]` is apart (a sixth of the safe volume). Touching
+/// is across parts too: `[2, 3]`, falsified in the second variant, touches `[1, 2]`.
+#[test]
+fn falsified_apart_counts_the_boxes_that_touch_no_state_without_a_control() {
+    use cbfd_core::certify::{CertifyPart, CertifyReport, Leaf};
+    let leaf = |lo: f64, verdict: Verdict, no_control_seen: bool| Leaf {
+        lower: vec![lo],
+        upper: vec![lo + 1.0],
+        verdict,
+        bound: -1.0,
+        safe_share: 1.0,
+        no_control_seen,
+    };
+    let part = |leaves: Vec<Leaf>| CertifyPart {
+        region_lower: vec![0.0],
+        region_upper: vec![6.0],
+        boxes: leaves.len(),
+        dropped_outside_safe_set: 0,
+        seconds: 0.0,
+        leaves,
+        witnesses: Vec::new(),
+        infeasible_witnesses: Vec::new(),
+    };
+    use Verdict::*;
+    let report = |middle: Verdict| {
+        CertifyReport::from_parts(
+            &[
+                (
+                    1,
+                    part(vec![
+                        leaf(3.0, Falsified, true),
+                        leaf(4.0, Verified, false),
+                        leaf(5.0, Falsified, false),
+                    ]),
+                ),
+                (
+                    0,
+                    part(vec![
+                        leaf(0.0, Falsified, false),
+                        leaf(1.0, Infeasible, true),
+                        leaf(2.0, middle, false),
+                    ]),
+                ),
+            ],
+            10,
+            1.0,
+        )
+    };
+    let near = |a: f64, b: f64| (a - b).abs() < 1e-12;
+    let r = report(Verified);
+    assert!(
+        near(r.falsified, 0.5) && near(r.falsified_apart, 1.0 / 6.0),
+        "{r:?}"
+    );
+    let r = report(Falsified);
+    assert!(
+        near(r.falsified, 4.0 / 6.0) && near(r.falsified_apart, 1.0 / 6.0),
+        "{r:?}"
+    );
 }
