@@ -419,6 +419,62 @@ fn the_turn_limited_water_vehicle_has_the_papers_robust_safe_set() {
     }
 }
 
+/// `config/water_vehicle_switching.toml` is the turn-limited water vehicle (the same
+/// robust rows, bit for bit) with a switching input per obstacle: feature `4 + i` has
+/// the sign of `Lg Lf h_i`, the row's coefficient of the turn, wherever it is not
+/// within the switch's millimetre of zero.
+#[test]
+fn the_switching_inputs_are_the_signs_of_the_rows_turn_coefficients() {
+    let load = |name: &str| {
+        let text = std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../config")
+                .join(name),
+        )
+        .unwrap();
+        Scenario::from_toml(&text).expect("loads")
+    };
+    let (limited, switching) = (
+        load("water_vehicle_turn_limited.toml"),
+        load("water_vehicle_switching.toml"),
+    );
+    let features =
+        FeatureMap::configured(&switching.model, switching.run.nn.features.as_deref()).unwrap();
+    assert_eq!(features.dim(), 4 + switching.model.barriers.len());
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+    let mut out = vec![0.0f32; features.dim()];
+    let mut decided = 0;
+    for _ in 0..10_000 {
+        let x = [
+            rng.random_range(0.0..10.0),
+            rng.random_range(0.0..12.0),
+            rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+        ];
+        let (rows, same) = (switching.model.rows(&x, true), limited.model.rows(&x, true));
+        for (r, q) in rows.rows().iter().zip(same.rows()) {
+            assert_eq!(
+                (r.a[0].to_bits(), r.b.to_bits()),
+                (q.a[0].to_bits(), q.b.to_bits())
+            );
+        }
+        features.apply(&x, &mut out);
+        let speed = 1.0;
+        for (i, r) in rows.rows().iter().enumerate() {
+            // `tanh(1000 z)` is within 1e-6 of its sign for |z| >= 7.3 mm.
+            if r.a[0].abs() >= 2.0 * speed * 0.0073 {
+                decided += 1;
+                assert!(
+                    (out[4 + i] as f64 - r.a[0].signum()).abs() < 1e-6,
+                    "{x:?}: obstacle {i}, a = {}, feature {}",
+                    r.a[0],
+                    out[4 + i]
+                );
+            }
+        }
+    }
+    assert!(decided > 45_000, "{decided}");
+}
+
 /// The obstruction of docs/certify.md: on the line `x1 = 8, x2 = 5.95` of `X0`, heading
 /// almost at obstacle 3's centre, the states a little to the right of it need a hard
 /// right turn and those a little to the left a hard left turn, with states between
