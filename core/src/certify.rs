@@ -104,9 +104,9 @@ pub struct CertifyReport {
     pub falsified: f64,
     pub infeasible: f64,
     pub undecided: f64,
-    /// The share of falsified boxes that neither hold nor touch a state where no
-    /// control in `U` meets every row: the failures that the obstruction next to
-    /// those states (docs/certify.md) does not explain.
+    /// The share of the safe volume in falsified boxes that neither hold nor touch a
+    /// state where no control in `U` meets every row: the failures that the
+    /// obstruction next to those states (docs/certify.md) does not explain.
     pub falsified_apart: f64,
     /// How far the farthest falsified box lies from a box with a state where no
     /// control meets every row: the largest gap along a side, as a share of the
