@@ -839,6 +839,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             };
             let t0 = std::time::Instant::now();
+            let select = cbfd_core::Scenario::from_file(&config)?.run.dagger.select;
             let reports = cbfd_clients::dagger::run(&cbfd_clients::dagger::DaggerOptions {
                 config,
                 out: dir.clone(),
@@ -856,7 +857,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&reports)?);
             } else {
-                print!("{}", cbfd_clients::dagger::table(&reports));
+                print!("{}", cbfd_clients::dagger::table(&reports, select));
                 println!(
                     "best network: {} ({:.1} s)",
                     dir.join("best.safetensors").display(),

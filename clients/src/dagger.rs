@@ -12,6 +12,7 @@ use cbfd_core::disturbance::DisturbanceSpec;
 use cbfd_core::limits::*;
 use cbfd_core::nn::Mlp;
 use cbfd_core::policy::PolicyKind;
+use cbfd_core::scenario::Select;
 use cbfd_core::Scenario;
 use cbfd_daemon::children::{
     ChildSpec, CommonSpec, ControllerSpec, PlantRunSpec, RecordSpec, UpSpec,
@@ -59,6 +60,7 @@ pub fn iteration_path(dir: &Path, network: usize) -> PathBuf {
 
 struct FileObserver {
     dir: PathBuf,
+    select: Select,
     bar: ProgressBar,
     started: Instant,
     /// In-process runs log their metrics here.
@@ -94,10 +96,10 @@ impl Observer for FileObserver {
         .map_err(io)?;
         write_atomic(
             &self.dir.join("iterations.md"),
-            table(&state.reports).as_bytes(),
+            table(&state.reports, self.select).as_bytes(),
         )
         .map_err(io)?;
-        if let Some(b) = dagger::best(&state.reports) {
+        if let Some(b) = dagger::best(&state.reports, self.select) {
             let best = &state.reports[b];
             let src = iteration_path(&self.dir, best.network);
             let bytes = std::fs::read(&src).map_err(|e| io(e.into()))?;
@@ -148,8 +150,8 @@ impl Observer for FileObserver {
 }
 
 /// The per-iteration table.
-pub fn table(reports: &[IterationReport]) -> String {
-    let best = dagger::best(reports);
+pub fn table(reports: &[IterationReport], select: Select) -> String {
+    let best = dagger::best(reports, select);
     let rows: Vec<Vec<String>> = reports
         .iter()
         .enumerate()
@@ -238,6 +240,7 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
     bar.set_position(done as u64);
     let mut obs = FileObserver {
         dir: opts.out.clone(),
+        select: sc.run.dagger.select,
         bar: bar.clone(),
         started: Instant::now(),
         recorder: None,

@@ -132,7 +132,10 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
     })?;
     let best_path = dagger_dir.join("best.safetensors");
     let mlp = weights::load(&best_path, &sc.model)?;
-    report += &format!("## DAgger (`dagger/`)\n\n{}\n", dagger::table(&reports));
+    report += &format!(
+        "## DAgger (`dagger/`)\n\n{}\n",
+        dagger::table(&reports, sc.run.dagger.select)
+    );
 
     stage(
         &t0,

@@ -27,6 +27,19 @@ pub enum Loss {
     Mse,
 }
 
+/// Which network of a DAgger run is its best.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Select {
+    /// Fewest collisions on the held-out states, then most goals reached, then the
+    /// smallest imitation error (the paper returns the best on validation).
+    #[default]
+    Validation,
+    /// As `validation`, with the certificate's falsified share (the smaller first)
+    /// before the imitation error; the same as `validation` without `certify_boxes`.
+    Certificate,
+}
+
 /// The parameters of Algorithm 1 (the paper's values where it gives them).
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -59,6 +72,8 @@ pub struct DaggerConfig {
     /// its falsified boxes, labelled by the expert, join `D` (counterexample-guided
     /// DAgger), and the verified share is reported per network.
     pub certify_boxes: usize,
+    /// Which network is the run's best.
+    pub select: Select,
     pub seed: u64,
 }
 
@@ -76,6 +91,7 @@ impl Default for DaggerConfig {
             falsify_budget: 0,
             counterexamples: 8,
             certify_boxes: 0,
+            select: Select::Validation,
             seed: 11,
         }
     }

@@ -128,6 +128,10 @@ fn each_bad_field_is_named() {
             replaced("activation = \"relu\"", "activation = \"gelu\""),
             "nn.activation",
         ),
+        (
+            replaced("p = 0.5", "p = 0.5\nselect = \"certified\""),
+            "dagger.select",
+        ),
     ];
     for (text, key) in cases {
         let e = err_of(&text);

@@ -33,7 +33,7 @@ use cbfd_core::limits::*;
 use cbfd_core::model::Model;
 use cbfd_core::nn::{MixPolicy, Mlp, NnPolicy};
 use cbfd_core::policy::{ExpertPolicy, Policy, PolicyKind};
-use cbfd_core::scenario::Scenario;
+use cbfd_core::scenario::{Scenario, Select};
 use cbfd_core::simulate::{episode_seed, run_episode, EpisodeEnd, StepRecord};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -204,13 +204,6 @@ impl Validation {
     pub fn reach_rate(&self) -> f64 {
         self.reached as f64 / self.episodes.max(1) as f64
     }
-    /// Fewer collisions, then more reached, then closer imitation.
-    pub fn better_than(&self, o: &Validation) -> bool {
-        (self.collisions, std::cmp::Reverse(self.reached))
-            .cmp(&(o.collisions, std::cmp::Reverse(o.reached)))
-            .then(self.imitation_rmse.total_cmp(&o.imitation_rmse))
-            .is_lt()
-    }
 }
 
 /// Runs the NN from each held-out state under `disturbance` and compares it with the expert.
@@ -276,6 +269,9 @@ pub struct IterationReport {
     /// region (null: not certified, `dagger.certify_boxes = 0`).
     #[serde(default)]
     pub certified: Option<f64>,
+    /// Its falsified share (null: not certified).
+    #[serde(default)]
+    pub falsified: Option<f64>,
     /// Samples the certificate's witnesses against this network added to `D`.
     #[serde(default)]
     pub witness_samples: usize,
@@ -311,7 +307,7 @@ pub fn validation_states(sc: &Scenario) -> Vec<Vec<f64>> {
 }
 
 /// Runs (or resumes) Algorithm 1. Returns the final state; the best network is the
-/// one whose report is best by [`Validation::better_than`].
+/// one whose report is best by [`IterationReport::better_than`] (`dagger.select`).
 pub fn run(
     sc: &Scenario,
     env: &mut dyn Env,
@@ -394,7 +390,7 @@ pub fn run(
                 state.dataset.extend(data);
             }
         }
-        let (mut certified, mut witness_samples) = (None, 0);
+        let (mut certified, mut falsified, mut witness_samples) = (None, None, 0);
         if cfg.certify_boxes > 0 {
             observer.on_stage(&format!("iteration {i}: certifying pi^_{}", i + 1));
             let settings = CertifySettings {
@@ -405,6 +401,7 @@ pub fn run(
             };
             let report = certify(&sc.model, &mlp_arc, &scenario_region(sc), &settings)?;
             certified = Some(report.verified);
+            falsified = Some(report.falsified);
             if i < cfg.iterations {
                 witness_samples = label_falsified_boxes(
                     sc,
@@ -427,6 +424,7 @@ pub fn run(
             counterexample_samples: counter_samples,
             falsified_min_h,
             certified,
+            falsified,
             witness_samples,
             rollouts_s,
             wall_s: t0.elapsed().as_secs_f64(),
@@ -537,13 +535,30 @@ fn counterexamples(sc: &Scenario, mlp: &Arc<Mlp>, seed: u64) -> Result<Vec<(Find
         .collect()
 }
 
-/// The index (into `reports`) of the best network.
-pub fn best(reports: &[IterationReport]) -> Option<usize> {
+/// The index (into `reports`) of the best network by `select`.
+pub fn best(reports: &[IterationReport], select: Select) -> Option<usize> {
     (0..reports.len()).reduce(|a, b| {
-        if reports[b].validation.better_than(&reports[a].validation) {
+        if reports[b].better_than(&reports[a], select) {
             b
         } else {
             a
         }
     })
+}
+
+impl IterationReport {
+    /// Fewer collisions, then more reached, then (by the certificate) a smaller
+    /// falsified share, then closer imitation.
+    pub fn better_than(&self, o: &IterationReport, select: Select) -> bool {
+        let (v, w) = (&self.validation, &o.validation);
+        let falsified = |r: &IterationReport| match select {
+            Select::Certificate => r.falsified.unwrap_or(0.0),
+            Select::Validation => 0.0,
+        };
+        (v.collisions, std::cmp::Reverse(v.reached))
+            .cmp(&(w.collisions, std::cmp::Reverse(w.reached)))
+            .then(falsified(self).total_cmp(&falsified(o)))
+            .then(v.imitation_rmse.total_cmp(&w.imitation_rmse))
+            .is_lt()
+    }
 }

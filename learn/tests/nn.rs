@@ -4,6 +4,7 @@
 use cbfd_core::nn::{build_policy, satisfies_rows, Activation, Mlp};
 use cbfd_core::policy::Policy;
 use cbfd_core::prelude::*;
+use cbfd_core::scenario::Select;
 use cbfd_learn::dagger::{self, InProcessEnv, IterationReport, Observer, Rollouts, Validation};
 use cbfd_learn::train::{reference_forward, train, Dataset};
 use rand::rngs::Xoshiro256PlusPlus;
@@ -294,7 +295,7 @@ fn a_small_dagger_run_keeps_the_algorithms_promises() {
     assert_eq!(alone, r[0].new_samples);
     // The best is first by (fewer collisions, more reached, smaller imitation RMSE).
     let key = |v: &Validation| (v.collisions, std::cmp::Reverse(v.reached), v.imitation_rmse);
-    let best = dagger::best(r).unwrap();
+    let best = dagger::best(r, Select::Validation).unwrap();
     for rep in r {
         assert!(
             key(&r[best].validation).partial_cmp(&key(&rep.validation))
@@ -328,6 +329,7 @@ fn best_follows_collisions_then_reach_then_imitation() {
         counterexample_samples: 0,
         falsified_min_h: None,
         certified: None,
+        falsified: None,
         witness_samples: 0,
         rollouts_s: 0.0,
         wall_s: 0.0,
@@ -339,10 +341,26 @@ fn best_follows_collisions_then_reach_then_imitation() {
         report(0, 9, 0.2),
         report(2, 10, 0.0),
     ];
-    assert_eq!(dagger::best(&r), Some(3));
-    assert_eq!(dagger::best(&r[..3]), Some(2));
-    assert_eq!(dagger::best(&r[..2]), Some(1));
-    assert_eq!(dagger::best(&[]), None);
+    for select in [Select::Validation, Select::Certificate] {
+        assert_eq!(dagger::best(&r, select), Some(3));
+        assert_eq!(dagger::best(&r[..3], select), Some(2));
+        assert_eq!(dagger::best(&r[..2], select), Some(1));
+        assert_eq!(dagger::best(&[], select), None);
+    }
+    // By the certificate, a smaller falsified share goes before the imitation error,
+    // never before collisions or goals reached.
+    let certified = |collisions, reached, imitation_rmse, falsified| IterationReport {
+        falsified: Some(falsified),
+        ..report(collisions, reached, imitation_rmse)
+    };
+    let r = [
+        certified(0, 9, 0.2, 1e-4),
+        certified(0, 9, 0.9, 0.0),
+        certified(1, 10, 0.1, 0.0),
+        certified(0, 8, 0.1, 0.0),
+    ];
+    assert_eq!(dagger::best(&r, Select::Validation), Some(0));
+    assert_eq!(dagger::best(&r, Select::Certificate), Some(1));
 }
 
 /// `nn.features` written in the scenario: the network reads them, its weights file
