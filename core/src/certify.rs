@@ -610,13 +610,16 @@ impl Certificate {
             network_digest: mlp.digest(),
         };
         for l in verified {
-            // The cells wholly inside the box (rounded inward).
+            // The cells every state of which, as [`Certificate::verified`] maps states
+            // to cells (rounding included), lies in the box: the map is monotone, so
+            // cell `k` is inside when the float just below the box maps below `k` and
+            // the float just above it maps to `k + 1` or beyond.
             let range: Vec<(usize, usize)> = (0..n)
                 .map(|i| {
-                    let a = ((l.lower[i] - c.lower[i]) / c.cell[i] - 1e-9)
-                        .ceil()
-                        .max(0.0) as usize;
-                    let b = ((l.upper[i] - c.lower[i]) / c.cell[i] + 1e-9).floor() as usize;
+                    let below = c.cell_coordinate(i, l.lower[i].next_down());
+                    let above = c.cell_coordinate(i, l.upper[i].next_up());
+                    let a = (below.floor() + 1.0).max(0.0) as usize;
+                    let b = above.floor().max(0.0) as usize;
                     (a, b.min(c.cells[i]))
                 })
                 .collect();
@@ -645,6 +648,12 @@ impl Certificate {
             }
         }
         c
+    }
+
+    /// Where `v` lies along axis `i`, in cells from the grid's corner: the one map
+    /// from states to cells, for building the lookup and for reading it.
+    fn cell_coordinate(&self, i: usize, v: f64) -> f64 {
+        (v - self.lower[i]) / self.cell[i]
     }
 
     fn flat(&self, idx: &[usize]) -> usize {
@@ -804,7 +813,7 @@ impl Certificate {
     pub fn verified(&self, x: &[f64]) -> bool {
         let mut flat = 0usize;
         for i in (0..self.cells.len()).rev() {
-            let t = (x[i] - self.lower[i]) / self.cell[i];
+            let t = self.cell_coordinate(i, x[i]);
             // Outside the region (or NaN): not proven.
             if !(t >= 0.0 && t < self.cells[i] as f64) {
                 return false;

@@ -396,6 +396,53 @@ fn the_lookup_proves_only_states_of_verified_boxes() {
     assert!(!cert.verified(&[10.0, 0.0]) && !cert.verified(&[f64::NAN, 0.0]));
 }
 
+/// The lookup is a proof to the last float: over a region whose bounds and cells are
+/// not dyadic (so box edges and cell edges differ by rounding), every state next to a
+/// verified box's faces, inside by a float or outside by one, that the lookup proves
+/// lies in a verified box.
+#[test]
+fn the_lookup_proves_nothing_across_a_box_edge() {
+    use cbfd_core::certify::Certificate;
+    let (sc, mlp, _) = planted();
+    let region = BoxSet::new(&[0.9, -2.1], &[4.1, 2.3]);
+    let settings = CertifySettings {
+        max_boxes: 4000,
+        ..Default::default()
+    };
+    let report = certify(&sc, &mlp, &region, &settings).unwrap();
+    let cert = Certificate::new(&report, &sc, &mlp, 20);
+    let verified: Vec<_> = report
+        .leaves
+        .iter()
+        .filter(|l| l.verdict == Verdict::Verified)
+        .collect();
+    let inside_some = |x: &[f64]| {
+        verified
+            .iter()
+            .any(|l| (0..2).all(|i| l.lower[i] <= x[i] && x[i] <= l.upper[i]))
+    };
+    let (mut probes, mut proven) = (0, 0);
+    for l in &verified {
+        let mid: Vec<f64> = (0..2).map(|i| 0.5 * (l.lower[i] + l.upper[i])).collect();
+        for i in 0..2 {
+            let edges = [l.lower[i], l.upper[i]];
+            for v in edges
+                .into_iter()
+                .flat_map(|e| [e.next_down(), e, e.next_up()])
+            {
+                let mut x = mid.clone();
+                x[i] = v;
+                probes += 1;
+                if cert.verified(&x) {
+                    proven += 1;
+                    assert!(inside_some(&x), "{x:?} proven next to {l:?}");
+                }
+            }
+        }
+    }
+    assert!(probes > 300 && proven > probes / 4, "{proven} of {probes}");
+}
+
 /// The turn-limited water vehicle (`config/water_vehicle_turn_limited.toml`) keeps the
 /// paper's robust safe set: `alpha_2` and `U` do not enter `h` or `psi_1`.
 #[test]
