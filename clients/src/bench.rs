@@ -244,14 +244,9 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
     let certificate = opts
         .certificate
         .as_deref()
-        .map(|path| -> anyhow::Result<Arc<Certificate>> {
-            let bytes = std::fs::read(path)
-                .with_context(|| format!("argument `--certificate`: `{}`", path.display()))?;
-            let c = Certificate::from_safetensors(&bytes)
-                .with_context(|| format!("argument `--certificate`: `{}`", path.display()))?;
-            Ok(Arc::new(c))
-        })
-        .transpose()?;
+        .map(cbfd_daemon::policies::read_certificate)
+        .transpose()
+        .context("argument `--certificate`")?;
     // A policy that cannot run here is skipped, and says why.
     let skip = |p: PolicyKind| {
         if p.needs_weights() && mlp.is_none() {

@@ -33,14 +33,10 @@ pub fn build(
         None => None,
     };
     // Only `certified` reads it: a swap to another policy needs no certificate.
-    let certificate = match certificate.filter(|_| kind == PolicyKind::Certified) {
-        Some(path) => {
-            let c = Certificate::from_safetensors(&read("certificate", path)?)
-                .map_err(|e| anyhow::anyhow!("certificate `{path}`: {e}"))?;
-            Some(Arc::new(c))
-        }
-        None => None,
-    };
+    let certificate = certificate
+        .filter(|_| kind == PolicyKind::Certified)
+        .map(|path| read_certificate(std::path::Path::new(path)))
+        .transpose()?;
     Ok(build_policy(
         kind,
         model,
@@ -49,4 +45,15 @@ pub fn build(
         beta,
         label_margin,
     )?)
+}
+
+/// A certificate file (`cbfd certify --out DIR` writes `DIR/certificate.safetensors`),
+/// parsed and validated; an error names the file.
+pub fn read_certificate(path: &std::path::Path) -> anyhow::Result<Arc<Certificate>> {
+    let named =
+        |e: &dyn std::fmt::Display| anyhow::anyhow!("certificate `{}`: {e}", path.display());
+    let bytes = std::fs::read(path).map_err(|e| named(&e))?;
+    Ok(Arc::new(
+        Certificate::from_safetensors(&bytes).map_err(|e| named(&e))?,
+    ))
 }
