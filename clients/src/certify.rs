@@ -113,10 +113,10 @@ pub fn write(
     certificate(
         &out.join("certify.png"),
         &format!(
-            "certificate: verified {:.2}%, falsified {:.2}%, infeasible {:.2}%, undecided {:.2}%",
+            "certificate: verified {:.2}%, falsified {:.2}%, proven infeasible {:.2}%, undecided {:.2}%",
             100.0 * report.verified,
             100.0 * report.falsified,
-            100.0 * report.infeasible,
+            100.0 * report.proven_infeasible,
             100.0 * report.undecided
         ),
         &sc.model,
@@ -149,31 +149,39 @@ pub fn eval_command(config: &Path, state: &[f64]) -> String {
 /// The report for people.
 pub fn summary(config: &Path, r: &CertifyReport) -> String {
     let mut s = format!(
-        "| verified | falsified | infeasible | undecided | worst certified bound | boxes | outside the safe set | time [s] | boxes/s |\n\
-         | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n\
-         | {:.2}% | {:.2}% | {:.2}% | {:.2}% | {} | {} | {} | {:.1} | {:.0} |\n",
+        "| verified | proven infeasible | falsified | undecided | worst certified bound | largest held-step margin | boxes | outside K | time [s] | boxes/s |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n\
+         | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {} | {} | {} | {} | {:.1} | {:.0} |\n",
         100.0 * r.verified,
+        100.0 * r.proven_infeasible,
         100.0 * r.falsified,
-        100.0 * r.infeasible,
         100.0 * r.undecided,
         r.worst_certified_bound
             .map_or("-".to_string(), |b| format!("{b:.4}")),
+        r.largest_margin.map_or("-".to_string(), |b| format!("{b:.4}")),
         r.boxes,
-        r.dropped_outside_safe_set,
+        r.dropped_outside_union_set,
         r.seconds,
         r.boxes_per_second,
     );
     s += &format!(
-        "\n(shares of the robust safe volume of the region {:?} .. {:?})\n",
-        r.region_lower, r.region_upper
+        "\n(shares of the volume of K = {{h >= 0, max_W psi_1 >= 0}} in the region {:?} .. {:?}; \
+         the control held for {} s)\n",
+        r.region_lower, r.region_upper, r.hold
     );
     if let Some(gap) = r.falsified_gap {
         s += &format!(
-            "\nfalsified apart from the states where no control meets every row: {:.2}% \
-             (in boxes that neither hold nor touch one); the farthest falsified box lies \
-             {:.2}% of the region's side from one\n",
+            "\nfalsified apart from the proven-infeasible boxes: {:.4}% (in boxes that \
+             touch none); delta, the farthest falsified box from one: {:.2}% of the region's side\n",
             100.0 * r.falsified_apart,
             100.0 * gap
+        );
+    }
+    if let Some(l) = &r.lipschitz {
+        let l: Vec<String> = l.iter().map(|v| format!("{v:.4}")).collect();
+        s += &format!(
+            "\nthe network's Lipschitz bound along each state over the boxes: [{}]\n",
+            l.join(", ")
         );
     }
     let kinds = [

@@ -316,7 +316,7 @@ pub fn certificate(
         for (verdict, colour, alpha) in [
             (Verdict::Verified, RGBColor(40, 170, 60), 0.25),
             (Verdict::Undecided, RGBColor(120, 120, 120), 0.25),
-            (Verdict::Infeasible, RGBColor(230, 140, 0), 0.5),
+            (Verdict::ProvenInfeasible, RGBColor(230, 140, 0), 0.5),
             (Verdict::Falsified, RGBColor(210, 0, 0), 0.7),
         ] {
             let boxes = leaves.iter().filter(|l| l.verdict == verdict).map(|l| {

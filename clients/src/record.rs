@@ -355,7 +355,7 @@ impl Recorder {
     }
 
     /// A certificate's boxes as a static layer of the map, projected onto its first
-    /// plane: `world/certificate/{verified,undecided,infeasible,falsified}`, and the
+    /// plane: `world/certificate/{verified,undecided,proven_infeasible,falsified}`, and the
     /// witnesses.
     pub fn certificate(
         &self,
@@ -376,8 +376,8 @@ impl Recorder {
                 rerun::Color::from_unmultiplied_rgba(120, 120, 120, 70),
             ),
             (
-                Verdict::Infeasible,
-                "infeasible",
+                Verdict::ProvenInfeasible,
+                "proven_infeasible",
                 rerun::Color::from_unmultiplied_rgba(230, 140, 0, 120),
             ),
             (

@@ -538,6 +538,22 @@ impl RobustRow {
         margin
     }
 
+    /// `min(h, max_{w in W} psi_1)`: non-negative iff `x` lies in `C_1 n C_2(w)` for
+    /// some `w` in `W`, the union of the sets that the theorem keeps invariant, one
+    /// for each constant disturbance. Under a constant `w*` a trajectory from the
+    /// robust safe set stays in `C_1 n C_2(w*)`, not in the robust safe set, so this
+    /// union is where the certificate must prove the rows.
+    pub fn union_set_margin(&self, w_box: &BoxSet) -> f64 {
+        let mut margin = self.h;
+        if self.relative_degree == 2 {
+            let best_w: f64 = (0..self.l)
+                .map(|k| (self.lm_h[k] * w_box.lower[k]).max(self.lm_h[k] * w_box.upper[k]))
+                .sum();
+            margin = margin.min(self.lf_h + best_w + self.gains[0] * self.h);
+        }
+        margin
+    }
+
     /// `w_opt = argmin_{w in W} P(x, w)` and `P(x, w_opt)`, exactly.
     pub fn worst_case(&self, w_box: &BoxSet) -> ([f64; MAX_DISTURBANCES], f64) {
         minimize_box_quadratic(&self.p_lin, &self.p_quad, w_box)
@@ -567,10 +583,33 @@ pub struct RowsTape {
 impl RowsTape {
     /// Outputs per barrier: `h`, `Lf h`, `LM h` (l), `Lg h` (m), `a` (m), `Psi`, `c` (l),
     /// `Q` (l x l), the coupling (m x l).
-    fn per_barrier(m: usize, l: usize) -> usize {
+    pub(crate) fn per_barrier(m: usize, l: usize) -> usize {
         3 + 2 * l + 2 * m + l * l + m * l
     }
 
+    pub fn new(system: &System, barriers: &[Barrier]) -> std::result::Result<Self, SymbolicError> {
+        let rows = RowsGraph::new(system, barriers)?;
+        Ok(RowsTape {
+            tape: rows.graph.tape(&rows.outputs)?,
+            m: system.m(),
+            l: system.l(),
+            rate_bound: system.rate_bound,
+        })
+    }
+}
+
+/// The rows' pieces as nodes of one expression graph, before they are compiled: what
+/// [`RowsTape`] compiles, and what [`crate::held_step`] differentiates once more.
+pub(crate) struct RowsGraph {
+    pub graph: Graph,
+    /// `f` (n nodes) and the columns of `g` (m x n nodes).
+    pub f: Vec<NodeId>,
+    pub gain: Vec<Vec<NodeId>>,
+    /// Per barrier, in order, [`RowsTape::per_barrier`] nodes.
+    pub outputs: Vec<NodeId>,
+}
+
+impl RowsGraph {
     pub fn new(system: &System, barriers: &[Barrier]) -> std::result::Result<Self, SymbolicError> {
         let (n, m, l) = (system.n(), system.m(), system.l());
         let mut g = Graph::new();
@@ -656,15 +695,17 @@ impl RowsTape {
             outputs.append(&mut q);
             outputs.append(&mut coupling);
         }
-        debug_assert_eq!(outputs.len(), barriers.len() * Self::per_barrier(m, l));
-        Ok(RowsTape {
-            tape: g.tape(&outputs)?,
-            m,
-            l,
-            rate_bound: system.rate_bound,
+        debug_assert_eq!(outputs.len(), barriers.len() * RowsTape::per_barrier(m, l));
+        Ok(RowsGraph {
+            graph: g,
+            f,
+            gain,
+            outputs,
         })
     }
+}
 
+impl RowsTape {
     /// Instructions in the tape.
     pub fn len(&self) -> usize {
         self.tape.len()
@@ -871,20 +912,7 @@ impl RowEnclosure {
         let w: Vec<Interval> = (0..self.l)
             .map(|k| Interval::new(w_box.lower[k], w_box.upper[k]))
             .collect();
-        let mut p = Interval::point(0.0);
-        for k in 0..self.l {
-            p = p.add(self.p_lin[k].mul(w[k]));
-            for q in 0..self.l {
-                let ww = if k == q { w[k].powi(2) } else { w[k].mul(w[q]) };
-                p = p.add(self.p_quad[k][q].mul(ww));
-            }
-        }
-        if self.relative_degree == 2 {
-            for k in 0..self.l {
-                p = p.sub(self.lm_h[k].abs().mul(Interval::point(self.rate_bound[k])));
-            }
-        }
-        p.lo
+        self.disturbance_at(&w).lo
     }
 
     /// A lower bound, over the box, of the row at a control in the boxes `u`:
@@ -899,21 +927,70 @@ impl RowEnclosure {
         lower.next_down()
     }
 
-    /// An upper bound of `min_{j < m} min_{w in W} psi_j` over the box: below zero, the
-    /// whole box lies outside the robust safe set.
-    pub fn safe_set_margin_upper(&self, w_box: &BoxSet) -> f64 {
+    /// An upper bound over the box of `min(h, max_{w in W} psi_1)`
+    /// ([`RobustRow::union_set_margin`]): below zero, the whole box lies outside every
+    /// `C_1 n C_2(w)`, and no trajectory the theorem speaks of passes through it.
+    pub fn union_set_margin_upper(&self, w_box: &BoxSet) -> f64 {
         let mut upper = self.h.hi;
         if self.relative_degree == 2 {
-            // min_w psi_1 = Lf h + k1 h + sum_k min(LM_k h lo_k, LM_k h hi_k)
+            // psi_1 over the box and every w in W, whose upper end bounds max_W psi_1.
             let mut v = self.lf_h.add(self.h.mul(Interval::point(self.gains[0])));
             for k in 0..self.l {
-                let lo = self.lm_h[k].mul(Interval::point(w_box.lower[k]));
-                let hi = self.lm_h[k].mul(Interval::point(w_box.upper[k]));
-                v = v.add(lo.min(&hi));
+                let w = Interval::new(w_box.lower[k], w_box.upper[k]);
+                v = v.add(self.lm_h[k].mul(w));
             }
             upper = upper.min(v.hi);
         }
         upper
+    }
+
+    /// An upper bound over the box of `Psi(x) + min_{w in W} P(x, w) - rate term`:
+    /// `min_W P(x, .) <= P(x, w0)` for each fixed `w0`, so the least upper bound of
+    /// `P(x, w0)` over the centre and the vertices of `W` serves.
+    pub fn drift_upper(&self, w_box: &BoxSet) -> f64 {
+        let l = self.l;
+        let mut best = f64::INFINITY;
+        // Vertex `v` takes `w_k` low or high by bit `k`; `2^l` is the centre.
+        for v in 0..=(1usize << l) {
+            let w: Vec<Interval> = (0..l)
+                .map(|k| {
+                    let (lo, hi) = (w_box.lower[k], w_box.upper[k]);
+                    if v == 1 << l {
+                        Interval::point(0.5 * (lo + hi))
+                    } else if v >> k & 1 == 1 {
+                        Interval::point(hi)
+                    } else {
+                        Interval::point(lo)
+                    }
+                })
+                .collect();
+            best = best.min(self.disturbance_at(&w).hi);
+        }
+        self.psi_x.add(Interval::point(best)).hi.next_up()
+    }
+
+    /// `Psi(x) + min_W P - rate term` over the box: `[lower bound, upper bound]`.
+    pub fn drift(&self, w_box: &BoxSet) -> Interval {
+        let lo = self.psi_x.lo + self.worst_disturbance_lower(w_box);
+        Interval::new(lo.next_down(), self.drift_upper(w_box))
+    }
+
+    /// `P(x, w) - rate term` over the box, with `w` in the intervals `w`.
+    fn disturbance_at(&self, w: &[Interval]) -> Interval {
+        let mut p = Interval::point(0.0);
+        for k in 0..self.l {
+            p = p.add(self.p_lin[k].mul(w[k]));
+            for q in 0..self.l {
+                let ww = if k == q { w[k].powi(2) } else { w[k].mul(w[q]) };
+                p = p.add(self.p_quad[k][q].mul(ww));
+            }
+        }
+        if self.relative_degree == 2 {
+            for k in 0..self.l {
+                p = p.sub(self.lm_h[k].abs().mul(Interval::point(self.rate_bound[k])));
+            }
+        }
+        p
     }
 }
 

@@ -3,30 +3,32 @@
 //! the robust row at the network's control,
 //! `Lg Lf^{m-1} h(x) . pi(x) + Psi(x) + min_W P(x, w) - rate term`, from interval
 //! enclosures of the row's pieces (the rows tape over [`Interval`]s) and of the
-//! deployed `f32` kernel's output ([`Mlp::output_bounds`]). A box is
-//! - dropped when it provably lies outside the robust safe set
-//!   `{min_j min_W psi_j >= 0}` (no condition is asked there);
-//! - *verified* when every bound is `>= 0`: the network satisfies every robust row at
-//!   every state of the box, so (the paper's theorem) it keeps the safe set invariant
-//!   there;
-//! - *falsified* when one of a few states drawn in it lies in the safe set and the
-//!   kernel's control violates a row there although some `u` in `U` meets every row
-//!   (the witness), once the box is small (a larger box with a witness is split, to
-//!   localize it);
-//! - *infeasible* when, among the states drawn, the network violates a row only where
-//!   no `u` in `U` meets every row (the expert's problem is relaxed there): no
-//!   controller meets the robust CBF condition at that state, so the barriers are not
-//!   a robust HOCBF there with their class-K functions; the network is not at fault,
-//!   and the box is not verified either;
+//! deployed `f32` kernel's output ([`Mlp::output_bounds`]), less the sampled-data
+//! margin of the held control ([`HeldStep`]). A box is
+//! - dropped when it provably lies outside the union set
+//!   `K = {h >= 0, max_W psi_1 >= 0}`: under a constant `w*` the theorem keeps
+//!   `C_1 n C_2(w*)` invariant, and `K` holds every such set, so the rows are asked
+//!   wherever a trajectory the theorem speaks of can be (docs/certify.md);
+//! - *verified* when every bound is at least its margin: the network's held control
+//!   satisfies every robust row at every state the system passes through during the
+//!   hold from any state of the box;
+//! - *proven infeasible* when an interval bound shows that no `u` in `U` meets the
+//!   rows anywhere in the box: no controller meets the robust CBF condition there;
+//! - *falsified* when one of a few states drawn in it lies in `K` and the kernel's
+//!   control violates a row there although some `u` in `U` meets every row (the
+//!   witness: not a proof, a state to look at), once the box is small (a larger box
+//!   with a witness is split, to localize it);
 //! - otherwise split along its widest side (relative to the region), until the budget
 //!   of boxes is spent (*undecided*).
 //!
-//! Volumes are of the safe set: each decided or undecided box counts the share of its
-//! volume in the robust safe set, estimated from states drawn in it.
+//! Only *verified* and *proven infeasible* are proofs. Volumes are of `K`: each box
+//! counts the share of its volume in `K`, estimated from states drawn in it.
 
 use crate::barrier::{RowEnclosure, RowsTape};
 use crate::error::{Error, Result};
+use crate::held_step::HeldStep;
 use crate::interval::Interval;
+use crate::symbolic::Scalar;
 use crate::limits::*;
 use crate::model::Model;
 use crate::nn::Mlp;
@@ -43,7 +45,9 @@ use std::time::Instant;
 pub enum Verdict {
     Verified,
     Falsified,
-    Infeasible,
+    /// No control in `U` meets the rows at any state of the box (an interval proof).
+    #[serde(rename = "proven_infeasible")]
+    ProvenInfeasible,
     Undecided,
 }
 
@@ -53,9 +57,13 @@ pub struct Leaf {
     pub lower: Vec<f64>,
     pub upper: Vec<f64>,
     pub verdict: Verdict,
-    /// The smallest certified lower bound over the barriers (verified boxes: `>= 0`).
+    /// The smallest certified lower bound over the barriers, less its held-step
+    /// margin where that was computed (verified boxes: `>= 0`).
     pub bound: f64,
-    /// The estimated share of the box in the robust safe set.
+    /// The largest held-step margin over the barriers (0: not computed).
+    #[serde(default)]
+    pub margin: f64,
+    /// The estimated share of the box in the union set `K`.
     pub safe_share: f64,
     /// A state drawn in the box has no control in `U` that meets every robust row
     /// (looked for in infeasible and falsified boxes).
@@ -99,27 +107,38 @@ mod window_json {
 pub struct CertifyReport {
     pub region_lower: Vec<f64>,
     pub region_upper: Vec<f64>,
-    /// Shares of the region's robust safe volume.
+    /// Seconds the controller holds its control, whose sampled-data margin the
+    /// verified boxes include (0: the continuous-time rows alone).
+    pub hold: f64,
+    /// Shares of the volume of the union set `K` within the region. Only `verified`
+    /// and `proven_infeasible` are proofs.
     pub verified: f64,
     pub falsified: f64,
-    pub infeasible: f64,
+    pub proven_infeasible: f64,
     pub undecided: f64,
-    /// The share of the safe volume in falsified boxes that neither hold nor touch a
-    /// state where no control in `U` meets every row: the failures that the
-    /// obstruction next to those states (docs/certify.md) does not explain.
+    /// The share of `K`'s volume in falsified boxes that neither hold nor touch a
+    /// proven-infeasible box: the failures that the obstruction next to those states
+    /// (docs/certify.md) does not explain.
     pub falsified_apart: f64,
-    /// How far the farthest falsified box lies from a box with a state where no
-    /// control meets every row: the largest gap along a side, as a share of the
-    /// region's side (1 when there is no such state; `None`: nothing falsified).
+    /// `delta`: how far the farthest falsified box lies from a proven-infeasible box,
+    /// the largest gap along a side as a share of the region's side (1 when nothing
+    /// is proven infeasible; `None`: nothing falsified).
     pub falsified_gap: Option<f64>,
+    /// The network's Lipschitz bound along each state over the boxes that meet `K`
+    /// (the largest local bound, [`Mlp::gradient_bounds`]); `None` when a feature
+    /// has no derivative everywhere.
+    pub lipschitz: Option<Vec<f64>>,
     /// The smallest lower bound among verified boxes (`None`: none verified).
     pub worst_certified_bound: Option<f64>,
+    /// The largest held-step margin among verified boxes.
+    pub largest_margin: Option<f64>,
     pub boxes: usize,
-    pub dropped_outside_safe_set: usize,
+    pub dropped_outside_union_set: usize,
     pub seconds: f64,
     pub boxes_per_second: f64,
     pub witnesses: Vec<Witness>,
-    /// States of infeasible boxes where no `u` in `U` meets every row, the worst first.
+    /// States where no `u` in `U` meets every row (drawn in boxes not proven), the
+    /// worst first.
     pub infeasible_witnesses: Vec<Witness>,
     #[serde(skip)]
     pub leaves: Vec<Leaf>,
@@ -142,6 +161,9 @@ pub struct CertifySettings {
     /// side the first split would cut, each with its share of the boxes and its own
     /// seed, run in parallel. Parts are what `--shard K/N` spreads over processes.
     pub parts: usize,
+    /// Seconds the controller holds its control (`None`: the model's `dt`; `0`: the
+    /// continuous-time rows, with no margin).
+    pub hold: Option<f64>,
 }
 
 impl Default for CertifySettings {
@@ -153,6 +175,7 @@ impl Default for CertifySettings {
             falsified_width: 1.0 / 32.0,
             max_witnesses: 10,
             parts: 1,
+            hold: None,
         }
     }
 }
@@ -221,12 +244,16 @@ pub struct CertifyPart {
     /// The whole region's, not the part's: volumes are shares of it.
     pub region_lower: Vec<f64>,
     pub region_upper: Vec<f64>,
+    pub hold: f64,
     pub boxes: usize,
-    pub dropped_outside_safe_set: usize,
+    pub dropped_outside_union_set: usize,
     pub seconds: f64,
     pub leaves: Vec<Leaf>,
     pub witnesses: Vec<Witness>,
     pub infeasible_witnesses: Vec<Witness>,
+    /// The largest local Lipschitz bound per state over the part's leaves.
+    #[serde(default)]
+    pub lipschitz: Option<Vec<f64>>,
 }
 
 /// The parts `shard` holds, each with its index, run in parallel. Part `p` of `P`
@@ -261,6 +288,22 @@ pub fn certify_parts(
     }
     let tape = RowsTape::new(&model.system, &model.barriers)
         .map_err(|e| Error::argument("config", format!("the rows over intervals: {e}")))?;
+    let hold = settings.hold.unwrap_or(model.dt);
+    if !(hold.is_finite() && hold >= 0.0) {
+        return Err(Error::argument(
+            "hold",
+            format!("must be finite and >= 0 seconds, got {hold}"),
+        ));
+    }
+    let held_step = if hold > 0.0 {
+        Some(
+            HeldStep::new(&model.system, &model.barriers, hold).map_err(|e| {
+                Error::argument("config", format!("the held step's gradients: {e}"))
+            })?,
+        )
+    } else {
+        None
+    };
     let width: Vec<f64> = (0..n)
         .map(|i| (region.upper[i] - region.lower[i]).max(1e-12))
         .collect();
@@ -278,7 +321,17 @@ pub fn certify_parts(
             let (max_boxes, seed) =
                 crate::simulate::piece(settings.max_boxes, settings.seed, p_count, p);
             let part = PartSettings { max_boxes, seed };
-            let mut r = branch_and_bound(model, mlp, &tape, &width, lo, hi, settings, &part)?;
+            let mut r = branch_and_bound(
+                model,
+                mlp,
+                &tape,
+                held_step.as_ref(),
+                &width,
+                lo,
+                hi,
+                settings,
+                &part,
+            )?;
             r.region_lower = region.lower[..n].to_vec();
             r.region_upper = region.upper[..n].to_vec();
             Ok((p, r))
@@ -342,9 +395,12 @@ impl CertifyReport {
         let touches = |a: &Leaf, b: &Leaf| {
             (0..n).all(|i| a.lower[i] <= b.upper[i] && b.lower[i] <= a.upper[i])
         };
-        let no_control: Vec<&Leaf> = leaves.iter().filter(|l| l.no_control_seen).collect();
+        let proven: Vec<&Leaf> = leaves
+            .iter()
+            .filter(|l| l.verdict == Verdict::ProvenInfeasible)
+            .collect();
         let falsified_apart = share_of(&|l: &Leaf| {
-            l.verdict == Verdict::Falsified && !no_control.iter().any(|b| touches(l, b))
+            l.verdict == Verdict::Falsified && !proven.iter().any(|b| touches(l, b))
         });
         // 0 where boxes touch (or overlap), the widest gap between them otherwise.
         let gap = |a: &Leaf, b: &Leaf| {
@@ -360,7 +416,7 @@ impl CertifyReport {
         let falsified_gap = leaves
             .iter()
             .filter(|l| l.verdict == Verdict::Falsified)
-            .map(|l| no_control.iter().map(|b| gap(l, b)).fold(1.0, f64::min))
+            .map(|l| proven.iter().map(|b| gap(l, b)).fold(1.0, f64::min))
             .reduce(f64::max);
         let worst = |pick: fn(&CertifyPart) -> &Vec<Witness>| {
             let mut w: Vec<Witness> = order.iter().flat_map(|(_, r)| pick(r).clone()).collect();
@@ -369,11 +425,26 @@ impl CertifyReport {
             w
         };
         let boxes = order.iter().map(|(_, r)| r.boxes).sum();
+        let lipschitz = order
+            .iter()
+            .map(|(_, r)| r.lipschitz.clone())
+            .reduce(|a, b| {
+                a.zip(b)
+                    .map(|(a, b)| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect())
+            })
+            .flatten();
         CertifyReport {
+            hold: order.first().map_or(0.0, |(_, r)| r.hold),
             verified: share(Verdict::Verified),
             falsified: share(Verdict::Falsified),
-            infeasible: share(Verdict::Infeasible),
+            proven_infeasible: share(Verdict::ProvenInfeasible),
             undecided: share(Verdict::Undecided),
+            lipschitz,
+            largest_margin: leaves
+                .iter()
+                .filter(|l| l.verdict == Verdict::Verified)
+                .map(|l| l.margin)
+                .reduce(f64::max),
             falsified_apart,
             falsified_gap,
             worst_certified_bound: leaves
@@ -382,7 +453,10 @@ impl CertifyReport {
                 .map(|l| l.bound)
                 .reduce(f64::min),
             boxes,
-            dropped_outside_safe_set: order.iter().map(|(_, r)| r.dropped_outside_safe_set).sum(),
+            dropped_outside_union_set: order
+                .iter()
+                .map(|(_, r)| r.dropped_outside_union_set)
+                .sum(),
             seconds,
             boxes_per_second: boxes as f64 / seconds.max(1e-9),
             witnesses: worst(|r| &r.witnesses),
@@ -400,6 +474,7 @@ fn branch_and_bound(
     model: &Model,
     mlp: &Mlp,
     tape: &RowsTape,
+    held: Option<&HeldStep>,
     width: &[f64],
     lo: Vec<f64>,
     hi: Vec<f64>,
@@ -410,6 +485,7 @@ fn branch_and_bound(
     let m = model.system.m();
     let features = mlp.features.bounds()?;
     let w_box = &model.system.w_box;
+    let u_box = model.system.u_box.as_ref();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(part.seed);
     let start = Instant::now();
     // Breadth first: boxes are refined generation by generation, so a budget that runs
@@ -420,40 +496,54 @@ fn branch_and_bound(
     let mut leaves = Vec::new();
     let mut witnesses: Vec<Witness> = Vec::new();
     let mut infeasible_witnesses: Vec<Witness> = Vec::new();
+    let mut lipschitz: Option<Vec<f64>> = Some(vec![0.0; n]);
     let mut enclosures: Vec<RowEnclosure> = Vec::with_capacity(model.barriers.len());
+    let mut margins = vec![0.0; model.barriers.len()];
     while let Some((lo, hi)) = queue.pop_front() {
         boxes += 1;
         let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
         enclosures.clear();
         tape.enclose(&model.barriers, &x, |_, e| enclosures.push(e.clone()));
-        // Only a number below zero drops a box (NaN proves nothing).
+        // Only a number below zero drops a box (the whole line proves nothing).
         if enclosures
             .iter()
-            .any(|e| e.safe_set_margin_upper(w_box) < 0.0)
+            .any(|e| e.union_set_margin_upper(w_box) < 0.0)
         {
             dropped += 1;
             continue;
         }
         let mut u = [Interval::point(0.0); MAX_INPUTS];
         mlp.output_bounds(&features, &x, &mut u[..m]);
-        let bound =
-            enclosures
-                .iter()
-                .map(|e| e.row_lower(&u[..m], w_box))
-                .fold(f64::INFINITY, |a, b| {
-                    if b.is_nan() {
-                        f64::NEG_INFINITY
-                    } else {
-                        a.min(b)
-                    }
-                });
+        let rows: Vec<f64> = enclosures
+            .iter()
+            .map(|e| {
+                let b = e.row_lower(&u[..m], w_box);
+                if b.is_nan() {
+                    f64::NEG_INFINITY
+                } else {
+                    b
+                }
+            })
+            .collect();
+        let continuous = rows.iter().copied().fold(f64::INFINITY, f64::min);
+        // The held step's margin, only where the rows themselves hold.
+        margins.iter_mut().for_each(|v| *v = 0.0);
+        if let (Some(h), true) = (held, continuous >= 0.0) {
+            h.margins(&x, &u[..m], &mut margins);
+        }
+        let bound = rows
+            .iter()
+            .zip(&margins)
+            .map(|(r, g)| (Interval::point(*r).sub(Interval::point(*g))).lo)
+            .fold(f64::INFINITY, f64::min);
+        let margin = margins.iter().copied().fold(0.0, f64::max);
+        let proven_infeasible = bound < 0.0 && no_control_meets_the_rows(&enclosures, u_box, w_box, m);
         // A witness decides a small box; a large one is split further, so that the
         // falsified volume is where the witnesses are, not the box they were found in.
         let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
         let budget_left = boxes + queue.len() + 2 <= part.max_boxes;
         let deciding = small || !budget_left;
-        // States drawn in the box: the safe share, a witness if there is one, and (in
-        // a box a witness decides) whether a state has no control that meets the rows.
+        // States drawn in the box: the share in K, and a witness if there is one.
         let mut safe = 0usize;
         let mut no_control_seen = false;
         let mut witness = None;
@@ -470,11 +560,11 @@ fn branch_and_bound(
                     }
                 })
                 .collect();
-            if model.safe_set_margin(&s) < 0.0 {
+            if !(model.union_set_margin(&s) >= 0.0) {
                 continue;
             }
             safe += 1;
-            if bound >= 0.0 || (witness.is_some() && (no_control_seen || !deciding)) {
+            if bound >= 0.0 || proven_infeasible || (witness.is_some() && (no_control_seen || !deciding)) {
                 continue;
             }
             let mut control = vec![0.0; m];
@@ -486,7 +576,7 @@ fn branch_and_bound(
                 (value < -1e-9 * (1.0 + c.b.abs())).then_some((i, value))
             });
             if let Some((i, row_value)) = violated {
-                let feasible = admits_control(&rows, model.system.u_box.as_ref(), m);
+                let feasible = admits_control(&rows, u_box, m);
                 no_control_seen |= !feasible;
                 if feasible && witness.is_some() {
                     continue;
@@ -496,9 +586,7 @@ fn branch_and_bound(
                     barrier: model.barriers[i].name.clone(),
                     row_value,
                     control,
-                    safe_controls: (m == 1)
-                        .then(|| safe_window(&rows, model.system.u_box.as_ref()))
-                        .flatten(),
+                    safe_controls: (m == 1).then(|| safe_window(&rows, u_box)).flatten(),
                 };
                 if feasible {
                     witness = Some(found);
@@ -510,12 +598,11 @@ fn branch_and_bound(
         let safe_share = safe as f64 / settings.samples_per_box.max(1) as f64;
         let verdict = if bound >= 0.0 {
             Verdict::Verified
+        } else if proven_infeasible {
+            Verdict::ProvenInfeasible
         } else if let Some(w) = witness.take().filter(|_| deciding) {
             witnesses.push(w);
             Verdict::Falsified
-        } else if let Some(w) = infeasible.take().filter(|_| deciding) {
-            infeasible_witnesses.push(w);
-            Verdict::Infeasible
         } else if budget_left {
             // Split along the widest side, relative to the region.
             let i = widest_side(&lo, &hi, width);
@@ -527,13 +614,20 @@ fn branch_and_bound(
             queue.push_back((lo_right, hi.clone()));
             continue;
         } else {
+            if let Some(w) = infeasible.take() {
+                infeasible_witnesses.push(w);
+            }
             Verdict::Undecided
         };
+        lipschitz = lipschitz.zip(mlp.gradient_bounds(&features, &x)).map(|(a, b)| {
+            a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect()
+        });
         leaves.push(Leaf {
             lower: lo,
             upper: hi,
             verdict,
             bound,
+            margin,
             safe_share,
             no_control_seen,
         });
@@ -541,13 +635,57 @@ fn branch_and_bound(
     Ok(CertifyPart {
         region_lower: Vec::new(),
         region_upper: Vec::new(),
+        hold: held.map_or(0.0, |h| h.hold()),
         boxes,
-        dropped_outside_safe_set: dropped,
+        dropped_outside_union_set: dropped,
         seconds: start.elapsed().as_secs_f64(),
         leaves,
         witnesses,
         infeasible_witnesses,
+        lipschitz,
     })
+}
+
+/// Whether an interval bound proves that no `u` in `U` meets every robust row at any
+/// state of the box, from the rows' enclosures `a(x) . u + d(x) >= 0`
+/// (`d = Psi + min_W P - rate term`, [`RowEnclosure::drift`]):
+/// - one row alone: `max_{u in U} a . u + d < 0` over the whole box;
+/// - one input: every row whose `a` keeps one sign asks `u >= t(x)` (`a > 0`) or
+///   `u <= t(x)` (`a < 0`) with `t = -d / a`; if the least lower threshold over the
+///   box lies above the greatest upper one (or past `U`'s edge), no `u` is left at
+///   any state.
+fn no_control_meets_the_rows(
+    enclosures: &[RowEnclosure],
+    u_box: Option<&BoxSet>,
+    w_box: &BoxSet,
+    m: usize,
+) -> bool {
+    let u: Vec<Interval> = (0..m)
+        .map(|j| match u_box {
+            Some(b) => Interval::new(b.lower[j], b.upper[j]),
+            None => Interval::ENTIRE,
+        })
+        .collect();
+    let (mut need_above, mut need_below) = (u[0].lo, u[0].hi);
+    for e in enclosures {
+        let d = e.drift(w_box);
+        let mut reach = Interval::point(d.hi);
+        for j in 0..m {
+            reach = reach.add(e.a[j].mul(u[j]));
+        }
+        if reach.hi < 0.0 {
+            return true;
+        }
+        if m == 1 {
+            let t = d.neg().div(e.a[0]);
+            if e.a[0].lo > 0.0 {
+                need_above = need_above.max(t.lo);
+            } else if e.a[0].hi < 0.0 {
+                need_below = need_below.min(t.hi);
+            }
+        }
+    }
+    m == 1 && need_above > need_below
 }
 
 /// The verified boxes of a report as a lookup a shield can afford on the hot path: a

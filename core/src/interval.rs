@@ -10,8 +10,11 @@ use crate::expr::{Func1, Func2};
 use crate::symbolic::Scalar;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
-/// `[lo, hi]`; `lo <= hi`, or both NaN when an operation has no meaning (then every
-/// test on it fails, which callers read as "not proven").
+/// `[lo, hi]` with `lo <= hi`, never NaN. An operation that has no meaning at some
+/// point of its operands (`ln` or `sqrt` of a negative number, `inf - inf`, `0 / 0`)
+/// gives the whole line, [`Interval::ENTIRE`]: the value there is NaN, which no
+/// bound holds, so every test on it (`lo >= 0`, `hi < 0`) fails and nothing that
+/// reads it is proven.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Interval {
     pub lo: f64,
@@ -43,13 +46,34 @@ impl Interval {
         hi: f64::INFINITY,
     };
 
+    /// `[lo, hi]`; a NaN end (or ends out of order, which only a NaN upstream can
+    /// make) gives the whole line.
     pub fn new(lo: f64, hi: f64) -> Interval {
-        debug_assert!(lo <= hi || lo.is_nan() || hi.is_nan());
-        Interval { lo, hi }
+        if lo <= hi {
+            Interval { lo, hi }
+        } else {
+            Interval::ENTIRE
+        }
     }
 
+    /// The point `v`; NaN gives the whole line.
     pub fn point(v: f64) -> Interval {
-        Interval { lo: v, hi: v }
+        Interval::new(v, v)
+    }
+
+    /// The smallest interval holding every candidate; any NaN gives the whole line
+    /// (`f64::min` and `f64::max` would drop it).
+    fn hull_of(candidates: &[f64]) -> Interval {
+        let mut lo = f64::INFINITY;
+        let mut hi = f64::NEG_INFINITY;
+        for c in candidates {
+            if c.is_nan() {
+                return Interval::ENTIRE;
+            }
+            lo = lo.min(*c);
+            hi = hi.max(*c);
+        }
+        Interval::new(lo, hi)
     }
 
     pub fn contains(&self, v: f64) -> bool {
@@ -70,11 +94,8 @@ impl Interval {
     }
 
     fn outward(lo: f64, hi: f64, ulps: usize) -> Interval {
-        if lo.is_nan() || hi.is_nan() {
-            return Interval {
-                lo: f64::NAN,
-                hi: f64::NAN,
-            };
+        if !(lo <= hi) {
+            return Interval::ENTIRE;
         }
         Interval {
             lo: down(lo, ulps),
@@ -88,10 +109,7 @@ impl Interval {
     }
 
     pub fn hull(&self, o: &Interval) -> Interval {
-        Interval {
-            lo: self.lo.min(o.lo),
-            hi: self.hi.max(o.hi),
-        }
+        Interval::hull_of(&[self.lo, self.hi, o.lo, o.hi])
     }
 
     pub fn abs(&self) -> Interval {
@@ -105,14 +123,22 @@ impl Interval {
     }
 
     pub fn min(&self, o: &Interval) -> Interval {
-        Interval::new(self.lo.min(o.lo), self.hi.min(o.hi))
+        let lo = Interval::hull_of(&[self.lo, o.lo]).lo;
+        let hi = Interval::hull_of(&[self.hi, o.hi]).lo;
+        Interval::new(lo, hi)
     }
 
     pub fn max(&self, o: &Interval) -> Interval {
-        Interval::new(self.lo.max(o.lo), self.hi.max(o.hi))
+        let lo = Interval::hull_of(&[self.lo, o.lo]).hi;
+        let hi = Interval::hull_of(&[self.hi, o.hi]).hi;
+        Interval::new(lo, hi)
     }
 
+    /// Clamped into `[lo, hi]` (`lo <= hi`, not NaN).
     pub fn clamp(&self, lo: f64, hi: f64) -> Interval {
+        if !(lo <= hi) {
+            return Interval::ENTIRE;
+        }
         Interval::new(self.lo.clamp(lo, hi), self.hi.clamp(lo, hi))
     }
 
@@ -121,6 +147,12 @@ impl Interval {
         let (a, b) = (f(self.lo), f(self.hi));
         let (lo, hi) = if increasing { (a, b) } else { (b, a) };
         Interval::outward(lo, hi, LIBM_ULPS).widen(f64::MIN_POSITIVE)
+    }
+
+    /// Where `f` is defined on `[lo, ..)` only: the whole line when the interval
+    /// reaches below `lo` (the value is NaN there).
+    fn defined_from(&self, lo: f64) -> bool {
+        self.lo >= lo
     }
 
     /// `sin` over the interval: the ends, and +-1 where a crest or trough lies inside.
@@ -164,29 +196,26 @@ impl Scalar for Interval {
     fn mul(self, b: Self) -> Self {
         // 0 * inf is taken as 0: the exact product of a zero and any finite number.
         let p = |x: f64, y: f64| if x == 0.0 || y == 0.0 { 0.0 } else { x * y };
-        let c = [
+        let c = Interval::hull_of(&[
             p(self.lo, b.lo),
             p(self.lo, b.hi),
             p(self.hi, b.lo),
             p(self.hi, b.hi),
-        ];
-        let lo = c.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = c.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        Interval::outward(lo, hi, 1)
+        ]);
+        Interval::outward(c.lo, c.hi, 1)
     }
     fn div(self, b: Self) -> Self {
         if b.lo <= 0.0 && b.hi >= 0.0 {
             return Interval::ENTIRE;
         }
-        let c = [
+        // `inf / inf` is NaN: the whole line.
+        let c = Interval::hull_of(&[
             self.lo / b.lo,
             self.lo / b.hi,
             self.hi / b.lo,
             self.hi / b.hi,
-        ];
-        let lo = c.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = c.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        Interval::outward(lo, hi, 1)
+        ]);
+        Interval::outward(c.lo, c.hi, 1)
     }
     fn powi(self, n: i32) -> Self {
         if n == 0 {
@@ -208,9 +237,9 @@ impl Scalar for Interval {
         acc
     }
     fn powf(self, c: f64) -> Self {
-        // a^c = exp(c ln a), defined for a > 0.
+        // a^c = exp(c ln a), defined for a > 0 (and at 0 for c > 0).
         if self.lo <= 0.0 {
-            if c > 0.0 && self.hi >= 0.0 && self.lo >= 0.0 {
+            if c > 0.0 && self.lo == 0.0 {
                 let hi = Interval::point(self.hi).ln().mul(Interval::point(c)).exp();
                 return Interval::new(0.0, hi.hi);
             }
@@ -241,27 +270,21 @@ impl Scalar for Interval {
                 let r = self.monotone(f64::exp, true);
                 Interval::new(r.lo.max(0.0), r.hi)
             }
+            // ln 0 = -inf; below 0 the value is NaN, so the whole line.
             Func1::Ln => {
-                if self.hi <= 0.0 {
-                    Interval {
-                        lo: f64::NAN,
-                        hi: f64::NAN,
-                    }
-                } else if self.lo <= 0.0 {
+                if !self.defined_from(0.0) {
+                    Interval::ENTIRE
+                } else if self.lo == 0.0 {
                     Interval::new(f64::NEG_INFINITY, self.monotone(f64::ln, true).hi)
                 } else {
                     self.monotone(f64::ln, true)
                 }
             }
             Func1::Sqrt => {
-                let s = self.max(&Interval::point(0.0));
-                if self.hi < 0.0 {
-                    return Interval {
-                        lo: f64::NAN,
-                        hi: f64::NAN,
-                    };
+                if !self.defined_from(0.0) {
+                    return Interval::ENTIRE;
                 }
-                let r = s.monotone(f64::sqrt, true);
+                let r = self.monotone(f64::sqrt, true);
                 Interval::new(r.lo.max(0.0), r.hi)
             }
             Func1::Tanh => self.monotone(f64::tanh, true).clamp(-1.0, 1.0),

@@ -14,7 +14,8 @@
 //! - [`falsify`]: the search for counterexamples that the paper's conclusion
 //!   proposes to feed back into Algorithm 1 (which lives in `cbfd-learn`);
 //! - [`certify`]: a proof, box by box, that the network meets its robust rows (the
-//!   paper leaves verification to future work), over [`interval`]s;
+//!   paper leaves verification to future work), over [`interval`]s, with the
+//!   sampled-data margin of the held control from [`held_step`];
 //! - [`expr`] and [`symbolic`]: the expressions of a scenario file and their
 //!   derivatives, taken symbolically at load.
 
@@ -24,6 +25,7 @@ pub mod disturbance;
 pub mod error;
 pub mod expr;
 pub mod falsify;
+pub mod held_step;
 pub mod interval;
 pub mod limits;
 pub mod model;

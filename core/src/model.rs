@@ -316,6 +316,18 @@ impl Model {
         margin
     }
 
+    /// The smallest [`crate::barrier::RobustRow::union_set_margin`] over the
+    /// barriers: `>= 0` on `C_1 n C_2(w_j)` for some `w_j` per barrier, a superset of
+    /// the union over `w` of `C_1 n C_2(w)` for all barriers at once. The certificate
+    /// proves the rows there.
+    pub fn union_set_margin(&self, x: &[f64]) -> f64 {
+        let mut margin = f64::INFINITY;
+        self.for_each_row(x, |_, row| {
+            margin = margin.min(row.union_set_margin(&self.system.w_box));
+        });
+        margin
+    }
+
     /// `count` initial states drawn uniformly from `X0` with `seed`.
     pub fn sample_initial_states(&self, count: usize, seed: u64) -> Vec<Vec<f64>> {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);

@@ -615,15 +615,23 @@ fn gamma(k: usize) -> f64 {
     ku / (1.0 - ku)
 }
 
-/// `v` widened by `rel` of its magnitude and the smallest `f32` subnormal: what one or
-/// a few `f32` roundings of a value in `v` can add.
+/// Half the smallest `f32` subnormal, `2^-150`: the absolute error a product or
+/// quotient can add when its result underflows (`fl(x y) = x y (1 + d) + e`,
+/// `|e| <= 2^-150`; sums and differences that underflow are exact).
+const F32_UNDERFLOW: f64 = f32::from_bits(1) as f64 / 2.0;
+
+/// `v` widened by `rel` of its magnitude and two of the smallest `f32` subnormals: what
+/// one or a few `f32` roundings (or a 2-ulp `tanhf`) of a value in `v` can add.
 fn widen_f32(v: Interval, rel: f64) -> Interval {
-    v.widen(rel * v.mag() + f32::from_bits(1) as f64)
+    v.widen(rel * v.mag() + 2.0 * f32::from_bits(1) as f64)
 }
 
 /// Interval bounds of the features over a box (see [`Mlp::output_bounds`]).
 pub struct FeatureBounds {
     tapes: Vec<crate::symbolic::Tape>,
+    /// Per expression feature, its gradient over the states; `None` when a feature
+    /// has no derivative everywhere (`abs`, `min`, `max`, `wrap`).
+    gradients: Option<Vec<crate::symbolic::Tape>>,
 }
 
 impl FeatureMap {
@@ -631,7 +639,11 @@ impl FeatureMap {
     /// features as tapes (any smooth or not function evaluates over intervals).
     pub fn bounds(&self) -> Result<FeatureBounds> {
         let mut tapes = Vec::new();
-        if let FeatureMap::Expr { programs, .. } = self {
+        let mut gradients = Some(Vec::new());
+        if let FeatureMap::Expr {
+            programs, states, ..
+        } = self
+        {
             for p in programs {
                 let mut g = crate::symbolic::Graph::new();
                 let id = g.add_program(p);
@@ -639,9 +651,49 @@ impl FeatureMap {
                     g.tape(&[id])
                         .map_err(|e| Error::argument("features", e.to_string()))?,
                 );
+                let grad: std::result::Result<Vec<_>, _> =
+                    (0..states.len()).map(|i| g.derivative(id, i)).collect();
+                let tape = grad.and_then(|d| g.tape(&d)).ok();
+                gradients = gradients.zip(tape).map(|(mut all, t)| {
+                    all.push(t);
+                    all
+                });
             }
         }
-        Ok(FeatureBounds { tapes })
+        Ok(FeatureBounds { tapes, gradients })
+    }
+
+    /// The Jacobian of the features (exact arithmetic) over the box `x`: `d` rows of
+    /// `n`; `None` when a feature has no derivative everywhere.
+    fn jacobian(&self, b: &FeatureBounds, x: &[Interval]) -> Option<Vec<Vec<Interval>>> {
+        use crate::expr::Func1;
+        let n = x.len();
+        let zero = Interval::point(0.0);
+        let unit = |i: usize| {
+            let mut row = vec![zero; n];
+            row[i] = Interval::point(1.0);
+            row
+        };
+        Some(match self {
+            FeatureMap::Unicycle => {
+                let (mut s, mut c) = (vec![zero; n], vec![zero; n]);
+                s[2] = x[2].call1(Func1::Cos);
+                c[2] = x[2].call1(Func1::Sin).neg();
+                vec![unit(0), unit(1), s, c]
+            }
+            FeatureMap::Identity { n } => (0..*n).map(unit).collect(),
+            FeatureMap::Expr { .. } => {
+                let tapes = b.gradients.as_ref()?;
+                tapes
+                    .iter()
+                    .map(|t| {
+                        let mut row = vec![zero; n];
+                        t.eval(x, &mut row);
+                        row
+                    })
+                    .collect()
+            }
+        })
     }
 
     /// Contains the `f32` features the kernel computes at every state of the box `x`.
@@ -703,7 +755,10 @@ impl Mlp {
                     y = y.add(Interval::point(w).mul(*ai));
                     magnitude += w.abs() * ai.mag();
                 }
-                let e = gamma(layer.inp + 1) * magnitude * (1.0 + 4.0 * F32_U);
+                // Each of the `inp` products may also underflow (FMA: none does, its
+                // product is exact), and the sums carry that error on.
+                let e = gamma(layer.inp + 1) * magnitude * (1.0 + 4.0 * F32_U)
+                    + (layer.inp + 1) as f64 * F32_UNDERFLOW * (1.0 + 4.0 * F32_U);
                 z.push(y.widen(e));
                 eps.push(e);
             }
@@ -733,15 +788,92 @@ impl Mlp {
             }
         }
         for j in 0..self.outputs() {
-            let mut v = a[j]
-                .mul(Interval::point(self.out_std[j] as f64))
-                .add(Interval::point(self.out_mean[j] as f64));
-            v = widen_f32(v, 3.0 * F32_U);
+            // The kernel computes `fl(fl(o s) + m)`. With `p = fl(o s) = o s (1 + d1) + e1`
+            // and `fl(p + m) = (p + m)(1 + d2)`, its distance from `v = o s + m` is
+            // `|o s d1 + e1 + d2 (v + o s d1 + e1)| <= u (1 + u) |o s| + u |v| + (1 + u) e1`:
+            // under cancellation (`|v|` far below `|o s|`) the first term is the one
+            // that counts.
+            let scaled = a[j].mul(Interval::point(self.out_std[j] as f64));
+            let exact = scaled.add(Interval::point(self.out_mean[j] as f64));
+            let error = (F32_U * (1.0 + F32_U) * scaled.mag()
+                + F32_U * exact.mag()
+                + (1.0 + F32_U) * F32_UNDERFLOW)
+                * (1.0 + 4.0 * F32_U);
+            let mut v = exact.widen(error);
             if let (Some(lo), Some(hi)) = (&self.u_lower, &self.u_upper) {
                 v = v.clamp(lo[j] as f64, hi[j] as f64);
             }
             u[j] = v;
         }
+    }
+
+    /// Bounds of `|d u_j / d x_i|` over the box `x`, the largest over the outputs `j`,
+    /// one per state `i`: the network's Lipschitz constant along each state, in exact
+    /// arithmetic and before the saturation to `U` (which only lowers it). The
+    /// Jacobian is propagated forward in intervals: the features', the normalization,
+    /// and per layer `W J` times the activation's derivative over the layer's
+    /// pre-activation interval (ReLU: `0`, `1` or `[0, 1]`; tanh: `1 - tanh^2`).
+    /// `None` when a feature has no derivative everywhere.
+    pub fn gradient_bounds(&self, fb: &FeatureBounds, x: &[Interval]) -> Option<Vec<f64>> {
+        let n = x.len();
+        let d = self.features.dim();
+        let mut jac = self.features.jacobian(fb, x)?;
+        let mut a = vec![Interval::point(0.0); d];
+        self.features.enclose(fb, x, &mut a);
+        for i in 0..d {
+            let s = Interval::point(self.in_std[i] as f64);
+            a[i] = a[i].sub(Interval::point(self.in_mean[i] as f64)).div(s);
+            jac[i].iter_mut().for_each(|v| *v = v.div(s));
+        }
+        let last = self.layers.len() - 1;
+        for (k, layer) in self.layers.iter().enumerate() {
+            let mut z = Vec::with_capacity(layer.out);
+            let mut next = Vec::with_capacity(layer.out);
+            for o in 0..layer.out {
+                let mut y = Interval::point(layer.b[o] as f64);
+                let mut row = vec![Interval::point(0.0); n];
+                for i in 0..layer.inp {
+                    let w = Interval::point(layer.w[o * layer.inp + i] as f64);
+                    y = y.add(w.mul(a[i]));
+                    for (r, j) in row.iter_mut().zip(&jac[i]) {
+                        *r = r.add(w.mul(*j));
+                    }
+                }
+                z.push(y);
+                next.push(row);
+            }
+            if k != last {
+                for o in 0..z.len() {
+                    let y = &z[o];
+                    let slope = match self.activation {
+                        Activation::Relu if y.lo > 0.0 => Interval::point(1.0),
+                        Activation::Relu if y.hi < 0.0 => Interval::point(0.0),
+                        Activation::Relu => Interval::new(0.0, 1.0),
+                        Activation::Tanh => {
+                            let t = y.call1(crate::expr::Func1::Tanh).abs();
+                            Interval::point(1.0).sub(t.mul(t)).max(&Interval::point(0.0))
+                        }
+                    };
+                    next[o].iter_mut().for_each(|v| *v = v.mul(slope));
+                    z[o] = activate_interval(self.activation, &z[o]);
+                }
+            }
+            a = z;
+            jac = next;
+        }
+        Some(
+            (0..n)
+                .map(|i| {
+                    (0..self.outputs())
+                        .map(|j| {
+                            jac[j][i]
+                                .mul(Interval::point(self.out_std[j] as f64))
+                                .mag()
+                        })
+                        .fold(0.0, f64::max)
+                })
+                .collect(),
+        )
     }
 
     /// A lower bound of `sign * y_j` (`y` the last layer's output) over the input box,
@@ -814,6 +946,14 @@ impl Mlp {
                 .collect();
         }
         c.lo
+    }
+}
+
+/// The activation over a pre-activation interval `y` (exact arithmetic).
+fn activate_interval(a: Activation, y: &Interval) -> Interval {
+    match a {
+        Activation::Relu => Interval::new(y.lo.max(0.0), y.hi.max(0.0)),
+        Activation::Tanh => y.call1(crate::expr::Func1::Tanh),
     }
 }
 

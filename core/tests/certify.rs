@@ -176,7 +176,12 @@ fn a_constant_network_on_the_example_is_certified_by_hand() {
         Activation::Relu,
     );
     let region = BoxSet::new(&[2.0, 0.0], &[3.0, 1.0]);
-    let r = certify(&sc, &mlp, &region, &CertifySettings::default()).unwrap();
+    // The continuous-time rows, which the hand computation bounds.
+    let continuous = CertifySettings {
+        hold: Some(0.0),
+        ..Default::default()
+    };
+    let r = certify(&sc, &mlp, &region, &continuous).unwrap();
     assert_eq!(r.boxes, 1, "one box suffices");
     assert_eq!(r.verified, 1.0);
     let bound = r.worst_certified_bound.unwrap();
@@ -185,6 +190,13 @@ fn a_constant_network_on_the_example_is_certified_by_hand() {
         "certified {bound}, by hand 5.4"
     );
     assert!(bound <= 6.22);
+    // Held for the scenario's `dt`, the bound drops by the sampled-data margin, which
+    // is positive and still leaves the box verified.
+    let held = certify(&sc, &mlp, &region, &CertifySettings::default()).unwrap();
+    assert_eq!((held.boxes, held.verified, held.hold), (1, 1.0, sc.dt));
+    let margin = held.largest_margin.unwrap();
+    assert!(margin > 0.0, "{held:?}");
+    assert!((held.worst_certified_bound.unwrap() - (bound - margin)).abs() < 1e-9);
 }
 
 /// The double integrator's Example with a network that pushes the vehicle into the
@@ -219,7 +231,7 @@ fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
     assert!(r.falsified > 0.0 && !r.witnesses.is_empty(), "{r:?}");
     // With `U` unbounded a control meets the one row everywhere: every falsified box
     // is apart from states without one.
-    assert_eq!(r.infeasible, 0.0);
+    assert_eq!(r.proven_infeasible, 0.0);
     assert_eq!(r.falsified_apart, r.falsified);
     for w in &r.witnesses {
         assert!(
@@ -263,9 +275,10 @@ fn a_planted_unsafe_network_is_falsified_where_it_is_unsafe() {
 
 /// The Example with `U = [-0.125, 0.125]`: where the row asks for more than `U` gives, no
 /// control meets it. A network at the top of `U` (the most any control can give, as
-/// `Lg Lf h = 2 x1 > 0` here) violates the row only there: those boxes are infeasible,
-/// none falsified. A network at the bottom of `U` is falsified where the top would
-/// have met the row.
+/// `Lg Lf h = 2 x1 > 0` here) violates the row only there: those boxes are proven
+/// infeasible or undecided, none falsified, and every state drawn in a proven box has
+/// no control. A network at the bottom of `U` is falsified where the top would have
+/// met the row.
 #[test]
 fn where_no_control_meets_the_rows_the_box_is_infeasible_not_falsified() {
     let mut sc = model("double_integrator.toml");
@@ -289,12 +302,19 @@ fn where_no_control_meets_the_rows_the_box_is_infeasible_not_falsified() {
     let u_box = sc.system.u_box.clone();
     let best = certify(&sc, &constant(0.125), &region, &settings).unwrap();
     assert_eq!(best.falsified, 0.0, "{best:?}");
-    assert!(best.infeasible > 0.0 && best.verified > 0.0, "{best:?}");
-    assert!(!best.infeasible_witnesses.is_empty());
+    assert!(best.proven_infeasible > 0.0 && best.verified > 0.0, "{best:?}");
     for w in &best.infeasible_witnesses {
         let rows = sc.rows(&w.state, true);
-        assert!(sc.safe_set_margin(&w.state) >= 0.0, "{w:?}");
+        assert!(sc.union_set_margin(&w.state) >= 0.0, "{w:?}");
         assert!(!admits_control(&rows, u_box.as_ref(), 1), "{w:?}");
+    }
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(4);
+    for l in best.leaves.iter().filter(|l| l.verdict == Verdict::ProvenInfeasible) {
+        for _ in 0..20 {
+            let s: Vec<f64> = (0..2).map(|i| rng.random_range(l.lower[i]..=l.upper[i])).collect();
+            let rows = sc.rows(&s, true);
+            assert!(!admits_control(&rows, u_box.as_ref(), 1), "{l:?} at {s:?}");
+        }
     }
     let worst = certify(&sc, &constant(-0.125), &region, &settings).unwrap();
     assert!(worst.falsified > 0.0, "{worst:?}");
@@ -586,30 +606,35 @@ fn a_certificate_file_reads_back_and_is_refused_for_other_weights() {
     }
 }
 
-/// `falsified_apart` by hand, over two parts of `[0, 6]` cut at 3: of the falsified
-/// boxes `[0, 1]` touches the infeasible `[1, 2]`, `[3, 4]` has a state without a
-/// control itself, and only `[5, 6]` is apart (a sixth of the safe volume). Touching
-/// is across parts too: `[2, 3]`, falsified in the second variant, touches `[1, 2]`.
+/// `falsified_apart` and `delta` by hand, over two parts of `[0, 6]` cut at 3: of the
+/// falsified boxes `[0, 1]` touches the proven-infeasible `[1, 2]`; `[3, 4]` has a
+/// state without a control drawn in it, which proves nothing, so it is apart, as is
+/// `[5, 6]` (together a third of the volume); the farthest, `[5, 6]`, lies 3 from
+/// `[1, 2]`, half the region's side. Touching is across parts too: `[2, 3]`,
+/// falsified in the second variant, touches `[1, 2]`.
 #[test]
-fn falsified_apart_counts_the_boxes_that_touch_no_state_without_a_control() {
+fn falsified_apart_counts_the_boxes_that_touch_no_proven_infeasible_box() {
     use cbfd_core::certify::{CertifyPart, CertifyReport, Leaf};
     let leaf = |lo: f64, verdict: Verdict, no_control_seen: bool| Leaf {
         lower: vec![lo],
         upper: vec![lo + 1.0],
         verdict,
         bound: -1.0,
+        margin: 0.0,
         safe_share: 1.0,
         no_control_seen,
     };
     let part = |leaves: Vec<Leaf>| CertifyPart {
         region_lower: vec![0.0],
         region_upper: vec![6.0],
+        hold: 0.01,
         boxes: leaves.len(),
-        dropped_outside_safe_set: 0,
+        dropped_outside_union_set: 0,
         seconds: 0.0,
         leaves,
         witnesses: Vec::new(),
         infeasible_witnesses: Vec::new(),
+        lipschitz: None,
     };
     use Verdict::*;
     let report = |middle: Verdict| {
@@ -627,7 +652,7 @@ fn falsified_apart_counts_the_boxes_that_touch_no_state_without_a_control() {
                     0,
                     part(vec![
                         leaf(0.0, Falsified, false),
-                        leaf(1.0, Infeasible, true),
+                        leaf(1.0, ProvenInfeasible, true),
                         leaf(2.0, middle, false),
                     ]),
                 ),
@@ -639,12 +664,14 @@ fn falsified_apart_counts_the_boxes_that_touch_no_state_without_a_control() {
     let near = |a: f64, b: f64| (a - b).abs() < 1e-12;
     let r = report(Verified);
     assert!(
-        near(r.falsified, 0.5) && near(r.falsified_apart, 1.0 / 6.0),
+        near(r.falsified, 0.5) && near(r.falsified_apart, 2.0 / 6.0),
         "{r:?}"
     );
+    assert!(near(r.proven_infeasible, 1.0 / 6.0) && near(r.falsified_gap.unwrap(), 0.5));
+    assert_eq!(r.hold, 0.01);
     let r = report(Falsified);
     assert!(
-        near(r.falsified, 4.0 / 6.0) && near(r.falsified_apart, 1.0 / 6.0),
+        near(r.falsified, 4.0 / 6.0) && near(r.falsified_apart, 2.0 / 6.0),
         "{r:?}"
     );
 }
