@@ -28,12 +28,12 @@ use crate::barrier::{RowEnclosure, RowsTape};
 use crate::error::{Error, Result};
 use crate::held_step::HeldStep;
 use crate::interval::Interval;
-use crate::symbolic::Scalar;
 use crate::limits::*;
 use crate::model::Model;
 use crate::nn::Mlp;
 use crate::qp::{admits_control, safe_window};
 use crate::simulate::Shard;
+use crate::symbolic::Scalar;
 use crate::system::BoxSet;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -453,10 +453,7 @@ impl CertifyReport {
                 .map(|l| l.bound)
                 .reduce(f64::min),
             boxes,
-            dropped_outside_union_set: order
-                .iter()
-                .map(|(_, r)| r.dropped_outside_union_set)
-                .sum(),
+            dropped_outside_union_set: order.iter().map(|(_, r)| r.dropped_outside_union_set).sum(),
             seconds,
             boxes_per_second: boxes as f64 / seconds.max(1e-9),
             witnesses: worst(|r| &r.witnesses),
@@ -537,7 +534,8 @@ fn branch_and_bound(
             .map(|(r, g)| (Interval::point(*r).sub(Interval::point(*g))).lo)
             .fold(f64::INFINITY, f64::min);
         let margin = margins.iter().copied().fold(0.0, f64::max);
-        let proven_infeasible = bound < 0.0 && no_control_meets_the_rows(&enclosures, u_box, w_box, m);
+        let proven_infeasible =
+            bound < 0.0 && no_control_meets_the_rows(&enclosures, u_box, w_box, m);
         // A witness decides a small box; a large one is split further, so that the
         // falsified volume is where the witnesses are, not the box they were found in.
         let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
@@ -564,7 +562,10 @@ fn branch_and_bound(
                 continue;
             }
             safe += 1;
-            if bound >= 0.0 || proven_infeasible || (witness.is_some() && (no_control_seen || !deciding)) {
+            if bound >= 0.0
+                || proven_infeasible
+                || (witness.is_some() && (no_control_seen || !deciding))
+            {
                 continue;
             }
             let mut control = vec![0.0; m];
@@ -619,9 +620,9 @@ fn branch_and_bound(
             }
             Verdict::Undecided
         };
-        lipschitz = lipschitz.zip(mlp.gradient_bounds(&features, &x)).map(|(a, b)| {
-            a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect()
-        });
+        lipschitz = lipschitz
+            .zip(mlp.gradient_bounds(&features, &x))
+            .map(|(a, b)| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect());
         leaves.push(Leaf {
             lower: lo,
             upper: hi,
@@ -654,7 +655,7 @@ fn branch_and_bound(
 ///   `u <= t(x)` (`a < 0`) with `t = -d / a`; if the least lower threshold over the
 ///   box lies above the greatest upper one (or past `U`'s edge), no `u` is left at
 ///   any state.
-fn no_control_meets_the_rows(
+pub fn no_control_meets_the_rows(
     enclosures: &[RowEnclosure],
     u_box: Option<&BoxSet>,
     w_box: &BoxSet,

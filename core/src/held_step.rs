@@ -159,8 +159,17 @@ impl HeldStep {
         let mut e: Vec<Interval> = x.to_vec();
         for attempt in 0..12 {
             let v = self.velocity(&e, u, &w);
-            let reach: Vec<Interval> = x.iter().zip(&v).map(|(xi, vi)| xi.add(step.mul(*vi))).collect();
-            if attempt > 0 && reach.iter().zip(&e).all(|(r, ei)| ei.lo <= r.lo && r.hi <= ei.hi) {
+            let reach: Vec<Interval> = x
+                .iter()
+                .zip(&v)
+                .map(|(xi, vi)| xi.add(step.mul(*vi)))
+                .collect();
+            if attempt > 0
+                && reach
+                    .iter()
+                    .zip(&e)
+                    .all(|(r, ei)| ei.lo <= r.lo && r.hi <= ei.hi)
+            {
                 return Some(e);
             }
             // The next guess: the reach widened beyond the box by a tenth of its growth,
@@ -190,7 +199,11 @@ impl HeldStep {
         };
         let (m, l) = (self.m, self.l);
         let w = self.w();
-        let speed: Vec<Interval> = self.velocity(&e, u, &w).iter().map(|v| Interval::point(v.mag())).collect();
+        let speed: Vec<Interval> = self
+            .velocity(&e, u, &w)
+            .iter()
+            .map(|v| Interval::point(v.mag()))
+            .collect();
         let per_axis = m + 1 + l + l * l + l;
         for (b, tapes) in self.gradients.iter().enumerate() {
             let mut total = Interval::point(0.0);
@@ -222,7 +235,11 @@ impl HeldStep {
                 });
             }
             let margin = total.mul(Interval::point(self.hold)).hi;
-            out[b] = if margin.is_nan() { f64::INFINITY } else { margin };
+            out[b] = if margin.is_nan() {
+                f64::INFINITY
+            } else {
+                margin
+            };
         }
     }
 }

@@ -157,7 +157,11 @@ impl Interval {
 
     /// `sin` over the interval: the ends, and +-1 where a crest or trough lies inside.
     fn sin_of(&self) -> Interval {
-        if !(self.lo.is_finite() && self.hi.is_finite()) || self.width() >= TAU {
+        // sin of an infinity is NaN.
+        if !(self.lo.is_finite() && self.hi.is_finite()) {
+            return Interval::ENTIRE;
+        }
+        if self.width() >= TAU {
             return Interval::new(-1.0, 1.0);
         }
         let (a, b) = (self.lo.sin(), self.hi.sin());
@@ -413,6 +417,66 @@ mod tests {
                 }
             }
         }
+    }
+
+    // A value that is NaN at some point of the operands gives the whole line, never an
+    // inverted or NaN interval that a `lo >= 0` or `hi < 0` test could read as proven.
+    #[test]
+    fn an_operation_that_is_nan_somewhere_gives_the_whole_line() {
+        let e = Interval::ENTIRE;
+        let cases = [
+            ("ln of [-1, 2]", Interval::new(-1.0, 2.0).call1(Func1::Ln)),
+            ("ln of [-2, -1]", Interval::new(-2.0, -1.0).call1(Func1::Ln)),
+            (
+                "sqrt of [-1, 4]",
+                Interval::new(-1.0, 4.0).call1(Func1::Sqrt),
+            ),
+            (
+                "sqrt of [-4, -1]",
+                Interval::new(-4.0, -1.0).call1(Func1::Sqrt),
+            ),
+            ("x^0.5 of [-1, 4]", Interval::new(-1.0, 4.0).powf(0.5)),
+            (
+                "[1, inf] / [1, inf]",
+                Interval::new(1.0, f64::INFINITY).div(Interval::new(1.0, f64::INFINITY)),
+            ),
+            (
+                "inf - inf",
+                Interval::point(f64::INFINITY).sub(Interval::point(f64::INFINITY)),
+            ),
+            ("the point NaN", Interval::point(f64::NAN)),
+            (
+                "NaN + 1",
+                Interval::point(f64::NAN).add(Interval::point(1.0)),
+            ),
+            (
+                "hull with NaN",
+                Interval::new(0.0, 1.0).hull(&Interval::point(f64::NAN)),
+            ),
+            (
+                "ln(sqrt([-1, 1]))",
+                Interval::new(-1.0, 1.0).call1(Func1::Sqrt).ln(),
+            ),
+            ("sin of NaN", Interval::point(f64::NAN).call1(Func1::Sin)),
+        ];
+        for (name, r) in cases {
+            assert_eq!(r, e, "{name}");
+        }
+        // The whole line is any value: its min and max with [0, 1] are half-lines.
+        let nan = Interval::point(f64::NAN);
+        assert_eq!(
+            Interval::new(0.0, 1.0).min(&nan),
+            Interval::new(f64::NEG_INFINITY, 1.0)
+        );
+        assert_eq!(
+            Interval::new(0.0, 1.0).max(&nan),
+            Interval::new(0.0, f64::INFINITY)
+        );
+        // At the edge of the domain, and inside it, the values are finite and held.
+        let r = Interval::new(0.0, 4.0).call1(Func1::Sqrt);
+        assert!(r.contains(0.0) && r.contains(2.0) && r.lo >= 0.0);
+        let r = Interval::new(0.0, 1.0).call1(Func1::Ln);
+        assert!(r.lo == f64::NEG_INFINITY && r.contains(0.0));
     }
 
     #[test]

@@ -851,7 +851,9 @@ impl Mlp {
                         Activation::Relu => Interval::new(0.0, 1.0),
                         Activation::Tanh => {
                             let t = y.call1(crate::expr::Func1::Tanh).abs();
-                            Interval::point(1.0).sub(t.mul(t)).max(&Interval::point(0.0))
+                            Interval::point(1.0)
+                                .sub(t.mul(t))
+                                .max(&Interval::point(0.0))
                         }
                     };
                     next[o].iter_mut().for_each(|v| *v = v.mul(slope));
@@ -865,11 +867,7 @@ impl Mlp {
             (0..n)
                 .map(|i| {
                     (0..self.outputs())
-                        .map(|j| {
-                            jac[j][i]
-                                .mul(Interval::point(self.out_std[j] as f64))
-                                .mag()
-                        })
+                        .map(|j| jac[j][i].mul(Interval::point(self.out_std[j] as f64)).mag())
                         .fold(0.0, f64::max)
                 })
                 .collect(),

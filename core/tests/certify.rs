@@ -302,16 +302,25 @@ fn where_no_control_meets_the_rows_the_box_is_infeasible_not_falsified() {
     let u_box = sc.system.u_box.clone();
     let best = certify(&sc, &constant(0.125), &region, &settings).unwrap();
     assert_eq!(best.falsified, 0.0, "{best:?}");
-    assert!(best.proven_infeasible > 0.0 && best.verified > 0.0, "{best:?}");
+    assert!(
+        best.proven_infeasible > 0.0 && best.verified > 0.0,
+        "{best:?}"
+    );
     for w in &best.infeasible_witnesses {
         let rows = sc.rows(&w.state, true);
         assert!(sc.union_set_margin(&w.state) >= 0.0, "{w:?}");
         assert!(!admits_control(&rows, u_box.as_ref(), 1), "{w:?}");
     }
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(4);
-    for l in best.leaves.iter().filter(|l| l.verdict == Verdict::ProvenInfeasible) {
+    for l in best
+        .leaves
+        .iter()
+        .filter(|l| l.verdict == Verdict::ProvenInfeasible)
+    {
         for _ in 0..20 {
-            let s: Vec<f64> = (0..2).map(|i| rng.random_range(l.lower[i]..=l.upper[i])).collect();
+            let s: Vec<f64> = (0..2)
+                .map(|i| rng.random_range(l.lower[i]..=l.upper[i]))
+                .collect();
             let rows = sc.rows(&s, true);
             assert!(!admits_control(&rows, u_box.as_ref(), 1), "{l:?} at {s:?}");
         }
@@ -674,4 +683,178 @@ fn falsified_apart_counts_the_boxes_that_touch_no_proven_infeasible_box() {
         near(r.falsified, 4.0 / 6.0) && near(r.falsified_apart, 2.0 / 6.0),
         "{r:?}"
     );
+}
+
+/// Under a constant `w*` a trajectory from the robust safe set stays in
+/// `C_1 n C_2(w*)`, which reaches past the robust safe set: the certificate asks the
+/// rows on the union `K = {h >= 0, max_W psi_1 >= 0}`. Every state of `K` drawn in the
+/// region lies in a leaf (no box holding one is dropped), and some of them lie outside
+/// the robust safe set, where a certificate of that set alone would prove nothing.
+#[test]
+fn the_leaves_cover_the_union_set() {
+    let sc = model("water_vehicle_turn_limited.toml");
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
+    let features = FeatureMap::for_model(&sc);
+    let d = features.dim();
+    let mlp = network(
+        &sc,
+        features,
+        vec![
+            random_layer(&mut rng, d, 16, 1.0),
+            random_layer(&mut rng, 16, 1, 1.0),
+        ],
+        Activation::Relu,
+    );
+    let region = cbfd_core::certify::default_region(&sc);
+    let settings = CertifySettings {
+        max_boxes: 4000,
+        ..Default::default()
+    };
+    let r = certify(&sc, &mlp, &region, &settings).unwrap();
+    assert!(
+        r.dropped_outside_union_set > 0,
+        "{}",
+        r.dropped_outside_union_set
+    );
+    let (mut in_k, mut beyond_s) = (0, 0);
+    for _ in 0..10_000 {
+        let s: Vec<f64> = (0..3)
+            .map(|i| rng.random_range(region.lower[i]..=region.upper[i]))
+            .collect();
+        if sc.union_set_margin(&s) < 0.0 {
+            continue;
+        }
+        in_k += 1;
+        beyond_s += usize::from(sc.safe_set_margin(&s) < 0.0);
+        assert!(
+            r.leaves
+                .iter()
+                .any(|l| (0..3).all(|i| l.lower[i] <= s[i] && s[i] <= l.upper[i])),
+            "{s:?} in K lies in a dropped box"
+        );
+    }
+    assert!(
+        in_k > 1000 && beyond_s > 10,
+        "{in_k} in K, {beyond_s} outside S"
+    );
+}
+
+/// A system written in the file whose barrier uses `ln` and whose drift uses `sqrt`,
+/// certified (continuous-time rows) over a region that reaches past the edge of their
+/// domains (`x1, x2 < 0`): where the rows are NaN no box is verified or proven
+/// infeasible (the intervals there are the whole line), and every state drawn in a
+/// verified box has finite rows that the network meets.
+#[test]
+fn where_ln_or_sqrt_is_nan_nothing_is_proven() {
+    let text = r#"
+name = "edges"
+dt = 0.01
+horizon_s = 1.0
+
+[system]
+kind = "expr"
+states = ["x1", "x2"]
+inputs = ["u"]
+f = ["sqrt(x2) - 1", "0"]
+g = [["1"], ["0"]]
+
+[disturbance]
+matrix = [[1.0], [0.0]]
+lower = [-0.1]
+upper = [0.1]
+
+[reference]
+kind = "expr"
+u = ["0"]
+
+[initial]
+lower = [1.0, 1.0]
+upper = [2.0, 2.0]
+
+[[barrier]]
+name = "edge"
+kind = "expr"
+h = "ln(x1) + x2 - 0.5"
+relative_degree = 1
+class_k = [1.0]
+"#;
+    let sc = (*Scenario::from_toml(text).expect("loads").model).clone();
+    let mlp = network(
+        &sc,
+        FeatureMap::for_model(&sc),
+        vec![
+            Layer::new(2, 1, vec![0.0, 0.0], vec![0.0]),
+            Layer::new(1, 1, vec![0.0], vec![2.0]),
+        ],
+        Activation::Relu,
+    );
+    let region = BoxSet::new(&[-0.5, -0.5], &[3.0, 3.0]);
+    let settings = CertifySettings {
+        max_boxes: 4000,
+        hold: Some(0.0),
+        ..Default::default()
+    };
+    let r = certify(&sc, &mlp, &region, &settings).unwrap();
+    assert!(r.verified > 0.5, "{r:?}");
+    for l in &r.leaves {
+        if matches!(l.verdict, Verdict::Verified | Verdict::ProvenInfeasible) {
+            assert!(
+                l.lower[0] >= 0.0 && l.lower[1] >= 0.0,
+                "{:?} proven where the rows are NaN: {l:?}",
+                l.verdict
+            );
+        }
+    }
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(13);
+    for l in r.leaves.iter().filter(|l| l.verdict == Verdict::Verified) {
+        for _ in 0..10 {
+            let s: Vec<f64> = (0..2)
+                .map(|i| rng.random_range(l.lower[i]..=l.upper[i]))
+                .collect();
+            let c = sc.rows(&s, true).rows()[0];
+            let value = c.a[0] * 2.0 - c.b;
+            assert!(value.is_finite() && value >= 0.0, "{l:?} at {s:?}: {value}");
+        }
+    }
+}
+
+/// The output's de-normalization `fl(fl(o s) + m)` under cancellation: a network whose
+/// output `o` is its bias (no rounding before), `s = 1.5e6` and `m` close to `-o s`, so
+/// that `|o s + m|` is far below `|o s|`. The rounding of `o s` is then many times
+/// `3u |o s + m|`, and the bounds must still hold the kernel's answer.
+#[test]
+fn the_output_bounds_cover_the_denormalization_under_cancellation() {
+    let sc = model("double_integrator.toml");
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(14);
+    let fb = FeatureMap::for_model(&sc).bounds().unwrap();
+    let x = [Interval::point(2.0), Interval::point(0.5)];
+    let mut beyond_old = 0;
+    for _ in 0..2000 {
+        let o: f32 = rng.random_range(0.5..2.0);
+        let s = 1.5e6f32;
+        let mean = -(o as f64 * s as f64) as f32 + rng.random_range(-1.0f32..1.0);
+        let mut mlp = network(
+            &sc,
+            FeatureMap::for_model(&sc),
+            vec![Layer::new(2, 1, vec![0.0, 0.0], vec![o])],
+            Activation::Relu,
+        );
+        mlp.out_std = vec![s];
+        mlp.out_mean = vec![mean];
+        let mut u = [0.0];
+        mlp.forward(&[2.0, 0.5], &mut u);
+        let mut b = [Interval::point(0.0)];
+        mlp.output_bounds(&fb, &x, &mut b);
+        assert!(
+            b[0].contains(u[0]),
+            "o {o}, m {mean}: {} outside {:?}",
+            u[0],
+            b[0]
+        );
+        let exact = o as f64 * s as f64 + mean as f64;
+        let old = 3.0 / 16_777_216.0 * exact.abs() + f32::from_bits(1) as f64;
+        beyond_old += usize::from((u[0] - exact).abs() > old);
+    }
+    // The case the old allowance, `3u |o s + m|`, missed.
+    assert!(beyond_old > 100, "{beyond_old}");
 }
