@@ -355,11 +355,15 @@ enum Command {
         /// Boxes to evaluate at most.
         #[arg(long, default_value_t = 20_000)]
         max_boxes: usize,
-        /// States drawn per box (a witness, the box's share of the safe set).
+        /// States drawn per box (a witness, the box's share of the union set K).
         #[arg(long, default_value_t = 16)]
         samples_per_box: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Seconds the controller holds its control, whose sampled-data margin the
+        /// proof includes (default: the scenario's dt; 0: the continuous-time rows).
+        #[arg(long)]
+        hold: Option<f64>,
         /// Where certify.json, certify.md and certify.png go.
         #[arg(long, default_value = "runs/certify")]
         out: PathBuf,
@@ -1178,6 +1182,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             max_boxes,
             samples_per_box,
             seed,
+            hold,
             out,
             record,
             json,
@@ -1191,6 +1196,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 max_boxes,
                 samples_per_box,
                 seed,
+                hold,
                 parts: parts.unwrap_or(shard.map_or(1, |s| s.count)),
                 ..Default::default()
             };

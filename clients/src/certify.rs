@@ -55,11 +55,12 @@ pub fn run_shard(
         settings.seed,
     )?;
     run.settings = format!(
-        "region {:?}..{:?}, samples per box {}, falsified width {:?}",
+        "region {:?}..{:?}, samples per box {}, falsified width {:?}, hold {:?}",
         &region.lower[..region.dim],
         &region.upper[..region.dim],
         settings.samples_per_box,
-        settings.falsified_width
+        settings.falsified_width,
+        settings.hold.unwrap_or(sc.model.dt)
     );
     run.parts = settings.parts;
     run.kept = settings.max_witnesses;

@@ -558,7 +558,9 @@ fn branch_and_bound(
                     }
                 })
                 .collect();
-            if !(model.union_set_margin(&s) >= 0.0) {
+            // NaN is outside K.
+            let in_k = model.union_set_margin(&s);
+            if in_k.is_nan() || in_k < 0.0 {
                 continue;
             }
             safe += 1;

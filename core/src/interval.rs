@@ -94,7 +94,7 @@ impl Interval {
     }
 
     fn outward(lo: f64, hi: f64, ulps: usize) -> Interval {
-        if !(lo <= hi) {
+        if lo.is_nan() || hi.is_nan() || lo > hi {
             return Interval::ENTIRE;
         }
         Interval {
@@ -136,7 +136,7 @@ impl Interval {
 
     /// Clamped into `[lo, hi]` (`lo <= hi`, not NaN).
     pub fn clamp(&self, lo: f64, hi: f64) -> Interval {
-        if !(lo <= hi) {
+        if lo.is_nan() || hi.is_nan() || lo > hi {
             return Interval::ENTIRE;
         }
         Interval::new(self.lo.clamp(lo, hi), self.hi.clamp(lo, hi))
