@@ -491,7 +491,8 @@ fn label_falsified_boxes(
                     }
                 })
                 .collect();
-            if model.safe_set_margin(&x) >= 0.0 {
+            // The certificate's set: the rows are asked on all of K.
+            if model.union_set_margin(&x) >= 0.0 {
                 label(&x);
                 added += 1;
             }
