@@ -11,51 +11,8 @@ use cbfd_core::qp::admits_control;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 
-fn model(name: &str) -> Model {
-    let text = std::fs::read_to_string(
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../config")
-            .join(name),
-    )
-    .unwrap();
-    (*Scenario::from_toml(&text).expect("loads").model).clone()
-}
-
-/// A network for `model` with the given layers (identity-normalized).
-fn network(model: &Model, features: FeatureMap, layers: Vec<Layer>, act: Activation) -> Mlp {
-    let d = features.dim();
-    let m = model.system.m();
-    let (u_lower, u_upper) = match &model.system.u_box {
-        Some(b) => (
-            Some(b.lower()[..m].iter().map(|v| *v as f32).collect()),
-            Some(b.upper()[..m].iter().map(|v| *v as f32).collect()),
-        ),
-        None => (None, None),
-    };
-    Mlp {
-        features,
-        activation: act,
-        in_mean: vec![0.0; d],
-        in_std: vec![1.0; d],
-        out_mean: vec![0.0; m],
-        out_std: vec![1.0; m],
-        layers,
-        u_lower,
-        u_upper,
-        scenario_name: model.name.clone(),
-        scenario_hash: model.hash,
-        iteration: 0,
-        metrics: String::new(),
-    }
-}
-
-fn random_layer(rng: &mut Xoshiro256PlusPlus, inp: usize, out: usize, scale: f32) -> Layer {
-    let w = (0..inp * out)
-        .map(|_| rng.random_range(-scale..scale))
-        .collect();
-    let b = (0..out).map(|_| rng.random_range(-scale..scale)).collect();
-    Layer::new(inp, out, w, b)
-}
+mod common;
+use common::{model, network, random_layer};
 
 // 10^5 random states inside 1000 random boxes, on every kind of system (built-in
 // with the paper's feature map, expression systems with one, two and four inputs) and
