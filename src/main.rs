@@ -256,6 +256,9 @@ enum Command {
         /// The disturbance at which to evaluate P(x, w) (default 0).
         #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
         w: Option<Floats>,
+        /// Also the control of this network (the deployed f32 kernel) at the state.
+        #[arg(long)]
+        weights: Option<PathBuf>,
         /// Print the JSON object instead of the table.
         #[arg(long)]
         json: bool,
@@ -929,11 +932,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             config,
             state,
             w,
+            weights,
             json,
         } => {
             let sc = load(&config)?;
-            let v =
+            let mlp = cbfd_clients::weights::load_opt(weights.as_deref(), &sc.model)?;
+            let mut v =
                 cbfd_clients::eval::eval(&sc.model, &state.0, w.as_ref().map(|w| w.0.as_slice()))?;
+            if let Some(mlp) = mlp {
+                let mut u = vec![0.0; sc.model.system.m()];
+                mlp.forward(&state.0, &mut u);
+                v["network_u"] = u.into();
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {

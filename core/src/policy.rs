@@ -2,6 +2,7 @@
 //! once, for the CLI, the wire, the controller, the bench, evaluate and falsify; the
 //! experts live here, the NN policies in [`crate::nn`].
 
+use crate::barrier::RowSet;
 use crate::error::{Error, Result};
 use crate::limits::MAX_INPUTS;
 use crate::model::Model;
@@ -144,29 +145,44 @@ impl ExpertPolicy {
     }
 }
 
-impl Policy for ExpertPolicy {
-    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+impl ExpertPolicy {
+    /// The expert's QP at `x` with the nominal control `u_ref` (the scenario's
+    /// reference in [`Policy::control`]; an agent's action in a safety filter): `u`, and
+    /// the rows it was solved against.
+    pub fn solve(&self, x: &[f64], u_ref: &[f64], u: &mut [f64]) -> (QpStatus, RowSet) {
+        let robust = self.kind != PolicyKind::NominalQp;
+        let rows = self.model.rows(x, robust);
+        (self.solve_rows(&rows, u_ref, u), rows)
+    }
+
+    /// The QP over given rows: exact for `exact`, Clarabel otherwise.
+    pub fn solve_rows(&self, rows: &RowSet, u_ref: &[f64], u: &mut [f64]) -> QpStatus {
         let model = &*self.model;
         let m = model.system.m();
-        let mut u_ref = [0.0; MAX_INPUTS];
-        model.reference.control(x, &mut u_ref);
-        let robust = self.kind != PolicyKind::NominalQp;
-        let rows = model.rows(x, robust);
         let u_box = model.system.u_box.as_ref();
-        let status = match self.kind {
+        match self.kind {
             PolicyKind::Exact if m == 1 => {
-                let (v, s) = solve_exact(u_ref[0], &rows, u_box);
+                let (v, s) = solve_exact(u_ref[0], rows, u_box);
                 u[0] = v;
                 s
             }
             // Several inputs: exact where the rows admit a `u`; the relaxed problem
             // (rare: the first steps from outside the safe set) is Clarabel's.
-            PolicyKind::Exact => match solve_exact_inputs(&u_ref[..m], &rows, u_box, &mut u[..m]) {
+            PolicyKind::Exact => match solve_exact_inputs(&u_ref[..m], rows, u_box, &mut u[..m]) {
                 Some(s) => s,
-                None => self.clarabel.solve(&u_ref[..m], &rows, u_box, &mut u[..m]),
+                None => self.clarabel.solve(&u_ref[..m], rows, u_box, &mut u[..m]),
             },
-            _ => self.clarabel.solve(&u_ref[..m], &rows, u_box, &mut u[..m]),
-        };
+            _ => self.clarabel.solve(&u_ref[..m], rows, u_box, &mut u[..m]),
+        }
+    }
+}
+
+impl Policy for ExpertPolicy {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        let m = self.model.system.m();
+        let mut u_ref = [0.0; MAX_INPUTS];
+        self.model.reference.control(x, &mut u_ref);
+        let (status, _) = self.solve(x, &u_ref[..m], u);
         Control {
             status,
             intervened: false,

@@ -39,7 +39,7 @@ pub struct StepRecord {
 /// Steps one episode of the disturbed system: `w` from the generator, RK4 at `dt`,
 /// the end at the goal, a collision (`h_i < 0`) or the horizon.
 pub struct Stepper<'a> {
-    model: &'a Model,
+    model: ModelRef<'a>,
     horizon: usize,
     disturbance: Disturbance,
     x: [f64; MAX_STATES],
@@ -48,9 +48,42 @@ pub struct Stepper<'a> {
     end: Option<EpisodeEnd>,
 }
 
+/// The stepper's model: borrowed by the loops here, shared by a stepper that outlives
+/// its caller's frame (the Python environment's).
+enum ModelRef<'a> {
+    Borrowed(&'a Model),
+    Shared(std::sync::Arc<Model>),
+}
+
+impl std::ops::Deref for ModelRef<'_> {
+    type Target = Model;
+    fn deref(&self) -> &Model {
+        match self {
+            ModelRef::Borrowed(m) => m,
+            ModelRef::Shared(m) => m,
+        }
+    }
+}
+
+impl Stepper<'static> {
+    /// [`Stepper::new`] over a shared model: a stepper with no borrow.
+    pub fn shared(
+        model: std::sync::Arc<Model>,
+        horizon: usize,
+        disturbance: Disturbance,
+        x0: &[f64],
+    ) -> Self {
+        Stepper::start(ModelRef::Shared(model), horizon, disturbance, x0)
+    }
+}
+
 impl<'a> Stepper<'a> {
     /// An episode from `x0` of at most `horizon` steps.
     pub fn new(model: &'a Model, horizon: usize, disturbance: Disturbance, x0: &[f64]) -> Self {
+        Stepper::start(ModelRef::Borrowed(model), horizon, disturbance, x0)
+    }
+
+    fn start(model: ModelRef<'a>, horizon: usize, disturbance: Disturbance, x0: &[f64]) -> Self {
         let mut x = [0.0; MAX_STATES];
         x[..x0.len()].copy_from_slice(x0);
         let mut s = Stepper {
@@ -94,8 +127,9 @@ impl<'a> Stepper<'a> {
             Some(w) => *w,
             None => {
                 let x = &self.x[..n];
+                let model = &*self.model;
                 self.disturbance
-                    .value(self.time(), || self.model.worst_disturbance(x, u))
+                    .value(self.time(), || model.worst_disturbance(x, u))
             }
         };
         if self.end.is_some() {
