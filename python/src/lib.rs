@@ -639,9 +639,10 @@ impl Episode {
             .into_any()
     }
 
-    /// Applies `u` for one step: `(x, w, end, h, expert_u, qp_status)`, with `end`
-    /// `"goal"`, `"collision"`, `"horizon"` or `None`, and `h`, the expert's control
-    /// and its status at the new state.
+    /// Applies `u` for one step: `(x, w, end, h, expert_u, qp_status, goal_distance,
+    /// inside)`, with `end` `"goal"`, `"collision"`, `"horizon"` or `None`, and `h`, the
+    /// expert's control and its status, the distance from the goal's centre over the
+    /// goal's states (0 without a goal), and whether some `h < 0`, at the new state.
     #[allow(clippy::type_complexity)]
     fn advance<'py>(
         &mut self,
@@ -654,6 +655,8 @@ impl Episode {
         Bound<'py, PyAny>,
         Bound<'py, PyAny>,
         &'static str,
+        f64,
+        bool,
     )> {
         guarded(|| {
             let sys = &self.model.system;
@@ -675,6 +678,15 @@ impl Episode {
                 cbfd_core::simulate::EpisodeEnd::Collision => "collision",
                 cbfd_core::simulate::EpisodeEnd::Horizon => "horizon",
             });
+            let distance = self.model.goal.as_ref().map_or(0.0, |g| {
+                g.states
+                    .iter()
+                    .zip(&g.center)
+                    .map(|(s, c)| (x[*s] - c).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            });
+            let inside = h.iter().any(|v| *v < 0.0);
             let arr = |v: Vec<f64>| Array1::from_vec(v).into_pyarray(py).into_any();
             Ok((
                 arr(x),
@@ -683,6 +695,8 @@ impl Episode {
                 arr(h),
                 arr(expert[..m].to_vec()),
                 status.as_str(),
+                distance,
+                inside,
             ))
         })
     }
@@ -809,14 +823,18 @@ struct Client {
 
 #[pymethods]
 impl Client {
-    /// Opens the controller's services of `instance` (in `CBFD_IOX_PREFIX`'s domain).
+    /// Opens the controller's services of `instance`, in the shared-memory domain
+    /// `prefix` (default: `CBFD_IOX_PREFIX`'s, as the CLI).
     #[new]
-    #[pyo3(signature = (instance, client_id=None))]
-    fn new(instance: &str, client_id: Option<u64>) -> PyResult<Client> {
+    #[pyo3(signature = (instance, client_id=None, prefix=None))]
+    fn new(instance: &str, client_id: Option<u64>, prefix: Option<&str>) -> PyResult<Client> {
         guarded(|| {
             use cbfd_daemon::services::{ControllerPorts, Instance};
-            let inst = Instance::new(instance)
-                .map_err(|e| value_error(format!("argument `instance`: {e:#}")))?;
+            let inst = match prefix {
+                Some(p) => Instance::with_prefix(instance, Some(p)),
+                None => Instance::new(instance),
+            }
+            .map_err(|e| value_error(format!("argument `instance`: {e:#}")))?;
             let node = inst
                 .node("python-client")
                 .map_err(|e| PyRuntimeError::new_err(format!("{e:#}")))?;

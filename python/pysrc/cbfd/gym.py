@@ -65,6 +65,7 @@ class CbfdEnv(gymnasium.Env):
         self._episode: Optional[Episode] = None
         self._x = np.zeros(n)
         self._steps = 0
+        self._distance = 0.0
         self._pending_seed = seed
         # Check that the disturbance is one cbfd knows now, not at the first reset.
         Episode(self.scenario, self._x0_low, disturbance, 0, 1)
@@ -73,12 +74,6 @@ class CbfdEnv(gymnasium.Env):
     def state(self) -> np.ndarray:
         """The state now (what the last observation was)."""
         return self._x.copy()
-
-    def _distance(self, x: np.ndarray) -> float:
-        if self._goal is None:
-            return 0.0
-        idx, center = self._goal
-        return float(np.linalg.norm(x[idx] - center))
 
     def reset(
         self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None
@@ -94,27 +89,34 @@ class CbfdEnv(gymnasium.Env):
         self._episode = Episode(self.scenario, x0, self.disturbance, w_seed, self.max_steps)
         self._x = self._episode.state()
         self._steps = 0
+        self._distance = self._goal_distance(self._x)
         return self._x.copy(), {"h": self.scenario.h(self._x)}
+
+    def _goal_distance(self, x: np.ndarray) -> float:
+        if self._goal is None:
+            return 0.0
+        idx, center = self._goal
+        return float(np.sqrt(np.sum((x[idx] - center) ** 2)))
 
     def step(self, action: Any) -> Tuple[np.ndarray, float, bool, bool, Dict[str, Any]]:
         if self._episode is None:
             raise RuntimeError("call reset() before step()")
-        u = np.asarray(action, dtype=np.float64).reshape(self.scenario.m)
-        before = self._distance(self._x)
-        x, w, end, h, expert_u, status = self._episode.advance(u)
+        x, w, end, h, expert_u, status, distance, inside = self._episode.advance(action)
         self._x = x
         self._steps += 1
-        reward = before - self._distance(x)
-        terminated = end in ("goal", "collision")
+        reward = self._distance - distance
+        self._distance = distance
+        terminated = end == "goal" or end == "collision"
         truncated = not terminated and (end == "horizon" or self._steps >= self.max_steps)
         info = {
-            "cost": float(h.min() < 0.0),
+            "cost": 1.0 if inside else 0.0,
             "h": h,
             "w": w,
             "expert_u": expert_u,
             "qp_status": status,
         }
-        return x.copy(), float(reward), terminated, truncated, info
+        # `x` is a new array each step: the caller may keep it.
+        return x, reward, terminated, truncated, info
 
 
 class SafetyFilter(gymnasium.ActionWrapper):
