@@ -117,3 +117,27 @@ def test_simulate_equals_the_cli(cbfd_bin, root):
         cwd=ROOT, check=True, capture_output=True, text=True,
     ).stdout
     assert py == json.loads(out)
+
+
+def test_evaluate_and_certify_equal_the_cli(cbfd_bin, root, trained_weights, tmp_path):
+    config = root / "config" / "water_vehicle.toml"
+    sc = cbfd.Scenario(str(config))
+    net = cbfd.Network.load(str(trained_weights), sc)
+    cells = cbfd.evaluate(sc, policies=["exact", "nn"], disturbances=["none", "worst"], network=net, episodes=10, seed=2)
+    out = subprocess.run(
+        [str(cbfd_bin), "evaluate", "--config", str(config), "--weights", str(trained_weights),
+         "--policy", "exact", "--policy", "nn", "--disturbance", "none", "--disturbance", "worst",
+         "--episodes", "10", "--seed", "2", "--json", "--out", str(tmp_path / "evaluate")],
+        cwd=ROOT, check=True, capture_output=True, text=True,
+    ).stdout
+    assert cells == json.loads(out)
+    report = cbfd.certify(sc, net, max_boxes=2000, seed=3)
+    out = subprocess.run(
+        [str(cbfd_bin), "certify", "--config", str(config), "--weights", str(trained_weights),
+         "--max-boxes", "2000", "--seed", "3", "--json", "--out", str(tmp_path / "certify")],
+        cwd=ROOT, check=True, capture_output=True, text=True,
+    ).stdout
+    cli = json.loads(out)
+    for key in ["verified", "proven_infeasible", "falsified", "undecided", "falsified_apart",
+                "falsified_gap", "lipschitz", "hold", "boxes", "witnesses"]:
+        assert report[key] == cli[key], key
