@@ -124,9 +124,9 @@ pub struct CertifyReport {
     /// the largest gap along a side as a share of the region's side (1 when nothing
     /// is proven infeasible; `None`: nothing falsified).
     pub falsified_gap: Option<f64>,
-    /// The network's Lipschitz bound along each state over the boxes that meet `K`
-    /// (the largest local bound, [`Mlp::gradient_bounds`]); `None` when a feature
-    /// has no derivative everywhere.
+    /// The network's Lipschitz bound along each state over the leaves (every box not
+    /// dropped: the largest local bound, [`Mlp::gradient_bounds`]); `None` when a
+    /// feature has no derivative everywhere.
     pub lipschitz: Option<Vec<f64>>,
     /// The smallest lower bound among verified boxes (`None`: none verified).
     pub worst_certified_bound: Option<f64>,
