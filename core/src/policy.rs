@@ -150,8 +150,7 @@ impl ExpertPolicy {
     /// reference in [`Policy::control`]; an agent's action in a safety filter): `u`, and
     /// the rows it was solved against.
     pub fn solve(&self, x: &[f64], u_ref: &[f64], u: &mut [f64]) -> (QpStatus, RowSet) {
-        let robust = self.kind != PolicyKind::NominalQp;
-        let rows = self.model.rows(x, robust);
+        let rows = self.model.rows(x, self.kind != PolicyKind::NominalQp);
         (self.solve_rows(&rows, u_ref, u), rows)
     }
 
@@ -182,7 +181,9 @@ impl Policy for ExpertPolicy {
         let m = self.model.system.m();
         let mut u_ref = [0.0; MAX_INPUTS];
         self.model.reference.control(x, &mut u_ref);
-        let (status, _) = self.solve(x, &u_ref[..m], u);
+        // The rows stay on this frame (no copy out on the controller's path).
+        let rows = self.model.rows(x, self.kind != PolicyKind::NominalQp);
+        let status = self.solve_rows(&rows, &u_ref[..m], u);
         Control {
             status,
             intervened: false,

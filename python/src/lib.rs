@@ -8,7 +8,6 @@ use cbfd_core::limits::*;
 use cbfd_core::model::Model;
 use cbfd_core::nn::Mlp;
 use cbfd_core::policy::{ExpertPolicy, PolicyKind};
-use cbfd_core::qp::QpStatus;
 use cbfd_core::simulate::Stepper;
 use numpy::ndarray::{Array1, Array2, Array3};
 use numpy::{IntoPyArray, PyReadonlyArrayDyn, PyUntypedArrayMethods};
@@ -436,7 +435,7 @@ impl Scenario {
                     None => model.reference.control(x, &mut nominal),
                 }
                 let (status, rows) = expert.solve(x, &nominal[..m], &mut o[..m]);
-                o[m] = status as u8 as f64;
+                o[m] = cbfd_daemon::wire::status_code(status) as f64;
                 o[m + 1] = rows.violation(&o[..m]);
             };
             let out = match &u_ref {
@@ -457,12 +456,7 @@ impl Scenario {
                     out
                 }
             };
-            let status_name = |code: f64| -> &'static str {
-                [QpStatus::Solved, QpStatus::Relaxed, QpStatus::Infeasible]
-                    .into_iter()
-                    .find(|st| *st as u8 as f64 == code)
-                    .map_or("infeasible", |st| st.as_str())
-            };
+            let status_name = |code: f64| cbfd_daemon::wire::status_from_code(code as u32).as_str();
             let u: Vec<f64> = out.chunks(width).flat_map(|c| c[..m].to_vec()).collect();
             let slack: Vec<f64> = out.chunks(width).map(|c| c[m + 1]).collect();
             let statuses: Vec<&str> = out.chunks(width).map(|c| status_name(c[m])).collect();
@@ -814,11 +808,11 @@ fn certify_json(
 /// iceoryx2 services and wire (the code `examples/ask_controller.rs` uses).
 #[pyclass(unsendable, module = "cbfd")]
 struct Client {
-    node: cbfd_daemon::services::IpcNode,
+    /// The node the ports belong to: kept alive as long as they are.
+    _node: cbfd_daemon::services::IpcNode,
     ports: cbfd_daemon::services::ControllerPorts,
     client_id: u64,
     seq: u64,
-    n: Option<usize>,
 }
 
 #[pymethods]
@@ -845,11 +839,10 @@ impl Client {
                 (std::process::id() as u64) << 32 | (cbfd_daemon::wire::now_ns() & 0xffff_ffff)
             });
             Ok(Client {
-                node,
+                _node: node,
                 ports,
                 client_id,
                 seq: 0,
-                n: None,
             })
         })
     }
@@ -868,7 +861,6 @@ impl Client {
         guarded(|| {
             use cbfd_daemon::services;
             use cbfd_daemon::wire::{now_ns, ReplyError, StateMsg};
-            let _ = &self.node;
             if !(timeout.is_finite() && timeout > 0.0) {
                 return Err(value_error(
                     "argument `timeout`: must be finite and > 0 seconds",
@@ -920,13 +912,9 @@ impl Client {
                         )));
                     }
                     let m = reply.m as usize;
-                    self.n = Some(state.len());
                     let info = pyo3::types::PyDict::new(py);
-                    let status = [QpStatus::Solved, QpStatus::Relaxed, QpStatus::Infeasible]
-                        .into_iter()
-                        .find(|s| *s as u32 == reply.status)
-                        .map_or("unknown", |s| s.as_str());
-                    info.set_item("status", status)?;
+                    let status = cbfd_daemon::wire::status_from_code(reply.status);
+                    info.set_item("status", status.as_str())?;
                     info.set_item("filtered", reply.filtered != 0)?;
                     info.set_item("compute_ns", reply.compute_ns)?;
                     info.set_item("round_trip_ns", now_ns().saturating_sub(sent))?;
