@@ -246,7 +246,7 @@ enum Command {
         #[arg(long, default_value = "config/water_vehicle.toml")]
         config: PathBuf,
     },
-    /// The robust HOCBF constraint terms at one state, as JSON.
+    /// The robust HOCBF constraint terms at one state: a table, or JSON with --json.
     Eval {
         #[arg(long)]
         config: PathBuf,

@@ -134,13 +134,16 @@ fn map_states(
     width: usize,
     f: impl Fn(&[f64], &mut [f64]) + Sync + Send,
 ) -> Vec<f64> {
-    let mut out = vec![0.0; s.count * width.max(1)];
+    if width == 0 || s.count == 0 {
+        return Vec::new();
+    }
+    let mut out = vec![0.0; s.count * width];
     if s.count == 1 {
         f(&s.data, &mut out[..width]);
         return out;
     }
     py.detach(|| {
-        out.par_chunks_mut(width.max(1))
+        out.par_chunks_mut(width)
             .zip(s.data.par_chunks(n))
             .for_each(|(o, x)| f(x, &mut o[..width]));
     });

@@ -82,6 +82,9 @@ def test_batched_calls_equal_looped_ones(config):
     ws = np.zeros((50, len(sc.w_bounds[0])))
     steps = sc.step(xs, us, ws)
     filtered = sc.expert(xs, u_ref=us)
+    # An empty batch is an empty answer of the right shape.
+    empty = np.zeros((0, sc.n))
+    assert sc.expert(empty).shape == (0, sc.m) and sc.h(empty).shape == (0, len(sc.barrier_names))
     for i, x in enumerate(xs):
         a1, b1 = sc.rows(x)
         assert np.array_equal(a1, A[i]) and np.array_equal(b1, b[i])
