@@ -528,14 +528,7 @@ impl RobustRow {
     /// `C_1 n .. n C_m` for every `w` in `W`, the set the paper's Theorem (HOCBFD)
     /// keeps invariant. `psi_1` is linear in `w`, so its minimum is at a vertex.
     pub fn safe_set_margin(&self, w_box: &BoxSet) -> f64 {
-        let mut margin = self.h;
-        if self.relative_degree == 2 {
-            let worst_w: f64 = (0..self.l)
-                .map(|k| (self.lm_h[k] * w_box.lower[k]).min(self.lm_h[k] * w_box.upper[k]))
-                .sum();
-            margin = margin.min(self.lf_h + worst_w + self.gains[0] * self.h);
-        }
-        margin
+        self.psi_1_margin(w_box, f64::min)
     }
 
     /// `min(h, max_{w in W} psi_1)`: non-negative iff `x` lies in `C_1 n C_2(w)` for
@@ -544,12 +537,18 @@ impl RobustRow {
     /// robust safe set stays in `C_1 n C_2(w*)`, not in the robust safe set, so this
     /// union is where the certificate must prove the rows.
     pub fn union_set_margin(&self, w_box: &BoxSet) -> f64 {
+        self.psi_1_margin(w_box, f64::max)
+    }
+
+    /// `min(h, psi_1)` at the vertex of `W` that `pick` (`min` or `max`) chooses per
+    /// channel: `psi_1` is affine in `w`, so its extremes over the box are there.
+    fn psi_1_margin(&self, w_box: &BoxSet, pick: fn(f64, f64) -> f64) -> f64 {
         let mut margin = self.h;
         if self.relative_degree == 2 {
-            let best_w: f64 = (0..self.l)
-                .map(|k| (self.lm_h[k] * w_box.lower[k]).max(self.lm_h[k] * w_box.upper[k]))
+            let w_term: f64 = (0..self.l)
+                .map(|k| pick(self.lm_h[k] * w_box.lower[k], self.lm_h[k] * w_box.upper[k]))
                 .sum();
-            margin = margin.min(self.lf_h + best_w + self.gains[0] * self.h);
+            margin = margin.min(self.lf_h + w_term + self.gains[0] * self.h);
         }
         margin
     }

@@ -339,6 +339,12 @@ pub fn certify_parts(
         .collect()
 }
 
+/// Per-state Lipschitz bounds, the larger of each; `None` when either has none.
+fn largest_each(a: Option<Vec<f64>>, b: Option<Vec<f64>>) -> Option<Vec<f64>> {
+    a.zip(b)
+        .map(|(a, b)| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect())
+}
+
 /// The side of `[lo, hi]` widest relative to the region (the last of equals).
 fn widest_side(lo: &[f64], hi: &[f64], width: &[f64]) -> usize {
     (0..lo.len())
@@ -428,10 +434,7 @@ impl CertifyReport {
         let lipschitz = order
             .iter()
             .map(|(_, r)| r.lipschitz.clone())
-            .reduce(|a, b| {
-                a.zip(b)
-                    .map(|(a, b)| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect())
-            })
+            .reduce(largest_each)
             .flatten();
         CertifyReport {
             hold: order.first().map_or(0.0, |(_, r)| r.hold),
@@ -622,9 +625,7 @@ fn branch_and_bound(
             }
             Verdict::Undecided
         };
-        lipschitz = lipschitz
-            .zip(mlp.gradient_bounds(&features, &x))
-            .map(|(a, b)| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect());
+        lipschitz = largest_each(lipschitz, mlp.gradient_bounds(&features, &x));
         leaves.push(Leaf {
             lower: lo,
             upper: hi,
