@@ -5,7 +5,8 @@
 //! weights file (e.g. `runs/demo-*/dagger/best.safetensors`).
 
 use cbfd_core::limits::*;
-use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::nn::Mlp;
+use cbfd_core::policy::build_policy;
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::{Model, Scenario};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
@@ -143,9 +144,10 @@ fn exact_against_by_hand(c: &mut Criterion) {
 /// the network (`CBFD_WEIGHTS` a water-vehicle network; the certificate over `X0`,
 /// 100 000 boxes, built before timing), on 256 states of `X0`.
 fn certified_shield(c: &mut Criterion) {
-    use cbfd_core::certify::{certify, Certificate, CertifySettings};
-    use cbfd_core::nn::ShieldedPolicy;
+    use cbfd_core::certificate::Certificate;
+    use cbfd_core::certify::{certify, CertifySettings};
     use cbfd_core::policy::Policy;
+    use cbfd_core::policy::ShieldedPolicy;
     let sc = scenario("water_vehicle");
     let Some(mlp) = std::env::var("CBFD_WEIGHTS").ok().and_then(|p| {
         let bytes = std::fs::read(p).ok()?;
@@ -235,11 +237,8 @@ struct BenchController {
 
 impl Drop for BenchController {
     fn drop(&mut self) {
-        // SAFETY: kill(2) on the controller this bench started and has not reaped.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-        let _ = self.child.wait();
+        cbfd_daemon::children::terminate(&mut [&mut self.child], std::time::Duration::from_secs(2));
         self.inst.remove_stale_resources();
-        self.inst.remove_domain_if_unused();
     }
 }
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The load test of #7: the plant at 1 kHz (realtime clock) against a controller,
-# with a recorder attached, for MINUTES minutes. Samples every process's RSS
-# every 10 s and prints the plant's summary (deadline misses, lateness) and the
+# The load test of docs/robustness.md: the plant at 1 kHz (realtime clock) against a
+# controller, with a recorder attached, for MINUTES minutes. Samples every process's
+# RSS every 10 s and prints the plant's summary (deadline misses, lateness) and the
 # RSS at the start and the end of the run.
 #
 #   benches/soak.sh [MINUTES=10] [POLICY=exact] [OUT=runs/soak]

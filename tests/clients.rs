@@ -246,7 +246,7 @@ fn certified_runs_on_the_certificate_that_certify_writes() {
     assert_eq!(code, Some(0), "{err}");
     let lookup = cert_dir.join("certificate.safetensors");
     let bytes = std::fs::read(&lookup).unwrap();
-    let cert = cbfd_core::certify::Certificate::from_safetensors(&bytes).unwrap();
+    let cert = cbfd_core::certificate::Certificate::from_safetensors(&bytes).unwrap();
     let model = cbfd_core::Scenario::from_file(&cfg).unwrap().model;
     let mlp = cbfd_core::nn::Mlp::from_safetensors(&std::fs::read(&weights).unwrap()).unwrap();
     cert.check_against(&model, &mlp).unwrap();
@@ -597,4 +597,52 @@ fn dagger_over_three_plants_and_two_controllers_equals_in_process() {
     }
     let _ = std::fs::remove_dir_all(&dir);
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+/// The headline of docs/status.md: the paper-size DAgger (the shipped water vehicle,
+/// in process) trains a network that reaches the goal from all of 200 held-out
+/// initial states with no collision under `random` (the command of docs/dagger.md).
+/// About a minute of training: ignored by default, run by `.ci/run`.
+#[test]
+#[ignore]
+fn paper_size_dagger_reaches_every_held_out_goal_without_collision() {
+    let d = Domain::new("paper");
+    let out = d.temp_dir().join("paper");
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "dagger",
+        "--config",
+        "config/water_vehicle.toml",
+        "--inproc",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]))
+    .finish(Duration::from_secs(1200));
+    assert_eq!(code, Some(0), "{err}");
+    let weights = out.join("best.safetensors");
+    let (code, text, err) = Proc::spawn(d.command(&[
+        "simulate",
+        "--config",
+        "config/water_vehicle.toml",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--policy",
+        "nn",
+        "--disturbance",
+        "random",
+        "--episodes",
+        "200",
+        "--seed",
+        "1000",
+        "--json",
+    ]))
+    .finish(Duration::from_secs(600));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(
+        (v["reached"].as_u64(), v["collisions"].as_u64()),
+        (Some(200), Some(0)),
+        "{v}"
+    );
+    let _ = std::fs::remove_dir_all(d.temp_dir());
 }

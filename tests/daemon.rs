@@ -261,6 +261,131 @@ fn ctrl_c_stops_every_process_and_leaves_nothing() {
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }
 
+/// The files of iceoryx2's default domain (`iox2_`), which every application that
+/// keeps iceoryx2's default configuration shares.
+fn default_domain_files() -> Vec<String> {
+    let prefix = iceoryx2::config::Config::default()
+        .global
+        .prefix
+        .to_string();
+    let mut files = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2"] {
+        for entry in walkdir(std::path::Path::new(dir)) {
+            let name = entry.file_name().unwrap().to_string_lossy().to_string();
+            if name.starts_with(&prefix) {
+                files.push(entry.display().to_string());
+            }
+        }
+    }
+    files.sort();
+    files
+}
+
+fn walkdir(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walkdir(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+#[test]
+fn cbfd_never_touches_another_applications_iceoryx2_domain() {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    // Another application: a node and a service of its own in iceoryx2's default
+    // domain, publishing while cbfd runs.
+    let counter = iceoryx2::config::Config::default()
+        .global
+        .node
+        .global_mgmt_suffix
+        .to_string();
+    let had_domain = default_domain_files().iter().any(|f| f.ends_with(&counter));
+    let name = format!("other-app-{}", std::process::id());
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(&name).unwrap())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let service = node
+        .service_builder(&ServiceName::new(&format!("{name}/data")).unwrap())
+        .publish_subscribe::<u64>()
+        .open_or_create()
+        .unwrap();
+    let publisher = service.publisher_builder().create().unwrap();
+    let subscriber = service.subscriber_builder().create().unwrap();
+    let before = default_domain_files();
+    assert!(!before.is_empty(), "the other application keeps no files");
+
+    // `cbfd up` in cbfd's own default domain: no CBFD_IOX_PREFIX. (No `Domain`: its
+    // cleanup would remove the files of every cbfd run on this machine.)
+    let instance = format!("otherapp{}", std::process::id());
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_cbfd"));
+    cmd.args([
+        "up",
+        "--config",
+        "config/water_vehicle.toml",
+        "--instance",
+        &instance,
+        "--policy",
+        "exact",
+        "--clock",
+        "lockstep",
+        "--episodes",
+        "3",
+        "--json",
+    ])
+    .env_remove("CBFD_IOX_PREFIX")
+    .current_dir(root())
+    .stdin(std::process::Stdio::null());
+    let mut up = Proc::spawn(cmd);
+    // While it runs, the default domain holds the other application's node only.
+    let mut cbfd_nodes_seen = Vec::new();
+    while up.running() {
+        let _ = Node::<ipc::Service>::list(&Config::default(), |state| {
+            let node_name = match &state {
+                NodeState::Alive(v) => v.details().as_ref().map(|d| d.name().to_string()),
+                NodeState::Dead(v) => v.details().as_ref().map(|d| d.name().to_string()),
+                _ => None,
+            };
+            if let Some(n) = node_name.filter(|n| n.starts_with("cbfd-")) {
+                cbfd_nodes_seen.push(n);
+            }
+            CallbackProgression::Continue
+        });
+        publisher.send_copy(7).unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let (code, out, err) = up.finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["episodes"], 3, "{out}");
+    assert!(
+        cbfd_nodes_seen.is_empty(),
+        "cbfd joined the default domain: {cbfd_nodes_seen:?}"
+    );
+    // The other application's segments are all there, none added, and it still talks.
+    assert_eq!(default_domain_files(), before);
+    publisher.send_copy(42).unwrap();
+    let mut last = None;
+    while let Some(sample) = subscriber.receive().unwrap() {
+        last = Some(*sample);
+    }
+    assert_eq!(last, Some(42));
+    drop((publisher, subscriber, service, node));
+    if !had_domain {
+        // SAFETY: this test made the default domain, and its one node has ended.
+        let _ = unsafe {
+            iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&Config::default())
+        };
+    }
+}
+
 #[test]
 fn two_instances_side_by_side_do_not_see_each_other() {
     // Same iceoryx2 domain, two instance names, different policies and seeds.
@@ -536,7 +661,6 @@ fn a_plant_refuses_nan_and_malformed_controls_from_a_rogue_controller() {
     }
     drop((states, controls, notify, telemetry));
     drop(node);
-    inst.remove_domain_if_unused();
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
     let _ = std::fs::remove_dir_all(dir);
 }

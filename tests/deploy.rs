@@ -1,7 +1,7 @@
 //! The cluster files of `deploy/` run what the CLI accepts: the Kubernetes Jobs'
 //! commands, with each completion index, and the Slurm scripts, run by bash with each
-//! array task id; with a tiny episode count, then merged. (No cluster runs here: this
-//! is the part of them that is cbfd's.)
+//! array task id; with a tiny episode count, then merged. (`.ci/run` also submits the
+//! Slurm files to a real one-node cluster: `deploy/slurm/ci-check.sh`.)
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -121,7 +121,7 @@ fn up_with_a_recorder(extra: &[&str]) {
 }
 
 #[test]
-fn a_killed_recorder_does_not_slow_the_plant() {
+fn the_run_finishes_every_episode_when_its_recorder_is_killed() {
     let d = Domain::new("rkill");
     let dir = d.temp_dir();
     let rrd = dir.join("killed.rrd");

@@ -13,12 +13,14 @@ use crate::files::write_atomic;
 use crate::plots::LatencySeries;
 use crate::table::markdown;
 use anyhow::Context;
-use cbfd_core::certify::Certificate;
+use cbfd_core::certificate::Certificate;
 use cbfd_core::disturbance::Disturbance;
 use cbfd_core::disturbance::DisturbanceSpec;
-use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::nn::Mlp;
+use cbfd_core::policy::build_policy;
 use cbfd_core::policy::{ExpertPolicy, PolicyKind};
-use cbfd_core::simulate::{episode_seed, run_episode};
+use cbfd_core::shard::episode_seed;
+use cbfd_core::simulate::run_episode;
 use cbfd_core::Scenario;
 use cbfd_daemon::children::{ChildSpec, CommonSpec, ControllerSpec};
 use cbfd_daemon::services::{self, ControllerPorts, Instance};
@@ -181,10 +183,10 @@ fn round_trip(
             ControllerSpec {
                 index: 0,
                 policy,
-                weights: weights.map(|w| w.display().to_string()),
+                weights: weights.map(Path::to_path_buf),
                 certificate: certificate
                     .filter(|_| policy == PolicyKind::Certified)
-                    .map(|c| c.display().to_string()),
+                    .map(Path::to_path_buf),
                 spin,
                 realtime: Default::default(),
             },
@@ -229,11 +231,8 @@ fn round_trip(
         }
         Ok((h, raw))
     })();
-    // SAFETY: kill(2) on the controller this function started.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let _ = child.wait();
+    cbfd_daemon::children::terminate(&mut [&mut child], Duration::from_secs(2));
     inst.remove_stale_resources();
-    inst.remove_domain_if_unused();
     result
 }
 
@@ -416,4 +415,15 @@ fn row(name: &str, h: &Histogram<u64>) -> Vec<String> {
         h.max().to_string(),
         h.len().to_string(),
     ]
+}
+
+/// `cbfd bench`: [`run`], printed as text or JSON.
+pub fn command(opts: &BenchOptions, json: bool) -> anyhow::Result<()> {
+    let (report, text) = run(opts)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{text}");
+    }
+    Ok(())
 }

@@ -5,11 +5,10 @@ use crate::files::write_atomic;
 use crate::plots::certificate;
 use crate::record::{Recorder, Sink};
 use crate::shard::{Partial, RunId};
-use cbfd_core::certify::{
-    certify, certify_parts, scenario_region, Certificate, CertifyReport, CertifySettings,
-};
+use cbfd_core::certificate::Certificate;
+use cbfd_core::certify::{certify, certify_parts, scenario_region, CertifyReport, CertifySettings};
 use cbfd_core::nn::Mlp;
-use cbfd_core::simulate::Shard;
+use cbfd_core::shard::Shard;
 use cbfd_core::system::BoxSet;
 use cbfd_core::Scenario;
 use std::path::{Path, PathBuf};
@@ -204,4 +203,74 @@ pub fn summary(config: &Path, r: &CertifyReport) -> String {
         }
     }
     s
+}
+
+/// What `cbfd certify` prints, also for merged shards: `v` is the report's JSON,
+/// `wrote_lookup` whether `certificate.safetensors` was written.
+pub fn print(
+    config: &Path,
+    report: &CertifyReport,
+    v: &serde_json::Value,
+    out: &Path,
+    wrote_lookup: bool,
+    json: bool,
+) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(v)?);
+    } else {
+        print!("{}", summary(config, report));
+        let lookup = if wrote_lookup {
+            " and certificate.safetensors"
+        } else {
+            ""
+        };
+        println!("\nwrote {}/certify.{{json,md,png}}{lookup}", out.display());
+    }
+    Ok(())
+}
+
+/// `cbfd certify`: the certificate of a weights file over a region, printed and
+/// written into `out`; or one shard of its parts.
+pub struct CertifyCommand {
+    pub config: PathBuf,
+    pub weights: PathBuf,
+    /// Default: the scenario's `[certify]` box, else `X0` widened to the obstacle field.
+    pub region: Option<BoxSet>,
+    pub settings: CertifySettings,
+    pub out: PathBuf,
+    pub record: Option<PathBuf>,
+    pub json: bool,
+    pub shard: Option<Shard>,
+}
+
+impl CertifyCommand {
+    pub fn run(&self) -> anyhow::Result<()> {
+        let sc = crate::load_scenario(&self.config)?;
+        let mlp = crate::weights::load(&self.weights, &sc.model)?;
+        let region = self.region.clone();
+        if let Some(shard) = self.shard {
+            let path = run_shard(
+                &self.config,
+                &sc,
+                &self.weights,
+                &mlp,
+                region,
+                &self.settings,
+                shard,
+                &self.out,
+            )?;
+            eprintln!("wrote {}", path.display());
+            return Ok(());
+        }
+        let (report, v) = run(
+            &self.config,
+            &sc,
+            &mlp,
+            region,
+            &self.settings,
+            &self.out,
+            self.record.as_deref(),
+        )?;
+        print(&self.config, &report, &v, &self.out, true, self.json)
+    }
 }

@@ -278,9 +278,7 @@ pub fn run(opts: &DaggerOptions) -> anyhow::Result<Vec<IterationReport>> {
         let r = dagger::run(&sc, &mut env, resume, &mut obs);
         obs.progress = None;
         env.shutdown();
-        let inst = env.inst.clone();
         drop(env);
-        inst.remove_domain_if_unused();
         r?
     };
     bar.finish_and_clear();
@@ -314,7 +312,7 @@ pub fn load_state(dir: &Path, sc: &Scenario) -> anyhow::Result<DaggerState> {
             }
             x0s
         }
-        // Runs from before the falsifier: X0^s is the scenario's sample.
+        // A run folder without the file: X0^s is the scenario's sample.
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
             let cfg = &sc.run.dagger;
             sc.model.sample_initial_states(cfg.initial_states, cfg.seed)
@@ -335,9 +333,8 @@ struct StartedDaemon(Option<Child>);
 impl Drop for StartedDaemon {
     fn drop(&mut self) {
         if let Some(mut c) = self.0.take() {
-            // SAFETY: kill(2) on the id of the `cbfd up` this client started.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-            let _ = c.wait();
+            // `up` stops its own children first: give it their grace and its own.
+            cbfd_daemon::children::terminate(&mut [&mut c], Duration::from_secs(5));
         }
     }
 }
@@ -748,4 +745,23 @@ impl Env for DaemonEnv {
         self.set_policy(beta, nn).map_err(err)?;
         self.episodes(iteration, x0s).map_err(err)
     }
+}
+
+/// `cbfd dagger`: runs (or resumes) DAgger and prints its table and best network, or
+/// the reports as JSON.
+pub fn command(opts: &DaggerOptions, json: bool) -> anyhow::Result<()> {
+    let t0 = std::time::Instant::now();
+    let select = crate::load_scenario(&opts.config)?.run.dagger.select;
+    let reports = run(opts)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&reports)?);
+    } else {
+        print!("{}", table(&reports, select));
+        println!(
+            "best network: {} ({:.1} s)",
+            opts.out.join("best.safetensors").display(),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
 }

@@ -7,9 +7,10 @@ use crate::files::write_atomic;
 use crate::plots::{trajectories, Track};
 use crate::{bench, dagger, simulate, weights};
 use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
-use cbfd_core::nn::build_policy;
+use cbfd_core::policy::build_policy;
 use cbfd_core::policy::PolicyKind;
-use cbfd_core::simulate::{episode_seed, run_episode, EpisodeEnd};
+use cbfd_core::shard::episode_seed;
+use cbfd_core::simulate::{run_episode, EpisodeEnd};
 use cbfd_core::Scenario;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -89,6 +90,28 @@ pub fn figure1(
     )?;
     trajectories(&fb, "(b) the trained NN, random disturbance", &sc.model, &b)?;
     Ok((fa, fb))
+}
+
+/// `cbfd plot`: the heat map again for a folder of `evaluate`, else Figure 1 for a
+/// run folder of `dagger` or `demo` (its best network, on the scenario at `config`);
+/// prints the files it drew.
+pub fn plot(run: &Path, config: &Path) -> anyhow::Result<()> {
+    if let Some(png) = crate::evaluate::redraw(run)? {
+        println!("{}", png.display());
+        return Ok(());
+    }
+    let sc = crate::load_scenario(config)?;
+    let weights = [
+        run.join("best.safetensors"),
+        run.join("dagger/best.safetensors"),
+    ]
+    .into_iter()
+    .find(|p| p.exists())
+    .ok_or_else(|| anyhow::anyhow!("argument `RUN`: no best.safetensors in {}", run.display()))?;
+    let mlp = crate::weights::load(&weights, &sc.model)?;
+    let (a, b) = figure1(&sc, &mlp, run)?;
+    println!("{}\n{}", a.display(), b.display());
+    Ok(())
 }
 
 /// Runs the demo and returns the run folder.

@@ -139,3 +139,28 @@ fn num(v: &Value) -> String {
     v.as_f64()
         .map_or_else(|| v.to_string(), |x| format!("{x:.6}"))
 }
+
+/// `cbfd eval`: the terms at `x` (at `w`), with the network's control when `weights`
+/// are given, printed as a table or JSON.
+pub fn command(
+    config: &std::path::Path,
+    x: &[f64],
+    w: Option<&[f64]>,
+    weights: Option<&std::path::Path>,
+    json: bool,
+) -> anyhow::Result<()> {
+    let sc = crate::load_scenario(config)?;
+    let mlp = crate::weights::load_opt(weights, &sc.model)?;
+    let mut v = eval(&sc.model, x, w)?;
+    if let Some(mlp) = mlp {
+        let mut u = vec![0.0; sc.model.system.m()];
+        mlp.forward(x, &mut u);
+        v["network_u"] = u.into();
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        print!("{}", table(&v));
+    }
+    Ok(())
+}

@@ -3,14 +3,13 @@
 //! a PNG heat map.
 
 use crate::files::write_atomic;
+use crate::matrix::Matrix;
 use crate::plots::{heat_maps, HeatPanel};
 use cbfd_core::disturbance::DisturbanceSpec;
-use cbfd_core::nn::Mlp;
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::simulate::Summary;
-use cbfd_core::{Model, Scenario};
+use cbfd_core::Model;
 use std::path::Path;
-use std::sync::Arc;
 
 /// The matrix's policies: the experts, and the NN policies when there are weights.
 pub fn default_policies(weights: bool) -> Vec<PolicyKind> {
@@ -31,28 +30,6 @@ pub fn default_disturbances(sc: &Model) -> Vec<DisturbanceSpec> {
         DisturbanceSpec::Random,
         DisturbanceSpec::Worst,
     ]
-}
-
-/// Runs every cell from the same initial states and disturbance seeds, reporting each.
-pub fn run(
-    sc: &Scenario,
-    policies: &[PolicyKind],
-    disturbances: &[DisturbanceSpec],
-    weights: Option<&Arc<Mlp>>,
-    episodes: usize,
-    seed: u64,
-    mut on_cell: impl FnMut(&Summary, f64),
-) -> anyhow::Result<Vec<Summary>> {
-    let mut out = Vec::with_capacity(policies.len() * disturbances.len());
-    for p in policies {
-        for d in disturbances {
-            let t0 = std::time::Instant::now();
-            let s = crate::simulate::run(sc, *p, weights, d, episodes, seed)?;
-            on_cell(&s, t0.elapsed().as_secs_f64());
-            out.push(s);
-        }
-    }
-    Ok(out)
 }
 
 /// Writes `evaluate.md`, `evaluate.json` and `evaluate.png` into `dir`.
@@ -128,4 +105,70 @@ pub fn heat_map(path: &Path, cells: &[Summary]) -> anyhow::Result<()> {
             },
         ],
     )
+}
+
+/// `cbfd evaluate`: the matrix (default: [`default_policies`] x
+/// [`default_disturbances`]), printed and written into `out`; or one shard of it.
+pub struct EvaluateCommand {
+    pub config: std::path::PathBuf,
+    pub weights: Option<std::path::PathBuf>,
+    pub episodes: usize,
+    pub seed: u64,
+    pub policies: Vec<PolicyKind>,
+    pub disturbances: Vec<DisturbanceSpec>,
+    pub out: std::path::PathBuf,
+    pub json: bool,
+    pub shard: Option<cbfd_core::shard::Shard>,
+}
+
+impl EvaluateCommand {
+    pub fn run(&self) -> anyhow::Result<()> {
+        let sc = crate::load_scenario(&self.config)?;
+        if self.episodes == 0 {
+            anyhow::bail!("argument `--episodes`: must be >= 1");
+        }
+        let weights = crate::weights::load_opt(self.weights.as_deref(), &sc.model)?;
+        let policies = if self.policies.is_empty() {
+            default_policies(weights.is_some())
+        } else {
+            self.policies.clone()
+        };
+        let disturbances = if self.disturbances.is_empty() {
+            default_disturbances(&sc.model)
+        } else {
+            self.disturbances.clone()
+        };
+        let matrix = Matrix {
+            scenario: &sc,
+            weights: weights.as_ref(),
+            policies: &policies,
+            disturbances: &disturbances,
+            episodes: self.episodes,
+            seed: self.seed,
+        };
+        if let Some(shard) = self.shard {
+            let run = crate::shard::Run {
+                command: "evaluate",
+                config: &self.config,
+                weights_path: self.weights.as_deref(),
+                matrix,
+            };
+            eprintln!("wrote {}", run.run_shard(shard, &self.out)?.display());
+            return Ok(());
+        }
+        let cells = matrix.summaries(|s, secs| {
+            eprintln!(
+                "{} x {}: {} reached, {} collisions ({secs:.1} s)",
+                s.policy, s.disturbance, s.reached, s.collisions
+            )
+        })?;
+        write(&self.out, &cells)?;
+        if self.json {
+            println!("{}", serde_json::to_string_pretty(&cells)?);
+        } else {
+            print!("{}", crate::simulate::table(&cells));
+            eprintln!("wrote {}/evaluate.{{md,json,png}}", self.out.display());
+        }
+        Ok(())
+    }
 }

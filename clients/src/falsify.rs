@@ -3,9 +3,10 @@
 
 use crate::shard::{Partial, RunId};
 use cbfd_core::falsify::{falsify, falsify_islands, FalsifyReport, FalsifySettings, Finding};
-use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::nn::Mlp;
+use cbfd_core::policy::build_policy;
 use cbfd_core::policy::PolicyKind;
-use cbfd_core::simulate::Shard;
+use cbfd_core::shard::Shard;
 use cbfd_core::Scenario;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -138,4 +139,69 @@ pub fn summary(policy: PolicyKind, r: &FalsifyReport) -> String {
         ));
     }
     s
+}
+
+/// What `cbfd falsify` prints (and writes to `out`), also for merged shards.
+pub fn print(
+    config: &Path,
+    policy: PolicyKind,
+    weights: Option<&Path>,
+    report: &FalsifyReport,
+    out: Option<&Path>,
+    json: bool,
+) -> anyhow::Result<()> {
+    let replay = replay_command(config, policy, weights, &report.findings[0]);
+    let v = report_json(policy, report, &replay)?;
+    if let Some(path) = out {
+        crate::files::write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        print!("{}", summary(policy, report));
+        println!("replay: {replay}");
+    }
+    Ok(())
+}
+
+/// `cbfd falsify`: the worst case of a policy, printed (and written to `out`); or
+/// one shard of its islands, written into the folder `out`.
+pub struct FalsifyCommand {
+    pub config: PathBuf,
+    pub policy: PolicyKind,
+    pub weights: Option<PathBuf>,
+    pub settings: FalsifySettings,
+    pub out: Option<PathBuf>,
+    pub json: bool,
+    pub shard: Option<Shard>,
+}
+
+impl FalsifyCommand {
+    pub fn run(&self) -> anyhow::Result<()> {
+        let sc = crate::load_scenario(&self.config)?;
+        let mlp = crate::weights::load_opt(self.weights.as_deref(), &sc.model)?;
+        if let (Some(shard), Some(dir)) = (self.shard, &self.out) {
+            let path = run_shard(
+                &self.config,
+                &sc,
+                self.policy,
+                self.weights.as_deref(),
+                mlp.as_ref(),
+                &self.settings,
+                shard,
+                dir,
+            )?;
+            eprintln!("wrote {}", path.display());
+            return Ok(());
+        }
+        let report = run(&sc, self.policy, mlp.as_ref(), &self.settings)?;
+        print(
+            &self.config,
+            self.policy,
+            self.weights.as_deref(),
+            &report,
+            self.out.as_deref(),
+            self.json,
+        )
+    }
 }

@@ -10,9 +10,18 @@ pub mod evaluate;
 pub mod falsify;
 pub mod files;
 pub mod map;
+pub mod matrix;
+pub mod merge;
 pub mod plots;
 pub mod record;
 pub mod shard;
 pub mod simulate;
 pub mod table;
+pub mod up;
 pub mod weights;
+
+/// Reads a scenario file; an error names the file.
+pub fn load_scenario(path: &std::path::Path) -> anyhow::Result<cbfd_core::Scenario> {
+    use anyhow::Context;
+    cbfd_core::Scenario::from_file(path).with_context(|| format!("loading {}", path.display()))
+}

@@ -1,8 +1,8 @@
-//! PNG figures with plotters (fonts embedded, so no system font is needed). Each is
-//! drawn into a temporary beside the target and renamed, like every other output.
+//! PNG figures with plotters (fonts embedded, so no system font is needed), each
+//! written atomically like every other output.
 
 use crate::map::{Map, Outline};
-use anyhow::{anyhow, Context};
+use anyhow::anyhow;
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -11,30 +11,20 @@ use std::sync::Once;
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 
-/// Draws a `size` PNG at `path` atomically (plotters picks the format by extension,
-/// so the temporary keeps `.png`).
+/// Draws a `size` PNG at `path` atomically.
 fn render(
     path: &Path,
     size: (u32, u32),
     draw: impl FnOnce(&Area) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
     fonts();
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("plot");
-    let tmp = dir.join(format!(".{name}.tmp-{}.png", std::process::id()));
-    let result = (|| {
-        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+    crate::files::write_atomic_with(path, |tmp| {
+        let root = BitMapBackend::new(tmp, size).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
         draw(&root)?;
         root.present().map_err(|e| anyhow!("{e}"))?;
-        drop(root);
-        std::fs::rename(&tmp, path).map_err(anyhow::Error::from)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.with_context(|| format!("writing {}", path.display()))
+        Ok(())
+    })
 }
 
 static FONT: Once = Once::new();

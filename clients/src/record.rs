@@ -539,8 +539,6 @@ pub fn run_process(
     let finished = r.finish();
     drop((telemetry, episodes, progress));
     drop(node);
-    // The last process of its domain to leave removes the domain's segment.
-    inst.remove_domain_if_unused();
     finished.map(|()| (steps, dropped))
 }
 

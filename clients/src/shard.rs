@@ -9,17 +9,15 @@
 //!   ([`cbfd_core::certify::certify_parts`]).
 
 use crate::files::write_atomic;
+use crate::matrix::Matrix;
 use anyhow::{bail, Context};
 use cbfd_core::certify::{CertifyPart, CertifyReport};
-use cbfd_core::disturbance::DisturbanceSpec;
 use cbfd_core::falsify::FalsifyReport;
-use cbfd_core::nn::Mlp;
-use cbfd_core::policy::PolicyKind;
-use cbfd_core::simulate::{Shard, Summary, Tally};
+use cbfd_core::shard::Shard;
+use cbfd_core::simulate::{Summary, Tally};
 use cbfd_core::Scenario;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 /// The environment variables `--shard auto/N` reads, in order: a Kubernetes Indexed
 /// Job's and a Slurm array task's index.
@@ -192,33 +190,24 @@ pub fn digest_file(path: &Path) -> anyhow::Result<String> {
 pub struct Run<'a> {
     pub command: &'a str,
     pub config: &'a Path,
-    pub scenario: &'a Scenario,
     pub weights_path: Option<&'a Path>,
-    pub weights: Option<&'a Arc<Mlp>>,
-    pub policies: &'a [PolicyKind],
-    pub disturbances: &'a [DisturbanceSpec],
-    pub episodes: usize,
-    pub seed: u64,
+    pub matrix: Matrix<'a>,
 }
 
 impl Run<'_> {
     fn id(&self) -> anyhow::Result<RunId> {
+        let m = &self.matrix;
         let mut id = RunId::new(
             self.command,
             self.config,
-            self.scenario,
+            m.scenario,
             self.weights_path,
-            self.episodes,
-            self.seed,
+            m.episodes,
+            m.seed,
         )?;
-        id.cells = self
-            .policies
-            .iter()
-            .flat_map(|p| {
-                self.disturbances
-                    .iter()
-                    .map(move |d| (p.as_str().to_string(), d.to_string()))
-            })
+        id.cells = m
+            .cells()
+            .map(|(p, d)| (p.as_str().to_string(), d.to_string()))
             .collect();
         Ok(id)
     }
@@ -227,20 +216,7 @@ impl Run<'_> {
     /// `dir`; returns its path.
     pub fn run_shard(&self, shard: Shard, dir: &Path) -> anyhow::Result<PathBuf> {
         let id = self.id()?;
-        let mut tallies = Vec::with_capacity(id.cells.len());
-        for p in self.policies {
-            for d in self.disturbances {
-                tallies.push(crate::simulate::run_shard(
-                    self.scenario,
-                    *p,
-                    self.weights,
-                    d,
-                    self.episodes,
-                    self.seed,
-                    shard,
-                )?);
-            }
-        }
+        let tallies = self.matrix.tallies(shard, |_, _, _, _| {})?;
         Partial {
             tallies,
             ..Partial::new(id, shard)

@@ -1,15 +1,18 @@
 //! `cbfd simulate`: in-process Monte-Carlo of a policy under a disturbance.
 
+use crate::matrix::Matrix;
 use crate::table::markdown;
 use cbfd_core::disturbance::Disturbance;
 use cbfd_core::disturbance::DisturbanceSpec;
-use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::nn::Mlp;
+use cbfd_core::policy::build_policy;
 use cbfd_core::policy::PolicyKind;
+use cbfd_core::shard::{episode_seed, Shard};
 use cbfd_core::simulate::{
-    episode_seed, run_episode, simulate_shard, trace_header, trace_line, EpisodeSummary, Shard,
-    StepRecord, Summary, Tally,
+    run_episode, trace_header, trace_line, EpisodeSummary, StepRecord, Summary,
 };
 use cbfd_core::Scenario;
+use std::path::PathBuf;
 use std::sync::Arc;
 
 /// Runs the Monte-Carlo for a policy (`nn`, `shielded` need `weights`).
@@ -21,7 +24,7 @@ pub fn run(
     episodes: usize,
     seed: u64,
 ) -> anyhow::Result<Summary> {
-    let tally = run_shard(
+    let tally = crate::matrix::cell(
         scenario,
         policy,
         weights,
@@ -37,29 +40,6 @@ pub fn run(
         scenario.model.dt,
         &tally,
     ))
-}
-
-/// [`run`]'s episodes of one shard, as a tally (see [`crate::shard`]).
-pub fn run_shard(
-    scenario: &Scenario,
-    policy: PolicyKind,
-    weights: Option<&Arc<Mlp>>,
-    disturbance: &DisturbanceSpec,
-    episodes: usize,
-    seed: u64,
-    shard: Shard,
-) -> anyhow::Result<Tally> {
-    let model = &scenario.model;
-    let margin = scenario.run.dagger.label_margin;
-    Ok(simulate_shard(
-        model,
-        scenario.run.horizon,
-        || build_policy(policy, model.clone(), weights.cloned(), None, 1.0, margin),
-        disturbance,
-        episodes,
-        seed,
-        shard,
-    )?)
 }
 
 /// Runs one policy serially from the same initial states and disturbance seeds as
@@ -218,4 +198,102 @@ pub fn table(summaries: &[Summary]) -> String {
         ],
         &rows,
     )
+}
+
+/// `cbfd simulate`: every policy under every disturbance, printed as a table or JSON;
+/// or one shard of it, written for `cbfd merge`.
+pub struct SimulateCommand {
+    pub config: PathBuf,
+    pub policies: Vec<PolicyKind>,
+    pub weights: Option<PathBuf>,
+    pub disturbances: Vec<DisturbanceSpec>,
+    pub episodes: usize,
+    pub seed: u64,
+    pub json: bool,
+    /// Every step as CSV (one policy and disturbance only).
+    pub trace: Option<PathBuf>,
+    /// The episodes as a Rerun recording (one policy and disturbance only).
+    pub record: Option<PathBuf>,
+    /// Every episode from this state instead of a sample of X0.
+    pub x0: Option<Vec<f64>>,
+    /// Run only this shard and write its result into `out`.
+    pub shard: Option<Shard>,
+    pub out: Option<PathBuf>,
+}
+
+impl SimulateCommand {
+    pub fn run(&self) -> anyhow::Result<()> {
+        let mut sc = crate::load_scenario(&self.config)?;
+        if let Some(x0) = &self.x0 {
+            sc.model = Arc::new(sc.model.with_initial_state(x0)?);
+        }
+        let weights = crate::weights::load_opt(self.weights.as_deref(), &sc.model)?;
+        if self.episodes == 0 {
+            anyhow::bail!("argument `--episodes`: must be >= 1");
+        }
+        let whole_run = self.trace.is_some() || self.record.is_some();
+        if whole_run && (self.policies.len() != 1 || self.disturbances.len() != 1) {
+            anyhow::bail!(
+                "arguments `--trace`/`--record`: need exactly one --policy and one --disturbance"
+            );
+        }
+        let matrix = Matrix {
+            scenario: &sc,
+            weights: weights.as_ref(),
+            policies: &self.policies,
+            disturbances: &self.disturbances,
+            episodes: self.episodes,
+            seed: self.seed,
+        };
+        if let (Some(shard), Some(dir)) = (self.shard, &self.out) {
+            if whole_run {
+                anyhow::bail!("argument `--shard`: --trace and --record take the whole run");
+            }
+            let run = crate::shard::Run {
+                command: "simulate",
+                config: &self.config,
+                weights_path: self.weights.as_deref(),
+                matrix,
+            };
+            eprintln!("wrote {}", run.run_shard(shard, dir)?.display());
+            return Ok(());
+        }
+        let (policy, disturbance) = (self.policies[0], &self.disturbances[0]);
+        if let Some(path) = &self.trace {
+            let text = trace(
+                &sc,
+                policy,
+                weights.as_ref(),
+                disturbance,
+                self.episodes,
+                self.seed,
+            )?;
+            crate::files::write_atomic(path, text.as_bytes())?;
+        }
+        if let Some(path) = &self.record {
+            let sink = crate::record::Sink::File(path.clone());
+            record(
+                &sc,
+                policy,
+                weights.as_ref(),
+                disturbance,
+                self.episodes,
+                self.seed,
+                &sink,
+            )?
+            .finish()?;
+        }
+        let out = matrix.summaries(|_, _| {})?;
+        if self.json {
+            let v = if out.len() == 1 {
+                serde_json::to_value(&out[0])?
+            } else {
+                serde_json::to_value(&out)?
+            };
+            println!("{}", serde_json::to_string_pretty(&v)?);
+        } else {
+            print!("{}", table(&out));
+        }
+        Ok(())
+    }
 }

@@ -14,7 +14,8 @@ use crate::error::{Error, Result};
 use crate::limits::*;
 use crate::model::Model;
 use crate::policy::Policy;
-use crate::simulate::{piece, run_episode, EpisodeEnd, Shard};
+use crate::shard::{piece, Shard};
+use crate::simulate::{run_episode, EpisodeEnd};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use rayon::prelude::*;
@@ -576,7 +577,7 @@ fn search<P: Policy>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::build_policy;
+    use crate::policy::build_policy;
     use crate::policy::PolicyKind;
     use crate::scenario::Scenario;
     use std::sync::Arc;

@@ -9,17 +9,20 @@
 //! - [`qp`]: the expert (eq. uni-QP), exact for one input and with Clarabel;
 //! - [`model`]: the model (system, barriers, reference, goal, `X0`, `dt`);
 //!   [`scenario`] reads it and the run settings from a file;
-//! - [`simulate`]: the one stepper used by `cbfd simulate` and the plant;
+//! - [`simulate`]: the one stepper used by `cbfd simulate` and the plant; [`shard`]
+//!   splits a run into pieces that merge into the whole run's result;
 //! - [`nn`]: the imitating network's f32 forward pass and the policies on it;
 //! - [`falsify`]: the search for counterexamples that the paper's conclusion
 //!   proposes to feed back into Algorithm 1 (which lives in `cbfd-learn`);
 //! - [`certify`]: a proof, box by box, that the network meets its robust rows (the
 //!   paper leaves verification to future work), over [`interval`]s, with the
-//!   sampled-data margin of the held control from [`held_step`];
+//!   sampled-data margin of the held control from [`held_step`]; [`certificate`]
+//!   is its verified boxes as a lookup for the shield;
 //! - [`expr`] and [`symbolic`]: the expressions of a scenario file and their
 //!   derivatives, taken symbolically at load.
 
 pub mod barrier;
+pub mod certificate;
 pub mod certify;
 pub mod disturbance;
 pub mod error;
@@ -34,6 +37,7 @@ pub mod policy;
 pub mod qp;
 pub mod reference;
 pub mod scenario;
+pub mod shard;
 pub mod simulate;
 pub mod symbolic;
 pub mod system;

@@ -1,11 +1,14 @@
 //! Policies map a state to a control. [`PolicyKind`] names every policy cbfd has,
-//! once, for the CLI, the wire, the controller, the bench, evaluate and falsify; the
-//! experts live here, the NN policies in [`crate::nn`].
+//! once, for the CLI, the wire, the controller, the bench, evaluate and falsify. The
+//! experts and the policies on the network ([`crate::nn`]'s forward pass) live here,
+//! and [`build_policy`] builds any of them.
 
 use crate::barrier::RowSet;
+use crate::certificate::Certificate;
 use crate::error::{Error, Result};
 use crate::limits::MAX_INPUTS;
 use crate::model::Model;
+use crate::nn::Mlp;
 use crate::qp::{solve_exact, solve_exact_inputs, ClarabelQp, QpStatus};
 use std::fmt;
 use std::str::FromStr;
@@ -198,4 +201,180 @@ pub fn changed(nominal: &[f64], u: &[f64]) -> bool {
         .iter()
         .zip(u)
         .any(|(a, b)| (a - b).abs() > FILTER_TOL * (1.0 + a.abs()))
+}
+
+/// `u = pi_hat(x)`.
+pub struct NnPolicy {
+    pub mlp: Arc<Mlp>,
+}
+
+impl Policy for NnPolicy {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        self.mlp.forward(x, u);
+        Control::default()
+    }
+}
+
+/// The NN checked against the robust rows and `U`, and projected onto them when it
+/// violates: `min |u - u_nn|^2` s.t. the rows and `U` (the expert QP with
+/// `u_ref = u_nn`), solved exactly for any `m`.
+pub struct ShieldedPolicy {
+    pub mlp: Arc<Mlp>,
+    /// The exact expert, asked with `u_ref = u_nn` where the network violates.
+    expert: ExpertPolicy,
+    certificate: Option<Arc<Certificate>>,
+}
+
+impl ShieldedPolicy {
+    pub fn new(mlp: Arc<Mlp>, model: Arc<Model>) -> Self {
+        ShieldedPolicy {
+            mlp,
+            expert: ExpertPolicy {
+                model,
+                kind: PolicyKind::Exact,
+                clarabel: ClarabelQp::new(),
+            },
+            certificate: None,
+        }
+    }
+
+    /// The shield that trusts the network where `certificate` proves it meets every
+    /// robust row (no rows are built there), and checks it everywhere else.
+    pub fn with_certificate(mut self, certificate: Arc<Certificate>) -> Self {
+        self.certificate = Some(certificate);
+        self
+    }
+}
+
+/// Tolerance of the shield's check (a row violated by less is left alone).
+pub const SHIELD_TOL: f64 = 1e-9;
+
+impl Policy for ShieldedPolicy {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        let sc = &*self.expert.model;
+        let m = sc.system.m();
+        let mut proposed = [0.0; MAX_INPUTS];
+        self.mlp.forward(x, &mut proposed[..m]);
+        if self.certificate.as_ref().is_some_and(|c| c.verified(x)) {
+            u[..m].copy_from_slice(&proposed[..m]);
+            return Control::default();
+        }
+        let rows = sc.rows(x, true);
+        let in_box = sc
+            .system
+            .u_box
+            .as_ref()
+            .is_none_or(|b| b.contains(&proposed[..m]));
+        if rows.violation(&proposed[..m]) <= SHIELD_TOL && in_box {
+            u[..m].copy_from_slice(&proposed[..m]);
+            return Control::default();
+        }
+        Control {
+            status: self.expert.solve_rows(&rows, &proposed[..m], u),
+            intervened: true,
+            filtered: true,
+        }
+    }
+}
+
+/// DAgger's mixture `pi_i = beta pi* + (1 - beta) pi_hat_i`; the expert's control at
+/// every state is kept as the label.
+pub struct MixPolicy {
+    expert: ExpertPolicy,
+    mlp: Option<Arc<Mlp>>,
+    beta: f64,
+    label: [f64; MAX_INPUTS],
+}
+
+impl MixPolicy {
+    /// The mixture with `teacher` as `pi*` (the model, or a more cautious copy of it:
+    /// `dagger.label_margin`). Without a network it is the expert (`beta` is then 1).
+    pub fn new(teacher: Arc<Model>, mlp: Option<Arc<Mlp>>, beta: f64) -> Result<Self> {
+        if !(0.0..=1.0).contains(&beta) {
+            return Err(Error::argument(
+                "beta",
+                format!("must lie in [0, 1], got {beta}"),
+            ));
+        }
+        let kind = PolicyKind::Exact;
+        Ok(MixPolicy {
+            expert: ExpertPolicy::new(teacher, kind)?,
+            beta: if mlp.is_some() { beta } else { 1.0 },
+            mlp,
+            label: [0.0; MAX_INPUTS],
+        })
+    }
+}
+
+impl Policy for MixPolicy {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        let m = u.len();
+        let c = self.expert.control(x, &mut self.label[..m]);
+        match &self.mlp {
+            Some(mlp) if self.beta < 1.0 => {
+                let mut nn = [0.0; MAX_INPUTS];
+                mlp.forward(x, &mut nn[..m]);
+                for j in 0..m {
+                    u[j] = self.beta * self.label[j] + (1.0 - self.beta) * nn[j];
+                }
+            }
+            _ => u.copy_from_slice(&self.label[..m]),
+        }
+        c
+    }
+    fn expert_label(&self) -> Option<[f64; MAX_INPUTS]> {
+        Some(self.label)
+    }
+}
+
+/// Builds any policy: the experts, or the NN policies from parsed weights. `mix`
+/// labels with the model grown by `label_margin` (see [`Model::with_label_margin`]).
+pub fn build_policy(
+    kind: PolicyKind,
+    model: Arc<Model>,
+    mlp: Option<Arc<Mlp>>,
+    certificate: Option<Arc<Certificate>>,
+    beta: f64,
+    label_margin: f64,
+) -> Result<Box<dyn Policy>> {
+    if let Some(m) = &mlp {
+        m.check_against(&model)?;
+    }
+    let need = |mlp: Option<Arc<Mlp>>| {
+        mlp.ok_or_else(|| {
+            Error::argument(
+                "weights",
+                format!("policy `{kind}` needs trained weights: no weights given"),
+            )
+        })
+    };
+    Ok(match kind {
+        PolicyKind::Nn => Box::new(NnPolicy { mlp: need(mlp)? }),
+        PolicyKind::Shielded => Box::new(ShieldedPolicy::new(need(mlp)?, model)),
+        PolicyKind::Certified => {
+            let mlp = need(mlp)?;
+            let certificate = certificate.ok_or_else(|| {
+                Error::argument(
+                    "certificate",
+                    "policy `certified` needs the network's certificate: none given \
+                     (`--certificate`, which `controller`, `up` and `bench` take)",
+                )
+            })?;
+            certificate.check_against(&model, &mlp)?;
+            Box::new(ShieldedPolicy::new(mlp, model).with_certificate(certificate))
+        }
+        PolicyKind::Mix => Box::new(MixPolicy::new(
+            Arc::new(model.with_label_margin(label_margin)),
+            mlp,
+            beta,
+        )?),
+        PolicyKind::Qp | PolicyKind::Exact | PolicyKind::NominalQp => {
+            Box::new(ExpertPolicy::new(model, kind)?)
+        }
+    })
+}
+
+/// Whether the shield's answer satisfies every robust row (for tests and audits).
+pub fn satisfies_rows(model: &Model, x: &[f64], u: &[f64]) -> bool {
+    model.rows(x, true).violation(u) <= 1e-7
 }

@@ -12,7 +12,7 @@ use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 
 mod common;
-use common::{model, network, random_layer};
+use common::{model, model_moved, network, random_layer};
 
 // 10^5 random states inside 1000 random boxes, on every kind of system (built-in
 // with the paper's feature map, expression systems with one, two and four inputs) and
@@ -342,12 +342,12 @@ fn the_network_bounds_cover_f32_cancellation() {
 
 /// The certificate as a shield's lookup: a state it calls proven lies in a verified
 /// box, the network meets the row there, and the certified shield passes the network's
-/// control through without building a row; elsewhere it shields as before.
+/// control through without building a row; elsewhere it shields as `shielded` does.
 #[test]
 fn the_lookup_proves_only_states_of_verified_boxes() {
-    use cbfd_core::certify::Certificate;
-    use cbfd_core::nn::ShieldedPolicy;
+    use cbfd_core::certificate::Certificate;
     use cbfd_core::policy::Policy;
+    use cbfd_core::policy::ShieldedPolicy;
     use std::sync::Arc;
     let (sc, mlp, report) = planted();
     let cert = Arc::new(Certificate::new(&report, &sc, &mlp, 20));
@@ -388,7 +388,7 @@ fn the_lookup_proves_only_states_of_verified_boxes() {
 /// lies in a verified box.
 #[test]
 fn the_lookup_proves_nothing_across_a_box_edge() {
-    use cbfd_core::certify::Certificate;
+    use cbfd_core::certificate::Certificate;
     let (sc, mlp, _) = planted();
     let region = BoxSet::new(&[0.9, -2.1], &[4.1, 2.3]);
     let settings = CertifySettings {
@@ -534,7 +534,7 @@ fn next_to_heading_at_an_obstacle_the_safe_turn_changes_sign() {
 /// never a panic.
 #[test]
 fn a_certificate_file_reads_back_and_is_refused_for_other_weights() {
-    use cbfd_core::certify::Certificate;
+    use cbfd_core::certificate::Certificate;
     let (sc, mlp, report) = planted();
     let cert = Certificate::new(&report, &sc, &mlp, 20);
     let bytes = cert.to_safetensors().unwrap();
@@ -549,9 +549,14 @@ fn a_certificate_file_reads_back_and_is_refused_for_other_weights() {
         err.contains("certificate") && err.contains("another network"),
         "{err}"
     );
-    // The same network against another model's rows.
-    let mut moved = sc.clone();
-    moved.hash ^= 1;
+    // The same network against the same file with its obstacle moved: another
+    // model's rows, so another hash.
+    let moved = model_moved(
+        "double_integrator.toml",
+        "center = [0.0]",
+        "center = [0.25]",
+    );
+    assert_ne!(moved.hash, sc.hash);
     let err = back.check_against(&moved, &mlp).unwrap_err().to_string();
     assert!(err.contains("another scenario"), "{err}");
     for cut in [0, 8, bytes.len() / 2, bytes.len() - 1] {
@@ -812,6 +817,6 @@ fn the_output_bounds_cover_the_denormalization_under_cancellation() {
         let old = 3.0 / 16_777_216.0 * exact.abs() + f32::from_bits(1) as f64;
         beyond_old += usize::from((u[0] - exact).abs() > old);
     }
-    // The case the old allowance, `3u |o s + m|`, missed.
+    // A case that the allowance `3u |o s + m|` misses.
     assert!(beyond_old > 100, "{beyond_old}");
 }

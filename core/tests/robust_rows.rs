@@ -514,7 +514,7 @@ fn worst_minimizes_the_smallest_psi_m_over_all_barriers() {
             differs_from_smallest_h += 1;
         }
     }
-    // The old rule (the smallest h's barrier) is beaten somewhere in the field.
+    // The rule "the smallest h's barrier" is beaten somewhere in the field.
     assert!(differs_from_smallest_h > 0);
 }
 

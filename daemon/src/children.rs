@@ -12,6 +12,7 @@ use cbfd_core::policy::PolicyKind;
 use std::ffi::OsString;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
 /// What every process of an instance is told.
 #[derive(Clone, Debug, PartialEq)]
@@ -26,9 +27,9 @@ pub struct ControllerSpec {
     /// Which controller of `up --controllers M` (0 for the only one).
     pub index: usize,
     pub policy: PolicyKind,
-    pub weights: Option<String>,
+    pub weights: Option<PathBuf>,
     /// The network's certificate, for `certified`.
-    pub certificate: Option<String>,
+    pub certificate: Option<PathBuf>,
     pub spin: bool,
     pub realtime: RtOptions,
 }
@@ -42,6 +43,20 @@ pub struct PlantRunSpec {
     pub disturbance: DisturbanceSpec,
     pub rate_hz: Option<f64>,
     pub strict: bool,
+}
+
+impl PlantRunSpec {
+    /// Refuses a run no plant can fly on `model` ([`crate::plant::check_run`]).
+    pub fn check(&self, model: &cbfd_core::Model) -> Result<(), crate::plant::OptionError> {
+        crate::plant::check_run(
+            self.clock,
+            self.episodes,
+            &self.disturbance,
+            self.rate_hz,
+            self.strict,
+            model,
+        )
+    }
 }
 
 /// `cbfd plant`.
@@ -172,10 +187,10 @@ impl ControllerSpec {
     fn render_choice(&self, v: &mut Vec<OsString>) {
         push(v, "--policy", self.policy.as_str());
         if let Some(w) = &self.weights {
-            push(v, "--weights", w);
+            push(v, "--weights", w.as_os_str());
         }
         if let Some(c) = &self.certificate {
-            push(v, "--certificate", c);
+            push(v, "--certificate", c.as_os_str());
         }
     }
 }
@@ -305,5 +320,40 @@ pub fn up_realtime() -> RtOptions {
         cpu: None,
         fifo_priority: Some(50),
         mlockall: true,
+    }
+}
+
+/// SIGTERM, then SIGKILL after `grace`, to each child not yet reaped. A reaped
+/// child's pid may already belong to another process: it is never signalled
+/// (`try_wait` returns the status it keeps once a child is reaped; an exited but
+/// unreaped child still holds its pid). Every child is reaped when it returns.
+pub fn terminate(children: &mut [&mut Child], grace: Duration) {
+    for c in children.iter_mut() {
+        if matches!(c.try_wait(), Ok(None)) {
+            // SAFETY: kill(2) on the id of a child we started and have not reaped.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        }
+    }
+    let start = Instant::now();
+    loop {
+        let mut alive = false;
+        for c in children.iter_mut() {
+            if matches!(c.try_wait(), Ok(None)) {
+                alive = true;
+            }
+        }
+        if !alive {
+            return;
+        }
+        if start.elapsed() >= grace {
+            for c in children.iter_mut() {
+                if matches!(c.try_wait(), Ok(None)) {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+            }
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(5));
     }
 }

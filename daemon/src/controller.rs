@@ -9,17 +9,18 @@ use crate::waiting::Waiting;
 use crate::wire::*;
 use cbfd_core::policy::{Policy, PolicyKind};
 use cbfd_core::Model;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// Builds a policy from its kind, a weights path and beta (for `mix`): at start and
 /// on every swap command. The caller closes over the model.
-pub type PolicyFactory = dyn Fn(PolicyKind, Option<&str>, f64) -> anyhow::Result<Box<dyn Policy>>;
+pub type PolicyFactory = dyn Fn(PolicyKind, Option<&Path>, f64) -> anyhow::Result<Box<dyn Policy>>;
 
 pub struct ControllerOptions {
     pub instance: Instance,
     pub model: Arc<Model>,
     pub policy: PolicyKind,
-    pub weights: Option<String>,
+    pub weights: Option<PathBuf>,
     pub beta: f64,
     pub spin: bool,
     /// Which controller of `up --controllers M` this is: its own state and control
@@ -34,16 +35,8 @@ struct Active {
     policy: Box<dyn Policy>,
 }
 
-/// Runs until SIGINT/SIGTERM or a shutdown command; the last process of its domain
-/// to leave removes the domain's segment.
+/// Runs until SIGINT/SIGTERM or a shutdown command.
 pub fn run(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()> {
-    let inst = opts.instance.clone();
-    let result = serve(opts, factory);
-    inst.remove_domain_if_unused();
-    result
-}
-
-fn serve(opts: ControllerOptions, factory: &PolicyFactory) -> anyhow::Result<()> {
     signals::install();
     let inst = &opts.instance;
     let sc = opts.model.clone();
@@ -162,7 +155,7 @@ fn swap_policy(
 ) -> ControllerStatus {
     let result = policy_from_code(cmd.policy)
         .ok_or_else(|| anyhow::anyhow!("unknown policy code {}", cmd.policy))
-        .and_then(|k| factory(k, cmd.path().as_deref(), cmd.beta).map(|p| (k, p)));
+        .and_then(|k| factory(k, cmd.path().as_deref().map(Path::new), cmd.beta).map(|p| (k, p)));
     let mut st = ControllerStatus {
         seq: status_seq,
         stamp_ns: now_ns(),

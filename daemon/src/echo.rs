@@ -11,14 +11,8 @@ use crate::wire::{ControlMsg, StateMsg};
 use cbfd_core::policy::PolicyKind;
 
 /// Runs until SIGINT/SIGTERM; spinning or event-driven, waiting as the controller
-/// does ([`Waiting`]). The last process of its domain to leave removes its segment.
+/// does ([`Waiting`]).
 pub fn run(instance: &Instance, spin: bool) -> anyhow::Result<()> {
-    let result = serve(instance, spin);
-    instance.remove_domain_if_unused();
-    result
-}
-
-fn serve(instance: &Instance, spin: bool) -> anyhow::Result<()> {
     signals::install();
     let node = instance.node("echo")?;
     let state_sub: Sub<StateMsg> = services::subscriber(instance, &node, topic::STATE)?;

@@ -12,9 +12,10 @@ use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
 use cbfd_core::limits::*;
 use cbfd_core::policy::{Control, Policy};
 use cbfd_core::qp::QpStatus;
+use cbfd_core::shard::{episode_seed, Shard};
 use cbfd_core::simulate::{
-    episode_seed, run_episode_while, trace_header, trace_line, ControlCounts, EpisodeEnd,
-    EpisodeSummary, Shard, Stepper, Summary, Tally,
+    run_episode_while, trace_header, trace_line, ControlCounts, EpisodeEnd, EpisodeSummary,
+    Stepper, Summary, Tally,
 };
 use cbfd_core::Model;
 use hdrhistogram::Histogram;
@@ -37,7 +38,7 @@ pub fn plant_client(index: usize) -> u64 {
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Clock {
     /// Absolute-time grid at `dt`.
     Realtime,
@@ -143,11 +144,14 @@ impl PlantOptions {
                 ),
             );
         }
-        if let Some(r) = self.rate_hz {
-            if !(r.is_finite() && r > 0.0) {
-                return invalid("rate", format!("must be a positive rate in Hz, got {r}"));
-            }
-        }
+        check_run(
+            self.clock,
+            self.episodes,
+            &self.disturbance,
+            self.rate_hz,
+            self.strict,
+            &self.model,
+        )?;
         if let Fallback::Constant(u) = &self.fallback {
             let m = self.model.system.m();
             if u.len() != m || u.iter().any(|v| !v.is_finite()) {
@@ -166,24 +170,57 @@ impl PlantOptions {
                 ),
             );
         }
-        if self.strict && self.clock != Clock::Lockstep {
-            return invalid("strict", "needs the lockstep clock".into());
-        }
-        Disturbance::new(&self.disturbance, &self.model.system.w_box, 0)?;
         Ok(())
     }
 }
 
-/// Runs the plant. With `episodes`, returns the report of the episodes it flew.
-/// The last process of its domain to leave removes the domain's segment.
-pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
-    let inst = opts.instance.clone();
-    let result = serve(opts);
-    inst.remove_domain_if_unused();
-    result
+/// Refuses a run no plant can fly on `model`, naming the option (`up` asks this of
+/// its plants' run before it starts any).
+pub fn check_run(
+    clock: Clock,
+    episodes: Option<usize>,
+    disturbance: &DisturbanceSpec,
+    rate_hz: Option<f64>,
+    strict: bool,
+    model: &Model,
+) -> Result<(), OptionError> {
+    let invalid = |option, message: String| Err(OptionError::Invalid { option, message });
+    if let Some(r) = rate_hz {
+        if !(r.is_finite() && r > 0.0) {
+            return invalid("rate", format!("must be a positive rate in Hz, got {r}"));
+        }
+    }
+    if episodes == Some(0) {
+        return invalid("episodes", "must be >= 1".into());
+    }
+    if strict && clock != Clock::Lockstep {
+        return invalid("strict", "needs the lockstep clock".into());
+    }
+    Disturbance::new(disturbance, &model.system.w_box, 0)?;
+    Ok(())
 }
 
-fn serve(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
+impl std::str::FromStr for Fallback {
+    type Err = String;
+
+    /// `hold`, or a control, comma-separated.
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "hold" {
+            return Ok(Fallback::Hold);
+        }
+        s.split(',')
+            .map(|t| {
+                t.trim()
+                    .parse::<f64>()
+                    .map_err(|e| format!("`{t}` is not a number ({e})"))
+            })
+            .collect::<Result<Vec<f64>, String>>()
+            .map(Fallback::Constant)
+    }
+}
+
+/// Runs the plant. With `episodes`, returns the report of the episodes it flew.
+pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
     opts.check()?;
     signals::install();
     rt::apply(&opts.realtime, "plant");

@@ -1,10 +1,12 @@
 //! Building a controller's policy. The NN policies read their weights file here (the
-//! only I/O they need); every check is `cbfd_core::nn`'s.
+//! only I/O they need); every check is `cbfd_core::policy`'s.
 
-use cbfd_core::certify::Certificate;
-use cbfd_core::nn::{build_policy, Mlp};
+use cbfd_core::certificate::Certificate;
+use cbfd_core::nn::Mlp;
+use cbfd_core::policy::build_policy;
 use cbfd_core::policy::{Policy, PolicyKind};
 use cbfd_core::Model;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// The factory the controller uses at start and on every swap command. A file that
@@ -16,18 +18,17 @@ use std::sync::Arc;
 pub fn build(
     kind: PolicyKind,
     model: Arc<Model>,
-    weights: Option<&str>,
-    certificate: Option<&str>,
+    weights: Option<&Path>,
+    certificate: Option<&Path>,
     beta: f64,
     label_margin: f64,
 ) -> anyhow::Result<Box<dyn Policy>> {
-    let read = |what: &str, path: &str| {
-        std::fs::read(path).map_err(|e| anyhow::anyhow!("{what} `{path}`: {e}"))
-    };
     let mlp = match weights {
         Some(path) => {
-            let mlp = Mlp::from_safetensors(&read("weights", path)?)
-                .map_err(|e| anyhow::anyhow!("weights `{path}`: {e}"))?;
+            let named =
+                |e: &dyn std::fmt::Display| anyhow::anyhow!("weights `{}`: {e}", path.display());
+            let bytes = std::fs::read(path).map_err(|e| named(&e))?;
+            let mlp = Mlp::from_safetensors(&bytes).map_err(|e| named(&e))?;
             Some(Arc::new(mlp))
         }
         None => None,
@@ -35,7 +36,7 @@ pub fn build(
     // Only `certified` reads it: a swap to another policy needs no certificate.
     let certificate = certificate
         .filter(|_| kind == PolicyKind::Certified)
-        .map(|path| read_certificate(std::path::Path::new(path)))
+        .map(read_certificate)
         .transpose()?;
     Ok(build_policy(
         kind,
@@ -49,11 +50,30 @@ pub fn build(
 
 /// A certificate file (`cbfd certify --out DIR` writes `DIR/certificate.safetensors`),
 /// parsed and validated; an error names the file.
-pub fn read_certificate(path: &std::path::Path) -> anyhow::Result<Arc<Certificate>> {
+pub fn read_certificate(path: &Path) -> anyhow::Result<Arc<Certificate>> {
     let named =
         |e: &dyn std::fmt::Display| anyhow::anyhow!("certificate `{}`: {e}", path.display());
     let bytes = std::fs::read(path).map_err(|e| named(&e))?;
     Ok(Arc::new(
         Certificate::from_safetensors(&bytes).map_err(|e| named(&e))?,
     ))
+}
+
+/// The controller's factory: [`build`] over `model`, with the certificate it was
+/// started with (a swap names only the weights).
+pub fn factory(
+    model: Arc<Model>,
+    certificate: Option<PathBuf>,
+    label_margin: f64,
+) -> impl Fn(PolicyKind, Option<&Path>, f64) -> anyhow::Result<Box<dyn Policy>> {
+    move |kind, weights, beta| {
+        build(
+            kind,
+            model.clone(),
+            weights,
+            certificate.as_deref(),
+            beta,
+            label_margin,
+        )
+    }
 }

@@ -21,6 +21,11 @@ pub type IpcListener = Listener<Svc>;
 /// Environment variable that sets iceoryx2's `global.prefix` (tests give each run its own).
 pub const PREFIX_ENV: &str = "CBFD_IOX_PREFIX";
 
+/// cbfd's own iceoryx2 domain: the prefix of every file it keeps in shared memory, so
+/// that cbfd never lists, cleans or joins another application's domain (iceoryx2's
+/// default, `iox2_`, is shared by every application that keeps it).
+pub const DEFAULT_PREFIX: &str = "cbfd_";
+
 /// One deployment of cbfd: its service namespace and iceoryx2 configuration.
 #[derive(Clone, Debug)]
 pub struct Instance {
@@ -30,12 +35,12 @@ pub struct Instance {
 
 impl Instance {
     /// `name` must be a plain word (letters, digits, `-`, `_`); the iceoryx2 prefix
-    /// comes from `CBFD_IOX_PREFIX` when set.
+    /// comes from `CBFD_IOX_PREFIX` when set, else it is [`DEFAULT_PREFIX`].
     pub fn new(name: &str) -> anyhow::Result<Self> {
         Self::with_prefix(name, std::env::var(PREFIX_ENV).ok().as_deref())
     }
 
-    /// As [`Instance::new`], with the iceoryx2 prefix given (`None`: iceoryx2's default).
+    /// As [`Instance::new`], with the iceoryx2 prefix given (`None`: [`DEFAULT_PREFIX`]).
     pub fn with_prefix(name: &str, prefix: Option<&str>) -> anyhow::Result<Self> {
         if name.is_empty()
             || !name
@@ -44,11 +49,10 @@ impl Instance {
         {
             anyhow::bail!("argument `--instance`: `{name}` must be letters, digits, '-' or '_'");
         }
+        let prefix = prefix.unwrap_or(DEFAULT_PREFIX);
         let mut config = Config::default();
-        if let Some(prefix) = prefix {
-            config.global.prefix = FileName::new(prefix.as_bytes())
-                .map_err(|e| anyhow!("{PREFIX_ENV}=`{prefix}` is not a valid prefix: {e:?}"))?;
-        }
+        config.global.prefix = FileName::new(prefix.as_bytes())
+            .map_err(|e| anyhow!("{PREFIX_ENV}=`{prefix}` is not a valid prefix: {e:?}"))?;
         Ok(Instance {
             name: name.to_string(),
             config,
@@ -59,9 +63,6 @@ impl Instance {
     pub fn node(&self, role: &str) -> anyhow::Result<Node<Svc>> {
         let name = NodeName::new(&format!("cbfd-{}-{role}", self.name))
             .map_err(|e| anyhow!("node name: {e:?}"))?;
-        // Shared: nodes are created side by side, but never while a segment removal
-        // runs (see `remove_domain_if_unused`).
-        let _lock = DomainLock::take(false);
         NodeBuilder::new()
             .name(&name)
             .config(&self.config)
@@ -75,8 +76,8 @@ impl Instance {
             .map_err(|e| anyhow!("service name `{topic}`: {e:?}"))
     }
 
-    /// Removes the resources of dead nodes under this configuration (after a crash).
-    /// Returns how many dead nodes were cleaned.
+    /// Removes the resources of dead nodes of this domain (after a crash). Returns
+    /// how many dead nodes were cleaned.
     pub fn remove_stale_resources(&self) -> usize {
         let mut cleaned = 0;
         let _ = Node::<Svc>::list(&self.config, |state| {
@@ -89,67 +90,9 @@ impl Instance {
         });
         cleaned
     }
-
-    /// Removes the domain's global segment (`/dev/shm/<prefix>..global_mgmt`, a node
-    /// counter iceoryx2 keeps per prefix) when no node of the domain exists any more,
-    /// so that a finished run leaves nothing behind. Returns whether it was removed.
-    pub fn remove_domain_if_unused(&self) -> bool {
-        // Exclusive: no cbfd process creates a node of any domain between the listing
-        // below, which finds none, and the removal.
-        let _lock = DomainLock::take(true);
-        let mut any = false;
-        let _ = Node::<Svc>::list(&self.config, |_| {
-            any = true;
-            CallbackProgression::Stop
-        });
-        if any {
-            return false;
-        }
-        // SAFETY: no node of this domain exists; a process that starts one right now
-        // re-creates the segment (it only holds a counter for unique ids).
-        matches!(
-            unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(&self.config) },
-            Ok(true)
-        )
-    }
 }
 
 /// The topics of one instance.
-/// `flock(2)` on the shared-memory folder: taken shared around node creation and
-/// exclusive around the removal of a domain's global segment, so the removal never
-/// races a cbfd process that is joining the domain. Held until dropped; the kernel
-/// drops it with the process. A folder, not a file: nothing is left behind. When the
-/// folder cannot be locked, nothing is (one log line): removal then behaves as before.
-struct DomainLock {
-    _held: Option<std::fs::File>,
-}
-
-impl DomainLock {
-    fn take(exclusive: bool) -> DomainLock {
-        let dir = ["/dev/shm", "/tmp"]
-            .into_iter()
-            .find(|d| std::path::Path::new(d).is_dir());
-        let Some(file) = dir.and_then(|d| std::fs::File::open(d).ok()) else {
-            return DomainLock { _held: None };
-        };
-        use std::os::fd::AsRawFd;
-        let op = if exclusive {
-            libc::LOCK_EX
-        } else {
-            libc::LOCK_SH
-        };
-        // SAFETY: flock on a descriptor we own; it blocks until granted.
-        if unsafe { libc::flock(file.as_raw_fd(), op) } != 0 {
-            eprintln!(
-                "[cbfd] could not lock the shared-memory folder: {}",
-                std::io::Error::last_os_error()
-            );
-            return DomainLock { _held: None };
-        }
-        DomainLock { _held: Some(file) }
-    }
-}
-
 pub mod topic {
     pub const STATE: &str = "state";
     pub const CONTROL: &str = "control";

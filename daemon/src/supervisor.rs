@@ -2,7 +2,7 @@
 //! child processes (re-executing this binary), reaps them, restarts a controller
 //! that dies, forwards Ctrl-C/SIGTERM, and leaves nothing of its instance behind.
 
-use crate::children::{ChildSpec, CommonSpec, ControllerSpec, PlantSpec, RecordSpec};
+use crate::children::{terminate, ChildSpec, CommonSpec, ControllerSpec, PlantSpec, RecordSpec};
 use crate::services::{ControllerPorts, Instance};
 use crate::signals;
 use crate::wire::*;
@@ -72,41 +72,6 @@ fn wait_ready(
         }
     }
     anyhow::bail!("the controller did not answer within {timeout:?}")
-}
-
-/// SIGTERM, then SIGKILL after `grace`, to each child not yet reaped. A reaped
-/// child's pid may already belong to another process: it is never signalled
-/// (`try_wait` returns the status it keeps once a child is reaped; an exited but
-/// unreaped child still holds its pid).
-fn terminate(children: &mut [&mut Child], grace: Duration) {
-    for c in children.iter_mut() {
-        if matches!(c.try_wait(), Ok(None)) {
-            // SAFETY: kill(2) on the id of a child we started and have not reaped.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-        }
-    }
-    let start = Instant::now();
-    loop {
-        let mut alive = false;
-        for c in children.iter_mut() {
-            if matches!(c.try_wait(), Ok(None)) {
-                alive = true;
-            }
-        }
-        if !alive {
-            return;
-        }
-        if start.elapsed() >= grace {
-            for c in children.iter_mut() {
-                if matches!(c.try_wait(), Ok(None)) {
-                    let _ = c.kill();
-                    let _ = c.wait();
-                }
-            }
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
 }
 
 /// Restarts every controller that has exited: its dead node's resources removed, a
@@ -199,7 +164,6 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
                 Duration::from_millis(500),
             );
             inst.remove_stale_resources();
-            inst.remove_domain_if_unused();
             return Err(e);
         }
     }
@@ -244,7 +208,6 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
                 started.extend(extras.iter_mut());
                 terminate(&mut started, Duration::from_millis(800));
                 inst.remove_stale_resources();
-                inst.remove_domain_if_unused();
                 return Err(e);
             }
         }
@@ -320,7 +283,6 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
     if cleaned > 0 {
         eprintln!("[up] removed the resources of {cleaned} node(s) that did not exit cleanly");
     }
-    inst.remove_domain_if_unused();
     if let Some(e) = failure {
         return Err(e);
     }

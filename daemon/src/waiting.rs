@@ -1,15 +1,14 @@
 //! How cbfd's processes wait on each other: spinning, or event-driven. Event-driven,
-//! a responder (the controller, and the bench's raw [`echo`](crate::echo)) polls for
+//! a responder (the controller, and the bench's raw `echo`) polls for
 //! [`POLL_WINDOW`] after each answer before it sleeps on the state event, and a client
-//! (the plant, the bench; [`ControllerPorts::await_reply`]) polls as long for its reply
+//! (the plant, the bench; `ControllerPorts::await_reply` in the services) polls as long for its reply
 //! before it sleeps on the control event: in lockstep the other side's next message
 //! usually comes within it and costs no wake-up. Both responders share [`Waiting`] so
 //! the bench compares like with like.
-//!
-//! [`ControllerPorts::await_reply`]: crate::services::ControllerPorts::await_reply
 
-use crate::services::IpcListener;
 use crate::wire::now_ns;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::ipc;
 use std::time::Duration;
 
 /// How long an event-driven process polls before it sleeps on an event.
@@ -43,7 +42,7 @@ impl Waiting {
 
     /// Sleeps on `states` unless spinning or within the poll window; wakes at least
     /// every 100 ms to see signals. Drains every pending event. Whether it slept.
-    pub fn wait(&self, states: &IpcListener) -> bool {
+    pub fn wait(&self, states: &Listener<ipc::Service>) -> bool {
         let sleep = !self.spin
             && now_ns().saturating_sub(self.last_answer_ns) > POLL_WINDOW.as_nanos() as u64;
         if sleep {

@@ -1,8 +1,9 @@
 //! The NN: it learns, its f32 inference equals the training graph, its file format
 //! round-trips and refuses what it should, and the shield never lets a violation by.
 
-use cbfd_core::nn::{build_policy, satisfies_rows, Activation, Mlp};
+use cbfd_core::nn::{Activation, Mlp};
 use cbfd_core::policy::Policy;
+use cbfd_core::policy::{build_policy, satisfies_rows};
 use cbfd_core::prelude::*;
 use cbfd_core::scenario::Select;
 use cbfd_learn::dagger::{self, InProcessEnv, IterationReport, Observer, Rollouts, Validation};
@@ -138,10 +139,17 @@ fn weights_round_trip_and_bad_files_are_refused() {
     let di = scenario("double_integrator.toml");
     let e = back.check_against(&di.model).unwrap_err().to_string();
     assert!(e.contains("trained for scenario `water_vehicle`"), "{e}");
-    // a scenario with the same system but other obstacles
-    let mut moved = (*sc.model).clone();
-    moved.hash ^= 1;
-    assert!(back.check_against(&moved).is_err());
+    // the same file with one obstacle moved: another hash, and the network refused
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/water_vehicle.toml"),
+    )
+    .unwrap();
+    let from = "center = [5.0, 6.5]";
+    assert_eq!(text.matches(from).count(), 1);
+    let moved = cbfd_core::Scenario::from_toml(&text.replace(from, "center = [5.0, 6.6]")).unwrap();
+    assert_ne!(moved.model.hash, sc.model.hash);
+    let e = back.check_against(&moved.model).unwrap_err().to_string();
+    assert!(e.contains("not this `water_vehicle`"), "{e}");
     // NaN in a weight
     let mut nan = mlp.clone();
     let l0 = nan.layers[0].clone();

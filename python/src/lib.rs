@@ -764,15 +764,15 @@ fn evaluate_json(
         let sc = &scenario.inner;
         let cells = py
             .detach(|| {
-                cbfd_clients::evaluate::run(
-                    sc,
-                    &kinds,
-                    &specs,
-                    weights.as_ref(),
+                cbfd_clients::matrix::Matrix {
+                    scenario: sc,
+                    weights: weights.as_ref(),
+                    policies: &kinds,
+                    disturbances: &specs,
                     episodes,
                     seed,
-                    |_, _| {},
-                )
+                }
+                .summaries(|_, _| {})
             })
             .map_err(|e| value_error(format!("{e:#}")))?;
         serde_json::to_string(&cells).map_err(value_error)
@@ -821,7 +821,7 @@ struct Client {
 #[pymethods]
 impl Client {
     /// Opens the controller's services of `instance`, in the shared-memory domain
-    /// `prefix` (default: `CBFD_IOX_PREFIX`'s, as the CLI).
+    /// `prefix` (default: cbfd's own domain, `cbfd_`, or `CBFD_IOX_PREFIX`'s, as the CLI).
     #[new]
     #[pyo3(signature = (instance, client_id=None, prefix=None))]
     fn new(instance: &str, client_id: Option<u64>, prefix: Option<&str>) -> PyResult<Client> {

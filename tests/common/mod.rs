@@ -45,12 +45,21 @@ impl Domain {
         c
     }
 
-    /// Files of this domain in /dev/shm and iceoryx2's folder.
+    /// Files of this domain in /dev/shm and iceoryx2's folder, but for the domain's
+    /// node counter: iceoryx2 keeps that one file per domain on purpose, and removes
+    /// it only through `iceoryx2::testing`. This domain's `Drop` removes every file of
+    /// its prefix, that one too.
     pub fn leftovers(&self) -> Vec<String> {
+        let suffix = iceoryx2::config::Config::default()
+            .global
+            .node
+            .global_mgmt_suffix
+            .to_string();
         let mut found = Vec::new();
         for dir in ["/dev/shm", "/tmp/iceoryx2"] {
             walk(Path::new(dir), &self.prefix, &mut found);
         }
+        found.retain(|f| !f.ends_with(&suffix));
         found
     }
 
@@ -169,6 +178,11 @@ impl Proc {
             stderr_lines: rx,
             stderr_log: Vec::new(),
         }
+    }
+
+    /// Whether it has not exited yet.
+    pub fn running(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
     }
 
     pub fn pid(&self) -> i32 {

@@ -16,6 +16,26 @@ pub fn model(name: &str) -> Model {
     (*Scenario::from_toml(&text).expect("loads").model).clone()
 }
 
+/// The shipped scenario `name` with the one text `from` replaced by `to` (an
+/// obstacle moved, say).
+pub fn model_moved(name: &str, from: &str, to: &str) -> Model {
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../config")
+            .join(name),
+    )
+    .unwrap();
+    assert_eq!(
+        text.matches(from).count(),
+        1,
+        "`{from}` is not once in {name}"
+    );
+    (*Scenario::from_toml(&text.replace(from, to))
+        .expect("loads")
+        .model)
+        .clone()
+}
+
 /// A network for `model` with the given layers (identity-normalized).
 pub fn network(model: &Model, features: FeatureMap, layers: Vec<Layer>, act: Activation) -> Mlp {
     let d = features.dim();
