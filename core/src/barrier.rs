@@ -815,7 +815,8 @@ impl RowsTape {
         })
     }
 
-    /// The rows as constraints `a . u >= b` (see [`Barrier::constraint`]), into `set`.
+    /// The rows as constraints `a . u >= b` (see [`Barrier::constraint`]), into `set`:
+    /// read straight off the tape's outputs (only what a constraint needs).
     pub fn constraints(
         &self,
         barriers: &[Barrier],
@@ -824,13 +825,47 @@ impl RowsTape {
         robust: bool,
         set: &mut RowSet,
     ) {
+        let (m, l) = (self.m, self.l);
+        let per = Self::per_barrier(m, l);
+        // The offsets of the pieces in a barrier's outputs (see `per_barrier`).
+        let (lm_at, a_at) = (2, 2 + l + m);
+        let (psi_at, c_at) = (a_at + m, a_at + m + 1);
+        let q_at = c_at + l;
         set.len = barriers.len();
-        self.rows(barriers, x, |i, row| {
-            let p = if robust { row.worst_case(w_box).1 } else { 0.0 };
-            set.rows[i] = Constraint {
-                a: row.lg_lf_h,
-                b: -row.psi_x - p + row.rate_term,
-            };
+        self.tape.with_outputs(x, |out| {
+            for (i, b) in barriers.iter().enumerate() {
+                let o = |k: usize| out.get(i * per + k);
+                let mut a = [0.0; MAX_INPUTS];
+                for (j, aj) in a[..m].iter_mut().enumerate() {
+                    *aj = o(a_at + j);
+                }
+                let p = if robust {
+                    let mut c = [0.0; MAX_DISTURBANCES];
+                    let mut q = [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES];
+                    for k in 0..l {
+                        c[k] = o(c_at + k);
+                        for j in 0..l {
+                            q[k][j] = o(q_at + k * l + j);
+                        }
+                    }
+                    minimize_box_quadratic(&c, &q, w_box).1
+                } else {
+                    0.0
+                };
+                let rate = if b.relative_degree == 2 {
+                    let mut lm_h = [0.0; MAX_DISTURBANCES];
+                    for (k, v) in lm_h[..l].iter_mut().enumerate() {
+                        *v = o(lm_at + k);
+                    }
+                    rate_term(&lm_h, &self.rate_bound, l)
+                } else {
+                    0.0
+                };
+                set.rows[i] = Constraint {
+                    a,
+                    b: -o(psi_at) - p + rate,
+                };
+            }
         });
     }
 }
@@ -1054,9 +1089,17 @@ pub fn minimize_box_quadratic(
     if l == 0 {
         return (best, 0.0);
     }
-    if l == 1 {
-        let (w, p) = minimize_interval_quadratic(c[0], q[0][0], w_box.lower[0], w_box.upper[0]);
-        best[0] = w;
+    // No coupling between the disturbances (`Q` diagonal, as when each `w_k` moves
+    // its own state): the minimum is each coordinate's own, in `O(l)`.
+    let separable = (0..l).all(|k| (0..l).all(|j| j == k || q[k][j] + q[j][k] == 0.0));
+    if separable {
+        let mut p = 0.0;
+        for k in 0..l {
+            let (w, pk) =
+                minimize_interval_quadratic(c[k], q[k][k], w_box.lower[k], w_box.upper[k]);
+            best[k] = w;
+            p += pk;
+        }
         return (best, p);
     }
     let mut best_p = f64::INFINITY;

@@ -386,10 +386,14 @@ impl Graph {
     /// The tape that computes `outputs`, in that order.
     pub fn tape(&self, outputs: &[NodeId]) -> Result<Tape, SymbolicError> {
         // Nodes only refer to earlier ones, so marking back from the outputs and then
-        // emitting in id order is a topological order.
+        // emitting in id order is a topological order. `uses` counts the needed
+        // parents of each node (and the outputs): a product read once, by a sum, is
+        // fused into that sum's instruction.
         let mut needed = vec![false; self.nodes.len()];
+        let mut uses = vec![0u32; self.nodes.len()];
         for o in outputs {
             needed[*o as usize] = true;
+            uses[*o as usize] += 1;
         }
         for id in (0..self.nodes.len()).rev() {
             if !needed[id] {
@@ -397,37 +401,89 @@ impl Graph {
             }
             for child in children(&self.nodes[id]) {
                 needed[child as usize] = true;
+                uses[child as usize] += 1;
             }
         }
+        // Registers: the variables, then the constants, then one per instruction.
+        let vars = self
+            .nodes
+            .iter()
+            .enumerate()
+            .filter_map(|(id, n)| match n {
+                Node::Var(i) if needed[id] => Some(*i as usize + 1),
+                _ => None,
+            })
+            .max()
+            .unwrap_or(0);
         let mut slot = vec![u32::MAX; self.nodes.len()];
+        let mut constants = Vec::new();
+        for (id, node) in self.nodes.iter().enumerate() {
+            match *node {
+                Node::Var(i) if needed[id] => slot[id] = i as u32,
+                Node::Const(c) if needed[id] => {
+                    slot[id] = (vars + constants.len()) as u32;
+                    constants.push(c);
+                }
+                _ => {}
+            }
+        }
+        let base = vars + constants.len();
+        // A product that only one sum reads is computed inside it.
+        let fusable =
+            |id: NodeId| matches!(self.nodes[id as usize], Node::Mul(..)) && uses[id as usize] == 1;
+        let mut fused = vec![false; self.nodes.len()];
+        for (id, node) in self.nodes.iter().enumerate() {
+            if let Node::Add(a, b) = *node {
+                if needed[id] {
+                    if fusable(a) {
+                        fused[a as usize] = true;
+                    } else if fusable(b) {
+                        fused[b as usize] = true;
+                    }
+                }
+            }
+        }
         let mut code = Vec::new();
         for (id, node) in self.nodes.iter().enumerate() {
-            if !needed[id] {
+            if !needed[id] || fused[id] || matches!(node, Node::Var(_) | Node::Const(_)) {
                 continue;
             }
             let s = |c: NodeId| slot[c as usize];
-            let instr = match *node {
-                Node::Const(c) => Node::Const(c),
-                Node::Var(i) => Node::Var(i),
-                Node::Neg(a) => Node::Neg(s(a)),
-                Node::Add(a, b) => Node::Add(s(a), s(b)),
-                Node::Sub(a, b) => Node::Sub(s(a), s(b)),
-                Node::Mul(a, b) => Node::Mul(s(a), s(b)),
-                Node::Div(a, b) => Node::Div(s(a), s(b)),
-                Node::PowI(a, n) => Node::PowI(s(a), n),
-                Node::PowF(a, c) => Node::PowF(s(a), c),
-                Node::Pow(a, b) => Node::Pow(s(a), s(b)),
-                Node::Call1(f, a) => Node::Call1(f, s(a)),
-                Node::Call2(f, a, b) => Node::Call2(f, s(a), s(b)),
+            let product = |m: NodeId| match self.nodes[m as usize] {
+                Node::Mul(x, y) => (slot[x as usize], slot[y as usize]),
+                _ => unreachable!("only products are fused"),
             };
-            slot[id] = code.len() as u32;
+            let instr = match *node {
+                Node::Add(a, b) if fused[a as usize] => {
+                    let (x, y) = product(a);
+                    Instr::MulAdd(x, y, s(b))
+                }
+                Node::Add(a, b) if fused[b as usize] => {
+                    let (x, y) = product(b);
+                    Instr::MulAdd(x, y, s(a))
+                }
+                Node::Neg(a) => Instr::Neg(s(a)),
+                Node::Add(a, b) => Instr::Add(s(a), s(b)),
+                Node::Sub(a, b) => Instr::Sub(s(a), s(b)),
+                Node::Mul(a, b) => Instr::Mul(s(a), s(b)),
+                Node::Div(a, b) => Instr::Div(s(a), s(b)),
+                Node::PowI(a, n) => Instr::PowI(s(a), n),
+                Node::PowF(a, c) => Instr::PowF(s(a), c),
+                Node::Pow(a, b) => Instr::Pow(s(a), s(b)),
+                Node::Call1(f, a) => Instr::Call1(f, s(a)),
+                Node::Call2(f, a, b) => Instr::Call2(f, s(a), s(b)),
+                Node::Var(_) | Node::Const(_) => unreachable!("registers of their own"),
+            };
+            slot[id] = (base + code.len()) as u32;
             code.push(instr);
         }
-        if code.len() > MAX_TAPE {
-            return Err(SymbolicError::TooLarge(code.len()));
+        if base + code.len() > MAX_TAPE {
+            return Err(SymbolicError::TooLarge(base + code.len()));
         }
         Ok(Tape {
             outputs: outputs.iter().map(|o| slot[*o as usize]).collect(),
+            vars,
+            constants,
             code,
         })
     }
@@ -506,21 +562,44 @@ fn f64_call2(f: Func2, a: f64, b: f64) -> f64 {
     crate::expr::call2(f, &a, b)
 }
 
-/// Straight-line code: instruction `i` writes register `i`, reading earlier ones.
+/// One instruction of a [`Tape`]: its operands are registers.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Instr {
+    Neg(u32),
+    Add(u32, u32),
+    Sub(u32, u32),
+    Mul(u32, u32),
+    /// `a * b + c`, rounded twice as the product and the sum it fuses.
+    MulAdd(u32, u32, u32),
+    Div(u32, u32),
+    PowI(u32, i32),
+    PowF(u32, f64),
+    Pow(u32, u32),
+    Call1(Func1, u32),
+    Call2(Func2, u32, u32),
+}
+
+/// Straight-line code over a register file: the variables first, then the
+/// constants, then instruction `i` writes the register after them, reading earlier
+/// ones. Constants and variables cost no instruction, and a product read by one sum
+/// only is computed inside it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tape {
-    code: Vec<Node>,
+    vars: usize,
+    constants: Vec<f64>,
+    code: Vec<Instr>,
     outputs: Vec<u32>,
 }
 
 impl Tape {
-    /// Instructions in the tape (each distinct subexpression once).
+    /// Registers of the tape: its variables, its constants (each distinct one once)
+    /// and its instructions (each distinct subexpression once).
     pub fn len(&self) -> usize {
-        self.code.len()
+        self.vars + self.constants.len() + self.code.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.code.is_empty()
+        self.len() == 0
     }
 
     /// Number of values [`Tape::eval`] writes.
@@ -545,11 +624,15 @@ impl Tape {
         read: impl FnOnce(Outputs<'_, S>) -> R,
     ) -> R {
         // A register file sized to the tape, on the stack (`Graph::tape` refuses
-        // tapes longer than MAX_TAPE): small tapes zero a small array.
-        match self.code.len() {
-            0..=64 => self.run::<S, R, 64>(vars, read),
-            65..=256 => self.run::<S, R, 256>(vars, read),
-            257..=1024 => self.run::<S, R, 1024>(vars, read),
+        // tapes longer than MAX_TAPE): small tapes initialize a small array.
+        match self.len() {
+            0..=32 => self.run::<S, R, 32>(vars, read),
+            33..=64 => self.run::<S, R, 64>(vars, read),
+            65..=128 => self.run::<S, R, 128>(vars, read),
+            129..=192 => self.run::<S, R, 192>(vars, read),
+            193..=256 => self.run::<S, R, 256>(vars, read),
+            257..=512 => self.run::<S, R, 512>(vars, read),
+            513..=1024 => self.run::<S, R, 1024>(vars, read),
             _ => self.run::<S, R, MAX_TAPE>(vars, read),
         }
     }
@@ -560,21 +643,25 @@ impl Tape {
         read: impl FnOnce(Outputs<'_, S>) -> R,
     ) -> R {
         let mut reg = [S::constant(0.0); N];
+        reg[..self.vars].copy_from_slice(&vars[..self.vars]);
+        let base = self.vars + self.constants.len();
+        for (r, c) in reg[self.vars..base].iter_mut().zip(&self.constants) {
+            *r = S::constant(*c);
+        }
         for (i, instr) in self.code.iter().enumerate() {
             let r = |k: u32| reg[k as usize];
-            reg[i] = match *instr {
-                Node::Const(c) => S::constant(c),
-                Node::Var(v) => vars[v as usize],
-                Node::Neg(a) => r(a).neg(),
-                Node::Add(a, b) => r(a).add(r(b)),
-                Node::Sub(a, b) => r(a).sub(r(b)),
-                Node::Mul(a, b) => r(a).mul(r(b)),
-                Node::Div(a, b) => r(a).div(r(b)),
-                Node::PowI(a, n) => r(a).powi(n),
-                Node::PowF(a, c) => r(a).powf(c),
-                Node::Pow(a, b) => r(a).pow(r(b)),
-                Node::Call1(f, a) => r(a).call1(f),
-                Node::Call2(f, a, b) => r(a).call2(f, r(b)),
+            reg[base + i] = match *instr {
+                Instr::Neg(a) => r(a).neg(),
+                Instr::Add(a, b) => r(a).add(r(b)),
+                Instr::Sub(a, b) => r(a).sub(r(b)),
+                Instr::Mul(a, b) => r(a).mul(r(b)),
+                Instr::MulAdd(a, b, c) => r(a).mul(r(b)).add(r(c)),
+                Instr::Div(a, b) => r(a).div(r(b)),
+                Instr::PowI(a, n) => r(a).powi(n),
+                Instr::PowF(a, c) => r(a).powf(c),
+                Instr::Pow(a, b) => r(a).pow(r(b)),
+                Instr::Call1(f, a) => r(a).call1(f),
+                Instr::Call2(f, a, b) => r(a).call2(f, r(b)),
             };
         }
         read(Outputs {
@@ -678,8 +765,19 @@ mod tests {
         let p = compile("(a - 4)^2 + (a - 4)^2", Smoothness::Differentiable);
         let h = g.add_program(&p);
         let t = g.tape(&[h]).unwrap();
-        // a, 4, a - 4, (a - 4)^2, the sum: the square is computed once.
+        // Registers a, 4, a - 4, (a - 4)^2, the sum: the square is computed once.
         assert_eq!(t.len(), 5);
+        // A product read by one sum only is computed in the sum's instruction: the
+        // registers a, b, c and one instruction; read twice, it has its own.
+        let p = g.add_program(&compile("a*b + c", Smoothness::Differentiable));
+        let t = g.tape(&[p]).unwrap();
+        assert_eq!(t.len(), 4);
+        let mut out = [0.0];
+        t.eval(&[2.0, 3.0, 0.5], &mut out);
+        assert_eq!(out[0], 6.5);
+        let twice = g.add_program(&compile("a*b + a*b*c", Smoothness::Differentiable));
+        // a, b, c, a*b (read twice), and a*b + (a*b)*c fused.
+        assert_eq!(g.tape(&[twice]).unwrap().len(), 5);
         // The derivative in a variable the expression does not read is the constant 0.
         let d = g.derivative(h, 2).unwrap();
         assert_eq!(g.node(d), Node::Const(0.0));

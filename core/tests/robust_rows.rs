@@ -180,18 +180,24 @@ fn psi_series_agrees_with_finite_differences() {
     }
 }
 
-/// The exact box minimizer against a dense grid, for 1-3 channels and indefinite Q.
+/// The exact box minimizer against a dense grid, for 1-3 channels and indefinite Q:
+/// every other problem has a diagonal Q (the separable case, solved per coordinate).
 #[test]
 fn worst_case_disturbance_is_the_exact_box_minimum() {
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
     for l in 1..=3usize {
-        for _ in 0..200 {
+        for trial in 0..400 {
             let mut c = [0.0; MAX_DISTURBANCES];
             let mut q = [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES];
             for k in 0..l {
                 c[k] = rng.random_range(-2.0..2.0);
                 for j in 0..=k {
-                    let v = rng.random_range(-3.0..3.0);
+                    let coupled = j == k || trial % 2 == 0;
+                    let v = if coupled {
+                        rng.random_range(-3.0..3.0)
+                    } else {
+                        0.0
+                    };
                     q[k][j] = v;
                     q[j][k] = v;
                 }
