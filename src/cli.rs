@@ -600,19 +600,12 @@ pub struct FalsifyArgs {
     pub shard: Option<Shard>,
 }
 
-/// A comma-separated list of numbers on the command line.
+/// A comma-separated list of finite numbers on the command line.
 #[derive(Clone, Debug)]
 pub struct Floats(pub Vec<f64>);
 
 fn parse_list(s: &str) -> Result<Floats, String> {
-    s.split(',')
-        .map(|t| {
-            t.trim()
-                .parse::<f64>()
-                .map_err(|e| format!("`{t}` is not a number ({e})"))
-        })
-        .collect::<Result<Vec<f64>, String>>()
-        .map(Floats)
+    cbfd_core::disturbance::parse_numbers(s).map(Floats)
 }
 
 /// `LOWER..UPPER`, each a comma-separated list: a box of states.
@@ -630,7 +623,7 @@ fn parse_region(s: &str) -> Result<Region, String> {
     if lo.len() > cbfd_core::limits::MAX_STATES {
         return Err(format!("at most {} states", cbfd_core::limits::MAX_STATES));
     }
-    // NaN bounds are refused too: only finite `lo <= hi` passes.
+    // Only `lo <= hi` passes (the lists are finite already).
     if let Some(i) =
         (0..lo.len()).find(|i| !(lo[*i].is_finite() && hi[*i].is_finite()) || lo[*i] > hi[*i])
     {

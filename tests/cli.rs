@@ -176,6 +176,11 @@ fn bad_arguments_fail_cleanly_and_name_what_is_wrong() {
         ),
         ("up --config CFG --clock sundial", "--clock"),
         ("up --config CFG --rate fast", "--rate"),
+        // Refused by `up` itself, before it starts any process.
+        ("up --config CFG --rate 0", "--rate"),
+        ("up --config CFG --episodes 0", "--episodes"),
+        ("up --config CFG --strict", "--strict"),
+        ("up --config CFG --disturbance constant:0.5", "outside W"),
         ("bench --config CFG --policies warp --no-round-trip", "warp"),
     ];
     for (line, names) in cases {
@@ -192,6 +197,7 @@ fn bad_arguments_fail_cleanly_and_name_what_is_wrong() {
         let (code, _, err) = cbfd(&args);
         assert_ne!(code, 0, "{line} succeeded");
         assert!(!err.contains("panicked"), "{line}: {err}");
+        assert!(!err.contains("started"), "{line} started a process: {err}");
         assert!(
             err.contains("error") && err.contains(names),
             "{line}: `{names}` not in: {err}"

@@ -71,8 +71,9 @@ impl FromStr for DisturbanceSpec {
     }
 }
 
-/// A comma-separated list of finite numbers.
-fn parse_numbers(v: &str) -> std::result::Result<Vec<f64>, String> {
+/// A comma-separated list of finite numbers (a disturbance's values, and every list
+/// of numbers the command line takes).
+pub fn parse_numbers(v: &str) -> std::result::Result<Vec<f64>, String> {
     let vals = v
         .split(',')
         .map(|t| t.trim().parse::<f64>())

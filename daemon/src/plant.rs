@@ -208,14 +208,7 @@ impl std::str::FromStr for Fallback {
         if s == "hold" {
             return Ok(Fallback::Hold);
         }
-        s.split(',')
-            .map(|t| {
-                t.trim()
-                    .parse::<f64>()
-                    .map_err(|e| format!("`{t}` is not a number ({e})"))
-            })
-            .collect::<Result<Vec<f64>, String>>()
-            .map(Fallback::Constant)
+        cbfd_core::disturbance::parse_numbers(s).map(Fallback::Constant)
     }
 }
 
