@@ -79,7 +79,7 @@ impl<'a> Matrix<'a> {
 }
 
 /// One cell: `shard`'s episodes of `policy` under `disturbance`, as a tally.
-pub fn cell(
+fn cell(
     scenario: &Scenario,
     policy: PolicyKind,
     weights: Option<&Arc<Mlp>>,

@@ -24,22 +24,19 @@ pub fn run(
     episodes: usize,
     seed: u64,
 ) -> anyhow::Result<Summary> {
-    let tally = crate::matrix::cell(
+    let mut cells = Matrix {
         scenario,
-        policy,
         weights,
-        disturbance,
+        policies: std::slice::from_ref(&policy),
+        disturbances: std::slice::from_ref(disturbance),
         episodes,
         seed,
-        Shard::WHOLE,
-    )?;
-    Ok(Summary::from_tally(
-        policy.as_str(),
-        &disturbance.to_string(),
-        seed,
-        scenario.model.dt,
-        &tally,
-    ))
+    }
+    .summaries(|_, _| {})?;
+    // One policy under one disturbance: one cell.
+    cells
+        .pop()
+        .ok_or_else(|| anyhow::anyhow!("the run has no cell"))
 }
 
 /// Runs one policy serially from the same initial states and disturbance seeds as
