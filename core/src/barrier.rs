@@ -36,9 +36,10 @@ use crate::error::{Error, Result};
 use crate::expr::Func1;
 use crate::expr::Program;
 use crate::interval::Interval;
+use crate::jit::CompiledTape;
 use crate::limits::*;
 use crate::symbolic::Scalar;
-use crate::symbolic::{Graph, NodeId, SymbolicError, Tape};
+use crate::symbolic::{Graph, Node, NodeId, SymbolicError};
 use crate::system::{BoxSet, Dynamics, System, SystemAt};
 use num_dual::DualNum;
 
@@ -82,33 +83,24 @@ pub enum Shape {
     /// `h = normal . x - offset`: one side of a hyperplane.
     HalfSpace { normal: Vec<f64>, offset: f64 },
     /// `h = program(x) - margin`: written in the scenario file, over the states
-    /// (`margin` is 0 there; DAgger's more cautious teacher raises it). `derivatives`
-    /// is made from `program` by [`Shape::expr`].
-    Expr {
-        program: Program,
-        derivatives: Tape,
-        margin: f64,
-    },
+    /// (`margin` is 0 there; DAgger's more cautious teacher raises it).
+    Expr { program: Program, margin: f64 },
 }
 
 impl Shape {
-    /// A barrier written as an expression over `n` states, its gradient and Hessian
-    /// differentiated symbolically once, here, into one tape (see [`crate::symbolic`]).
+    /// A barrier written as an expression over `n` states; refused, naming the
+    /// barrier, when it has no second derivative (the rows of relative degree 2 need
+    /// its Hessian).
     pub fn expr(program: Program, n: usize) -> std::result::Result<Shape, SymbolicError> {
         let mut graph = Graph::new();
         let h = graph.add_program(&program);
-        let mut outputs = vec![h];
-        let grad = (0..n)
-            .map(|i| graph.derivative(h, i))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        outputs.extend(&grad);
-        for k in 0..n {
-            for l in k..n {
-                outputs.push(graph.derivative(grad[k], l)?);
+        for i in 0..n {
+            let d = graph.derivative(h, i)?;
+            for k in i..n {
+                graph.derivative(d, k)?;
             }
         }
         Ok(Shape::Expr {
-            derivatives: graph.tape(&outputs)?,
             program,
             margin: 0.0,
         })
@@ -162,61 +154,6 @@ impl Barrier {
         }
     }
 
-    /// `h`, gradient and Hessian in closed form (fast path); by automatic
-    /// differentiation for a barrier written as an expression.
-    pub fn at(&self, x: &[f64]) -> BarrierAt {
-        let mut b = BarrierAt {
-            h: 0.0,
-            grad: [0.0; MAX_STATES],
-            hess: [[0.0; MAX_STATES]; MAX_STATES],
-        };
-        match &self.shape {
-            Shape::Circle {
-                states,
-                center,
-                radius_sq,
-            } => {
-                b.h = -radius_sq;
-                for (s, c) in states.iter().zip(center) {
-                    let d = x[*s] - c;
-                    b.h += d * d;
-                    b.grad[*s] = 2.0 * d;
-                    b.hess[*s][*s] = 2.0;
-                }
-            }
-            Shape::HalfSpace { normal, offset } => {
-                b.h = -offset;
-                for (i, a) in normal.iter().enumerate() {
-                    b.h += a * x[i];
-                    b.grad[i] = *a;
-                }
-            }
-            // One pass over the symbolically differentiated tape: `h`, then the
-            // gradient, then the upper triangle of the Hessian row by row. Tests hold
-            // it equal to `at_autodiff`.
-            Shape::Expr {
-                derivatives,
-                margin,
-                ..
-            } => {
-                let n = x.len();
-                let mut out = [0.0; 1 + MAX_STATES + MAX_STATES * (MAX_STATES + 1) / 2];
-                derivatives.eval(x, &mut out);
-                b.h = out[0] - margin;
-                b.grad[..n].copy_from_slice(&out[1..=n]);
-                let mut at = 1 + n;
-                for k in 0..n {
-                    for l in k..n {
-                        b.hess[k][l] = out[at];
-                        b.hess[l][k] = out[at];
-                        at += 1;
-                    }
-                }
-            }
-        }
-        b
-    }
-
     /// `h`, gradient and Hessian by automatic differentiation (num-dual).
     pub fn at_autodiff(&self, x: &[f64]) -> BarrierAt {
         use nalgebra::DVector;
@@ -240,99 +177,12 @@ impl Barrier {
         b
     }
 
-    /// The robust row at `x` by the fast path.
-    pub fn row(&self, sys: &System, at: &SystemAt, x: &[f64]) -> RobustRow {
-        RobustRow::new(self, sys, at, &self.at(x))
-    }
-
-    /// The robust row at `x` with every derivative from automatic differentiation.
+    /// The reference row at `x`: every derivative from automatic differentiation
+    /// (num-dual), assembled by the module docs' formulas. The compiled rows
+    /// ([`RowsTape`]) are the one path of the rows; tests hold them equal to this, and
+    /// [`Barrier::check`] reads it at load.
     pub fn row_autodiff(&self, sys: &System, x: &[f64]) -> RobustRow {
-        RobustRow::new(self, sys, &sys.at_autodiff(x), &self.at_autodiff(x))
-    }
-
-    /// The row as a constraint `a . u >= b` on `u`: robust (`b = -Psi - P(x, w_opt)`)
-    /// or nominal (`b = -Psi`). The real-time path: a circle of relative degree 2
-    /// with one input and one disturbance channel (both shipped scenarios) takes
-    /// [`Barrier::circle_row_scalar`]; everything else goes through [`RobustRow`].
-    /// A test holds the two equal.
-    pub fn constraint(&self, sys: &System, at: &SystemAt, x: &[f64], robust: bool) -> Constraint {
-        if let Shape::Circle {
-            states,
-            center,
-            radius_sq,
-        } = &self.shape
-        {
-            if self.relative_degree == 2 && sys.m() == 1 && sys.l() == 1 {
-                return self.circle_row_scalar(sys, at, x, states, center, *radius_sq, robust);
-            }
-        }
-        let row = self.row(sys, at, x);
-        let p = if robust {
-            row.worst_case(&sys.w_box).1
-        } else {
-            0.0
-        };
-        Constraint {
-            a: row.lg_lf_h,
-            b: -row.psi_x - p + row.rate_term,
-        }
-    }
-
-    /// [`Barrier::constraint`] for a circle of relative degree 2 with one input and one
-    /// disturbance channel (the water vehicle): the same sums in scalars, with no
-    /// per-state arrays to fill. Tests hold it equal to the general path.
-    #[allow(clippy::too_many_arguments)]
-    fn circle_row_scalar(
-        &self,
-        sys: &System,
-        at: &SystemAt,
-        x: &[f64],
-        states: &[usize],
-        center: &[f64],
-        radius_sq: f64,
-        robust: bool,
-    ) -> Constraint {
-        let mm = &sys.disturbance_matrix;
-        let (mut h, mut lf_h, mut lm_h, mut lg_h) = (-radius_sq, 0.0, 0.0, 0.0);
-        let (mut lf2_from_states, mut p_from_states, mut p_quad) = (0.0, 0.0, 0.0);
-        let (mut a_from_states, mut d) = (0.0, [0.0; MAX_STATES]);
-        for (s, c) in states.iter().zip(center) {
-            let ds = x[*s] - c;
-            d[*s] = ds;
-            h += ds * ds;
-            lf_h += 2.0 * ds * at.f[*s];
-            lm_h += 2.0 * ds * mm[*s][0];
-            lg_h += 2.0 * ds * at.g[*s][0];
-            // The Hessian part of grad(Lf h): 2 f_s on the circle's states.
-            a_from_states += 2.0 * at.f[*s] * at.g[*s][0];
-            lf2_from_states += 2.0 * at.f[*s] * at.f[*s];
-            p_from_states += 2.0 * at.f[*s] * mm[*s][0];
-            p_quad += 2.0 * mm[*s][0] * mm[*s][0];
-        }
-        // The Jacobian part of grad(Lf h)_i = sum_s Jf[s][i] 2 d_s, against g, f and M.
-        let (mut a, mut lf2_h, mut p_lin) = (a_from_states, lf2_from_states, p_from_states);
-        for i in 0..sys.n() {
-            let mut v = 0.0;
-            for s in states {
-                v += 2.0 * d[*s] * at.jf[*s][i];
-            }
-            a += v * at.g[i][0];
-            lf2_h += v * at.f[i];
-            p_lin += v * mm[i][0];
-        }
-        let (k1, k2) = (self.gains[0], self.gains[1]);
-        // c = M' grad(Lf h) + M' H f + (k1 + k2) M' grad h: the last two terms.
-        p_lin += p_from_states + (k1 + k2) * lm_h;
-        let psi_x = lf2_h + (k1 + k2) * lf_h + k1 * k2 * h;
-        let p = if robust {
-            minimize_interval_quadratic(p_lin, p_quad, sys.w_box.lower[0], sys.w_box.upper[0]).1
-        } else {
-            0.0
-        };
-        let mut c = Constraint::default();
-        c.a[0] = a + k1 * lg_h;
-        c.b = -psi_x - p + sys.rate_bound[0] * lm_h.abs();
-        c
+        RobustRow::from_derivatives(self, sys, &sys.at_autodiff(x), &self.at_autodiff(x))
     }
 
     /// Refuses a barrier whose relative degree is not the configured one, or whose
@@ -407,7 +257,7 @@ pub struct RobustRow {
 
 impl RobustRow {
     /// Assembles the row from the derivatives of the system and the barrier.
-    pub fn new(barrier: &Barrier, sys: &System, at: &SystemAt, b: &BarrierAt) -> Self {
+    pub fn from_derivatives(barrier: &Barrier, sys: &System, at: &SystemAt, b: &BarrierAt) -> Self {
         let (n, m, l) = (sys.n(), sys.m(), sys.l());
         let mm = &sys.disturbance_matrix;
         let dot = |a: &[f64; MAX_STATES], c: &[f64; MAX_STATES]| -> f64 {
@@ -573,10 +423,13 @@ impl RobustRow {
 /// computed once for all barriers. Tests hold it equal to [`RobustRow::new`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct RowsTape {
-    tape: Tape,
+    code: CompiledTape,
     m: usize,
     l: usize,
     rate_bound: [f64; MAX_DISTURBANCES],
+    /// Per barrier: `Q` is diagonal by construction (its off-diagonal entries fold to
+    /// the constant 0), so the worst `w` is each channel's own.
+    separable: Vec<bool>,
 }
 
 impl RowsTape {
@@ -586,10 +439,33 @@ impl RowsTape {
         3 + 2 * l + 2 * m + l * l + m * l
     }
 
+    /// Where `LM h`, `a`, `Psi`, `c` and `Q` start in a barrier's outputs.
+    fn offsets(m: usize, l: usize) -> Offsets {
+        let a = 2 + l + m;
+        Offsets {
+            lm: 2,
+            a,
+            psi: a + m,
+            c: a + m + 1,
+            q: a + m + 1 + l,
+        }
+    }
+
     pub fn new(system: &System, barriers: &[Barrier]) -> std::result::Result<Self, SymbolicError> {
         let rows = RowsGraph::new(system, barriers)?;
+        let (m, l) = (system.m(), system.l());
+        let (per, q_at) = (Self::per_barrier(m, l), Self::offsets(m, l).q);
+        let separable = (0..barriers.len())
+            .map(|i| {
+                let q = &rows.outputs[i * per + q_at..i * per + q_at + l * l];
+                (0..l).all(|k| {
+                    (0..l).all(|j| j == k || rows.graph.node(q[k * l + j]) == Node::Const(0.0))
+                })
+            })
+            .collect();
         Ok(RowsTape {
-            tape: rows.graph.tape(&rows.outputs)?,
+            separable,
+            code: CompiledTape::new(rows.graph.tape(&rows.outputs)?),
             m: system.m(),
             l: system.l(),
             rate_bound: system.rate_bound,
@@ -705,83 +581,92 @@ impl RowsGraph {
 }
 
 impl RowsTape {
-    /// Instructions in the tape.
+    /// Registers of the tape.
     pub fn len(&self) -> usize {
-        self.tape.len()
+        self.code.tape().len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.tape.is_empty()
+        self.code.tape().is_empty()
     }
 
-    /// Runs the tape at `x` (over any scalar) and hands `visit` each barrier's outputs.
+    /// Whether the rows run as machine code on this host (else interpreted).
+    pub fn is_native(&self) -> bool {
+        self.code.is_native()
+    }
+
+    /// Hands `visit` each barrier's outputs, read by `out(k)` from one run of the tape.
     fn pieces<S: Scalar>(
         &self,
         barriers: usize,
-        x: &[S],
+        out: impl Fn(usize) -> S,
         mut visit: impl FnMut(usize, &Pieces<S>),
     ) {
         let (m, l) = (self.m, self.l);
         let per = Self::per_barrier(m, l);
-        self.tape.with_outputs(x, |out| {
-            for i in 0..barriers {
-                let mut at = i * per;
-                let mut next = || {
-                    at += 1;
-                    out.get(at - 1)
-                };
-                let zero = S::constant(0.0);
-                let mut p = Pieces {
-                    h: next(),
-                    lf_h: next(),
-                    lm_h: [zero; MAX_DISTURBANCES],
-                    lg_h: [zero; MAX_INPUTS],
-                    a: [zero; MAX_INPUTS],
-                    psi_x: zero,
-                    p_lin: [zero; MAX_DISTURBANCES],
-                    p_quad: [[zero; MAX_DISTURBANCES]; MAX_DISTURBANCES],
-                    coupling: [zero; MAX_INPUTS * MAX_DISTURBANCES],
-                };
-                p.lm_h[..l].iter_mut().for_each(|v| *v = next());
-                p.lg_h[..m].iter_mut().for_each(|v| *v = next());
-                p.a[..m].iter_mut().for_each(|v| *v = next());
-                p.psi_x = next();
-                p.p_lin[..l].iter_mut().for_each(|v| *v = next());
-                for k in 0..l {
-                    p.p_quad[k][..l].iter_mut().for_each(|v| *v = next());
-                }
-                p.coupling[..m * l].iter_mut().for_each(|v| *v = next());
-                visit(i, &p);
+        for i in 0..barriers {
+            let mut at = i * per;
+            let mut next = || {
+                at += 1;
+                out(at - 1)
+            };
+            let zero = S::constant(0.0);
+            let mut p = Pieces {
+                h: next(),
+                lf_h: next(),
+                lm_h: [zero; MAX_DISTURBANCES],
+                lg_h: [zero; MAX_INPUTS],
+                a: [zero; MAX_INPUTS],
+                psi_x: zero,
+                p_lin: [zero; MAX_DISTURBANCES],
+                p_quad: [[zero; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+                coupling: [zero; MAX_INPUTS * MAX_DISTURBANCES],
+            };
+            p.lm_h[..l].iter_mut().for_each(|v| *v = next());
+            p.lg_h[..m].iter_mut().for_each(|v| *v = next());
+            p.a[..m].iter_mut().for_each(|v| *v = next());
+            p.psi_x = next();
+            p.p_lin[..l].iter_mut().for_each(|v| *v = next());
+            for k in 0..l {
+                p.p_quad[k][..l].iter_mut().for_each(|v| *v = next());
             }
-        })
+            p.coupling[..m * l].iter_mut().for_each(|v| *v = next());
+            visit(i, &p);
+        }
     }
 
     /// Hands `visit` the row of every barrier at `x`, in order.
     pub fn rows(&self, barriers: &[Barrier], x: &[f64], mut visit: impl FnMut(usize, &RobustRow)) {
         let (m, l) = (self.m, self.l);
-        self.pieces(barriers.len(), x, |i, p| {
-            let b = &barriers[i];
-            let row = RobustRow {
-                relative_degree: b.relative_degree,
-                gains: b.gains,
-                m,
-                l,
-                h: p.h,
-                lf_h: p.lf_h,
-                lm_h: p.lm_h,
-                lg_h: p.lg_h,
-                lg_lf_h: p.a,
-                psi_x: p.psi_x,
-                p_lin: p.p_lin,
-                p_quad: p.p_quad,
-                coupling: p.coupling[..m * l].iter().fold(0.0, |c, v| c.max(v.abs())),
-                rate_term: if b.relative_degree == 2 {
-                    rate_term(&p.lm_h, &self.rate_bound, l)
-                } else {
-                    0.0
+        self.code.with_outputs(x, |out| {
+            self.pieces(
+                barriers.len(),
+                |k| out[k],
+                |i, p| {
+                    let b = &barriers[i];
+                    let row = RobustRow {
+                        relative_degree: b.relative_degree,
+                        gains: b.gains,
+                        m,
+                        l,
+                        h: p.h,
+                        lf_h: p.lf_h,
+                        lm_h: p.lm_h,
+                        lg_h: p.lg_h,
+                        lg_lf_h: p.a,
+                        psi_x: p.psi_x,
+                        p_lin: p.p_lin,
+                        p_quad: p.p_quad,
+                        coupling: p.coupling[..m * l].iter().fold(0.0, |c, v| c.max(v.abs())),
+                        rate_term: if b.relative_degree == 2 {
+                            rate_term(&p.lm_h, &self.rate_bound, l)
+                        } else {
+                            0.0
+                        },
+                    };
+                    visit(i, &row);
                 },
-            };
-            visit(i, &row);
+            )
         })
     }
 
@@ -795,23 +680,29 @@ impl RowsTape {
         mut visit: impl FnMut(usize, &RowEnclosure),
     ) {
         let (m, l) = (self.m, self.l);
-        self.pieces(barriers.len(), x, |i, p| {
-            let b = &barriers[i];
-            let e = RowEnclosure {
-                relative_degree: b.relative_degree,
-                gains: b.gains,
-                m,
-                l,
-                h: p.h,
-                lf_h: p.lf_h,
-                lm_h: p.lm_h,
-                a: p.a,
-                psi_x: p.psi_x,
-                p_lin: p.p_lin,
-                p_quad: p.p_quad,
-                rate_bound: self.rate_bound,
-            };
-            visit(i, &e);
+        self.code.tape().with_outputs(x, |out| {
+            self.pieces(
+                barriers.len(),
+                |k| out.get(k),
+                |i, p| {
+                    let b = &barriers[i];
+                    let e = RowEnclosure {
+                        relative_degree: b.relative_degree,
+                        gains: b.gains,
+                        m,
+                        l,
+                        h: p.h,
+                        lf_h: p.lf_h,
+                        lm_h: p.lm_h,
+                        a: p.a,
+                        psi_x: p.psi_x,
+                        p_lin: p.p_lin,
+                        p_quad: p.p_quad,
+                        rate_bound: self.rate_bound,
+                    };
+                    visit(i, &e);
+                },
+            )
         })
     }
 
@@ -827,19 +718,32 @@ impl RowsTape {
     ) {
         let (m, l) = (self.m, self.l);
         let per = Self::per_barrier(m, l);
-        // The offsets of the pieces in a barrier's outputs (see `per_barrier`).
-        let (lm_at, a_at) = (2, 2 + l + m);
-        let (psi_at, c_at) = (a_at + m, a_at + m + 1);
-        let q_at = c_at + l;
+        let Offsets {
+            lm: lm_at,
+            a: a_at,
+            psi: psi_at,
+            c: c_at,
+            q: q_at,
+        } = Self::offsets(m, l);
         set.len = barriers.len();
-        self.tape.with_outputs(x, |out| {
-            for (i, b) in barriers.iter().enumerate() {
-                let o = |k: usize| out.get(i * per + k);
+        self.code.with_outputs(x, |out| {
+            for (i, (b, pieces)) in barriers.iter().zip(out.chunks_exact(per)).enumerate() {
+                let o = |k: usize| pieces[k];
                 let mut a = [0.0; MAX_INPUTS];
                 for (j, aj) in a[..m].iter_mut().enumerate() {
                     *aj = o(a_at + j);
                 }
-                let p = if robust {
+                let p = if !robust {
+                    0.0
+                } else if self.separable[i] {
+                    // Each channel's own minimum, read off the outputs.
+                    let mut p = 0.0;
+                    for k in 0..l {
+                        let (c, q) = (o(c_at + k), o(q_at + k * l + k));
+                        p += minimize_interval_quadratic(c, q, w_box.lower[k], w_box.upper[k]).1;
+                    }
+                    p
+                } else {
                     let mut c = [0.0; MAX_DISTURBANCES];
                     let mut q = [[0.0; MAX_DISTURBANCES]; MAX_DISTURBANCES];
                     for k in 0..l {
@@ -849,15 +753,11 @@ impl RowsTape {
                         }
                     }
                     minimize_box_quadratic(&c, &q, w_box).1
-                } else {
-                    0.0
                 };
                 let rate = if b.relative_degree == 2 {
-                    let mut lm_h = [0.0; MAX_DISTURBANCES];
-                    for (k, v) in lm_h[..l].iter_mut().enumerate() {
-                        *v = o(lm_at + k);
-                    }
-                    rate_term(&lm_h, &self.rate_bound, l)
+                    (0..l)
+                        .map(|k| self.rate_bound[k] * o(lm_at + k).abs())
+                        .sum()
                 } else {
                     0.0
                 };
@@ -906,6 +806,15 @@ pub fn rate_term(
     l: usize,
 ) -> f64 {
     (0..l).map(|k| rate_bound[k] * lm_h[k].abs()).sum()
+}
+
+/// See [`RowsTape::offsets`].
+struct Offsets {
+    lm: usize,
+    a: usize,
+    psi: usize,
+    c: usize,
+    q: usize,
 }
 
 /// One barrier's outputs of the rows tape, in its order.
@@ -1201,57 +1110,4 @@ fn solve_small(
         x[i] = a[i][n] / a[i][i];
     }
     Some(x)
-}
-
-#[cfg(test)]
-mod tests {
-    use crate::barrier::Shape;
-    use crate::scenario::Scenario;
-    use rand::rngs::Xoshiro256PlusPlus;
-    use rand::{RngExt, SeedableRng};
-
-    #[test]
-    fn the_scalar_circle_row_equals_the_general_one() {
-        for text in [
-            include_str!("../../config/water_vehicle.toml"),
-            include_str!("../../config/double_integrator.toml"),
-        ] {
-            let model = Scenario::from_toml(text).unwrap().model;
-            let sys = &model.system;
-            let n = sys.n();
-            let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
-            let mut compared = 0;
-            for _ in 0..500 {
-                let x: Vec<f64> = (0..n).map(|_| rng.random_range(-6.0..10.0)).collect();
-                let at = sys.at(&x);
-                for b in &model.barriers {
-                    let Shape::Circle {
-                        states,
-                        center,
-                        radius_sq,
-                    } = &b.shape
-                    else {
-                        continue;
-                    };
-                    let row = b.row(sys, &at, &x);
-                    for robust in [true, false] {
-                        let s =
-                            b.circle_row_scalar(sys, &at, &x, states, center, *radius_sq, robust);
-                        let p = if robust {
-                            row.worst_case(&sys.w_box).1
-                        } else {
-                            0.0
-                        };
-                        let close = |a: f64, c: f64| (a - c).abs() <= 1e-12 * (1.0 + c.abs());
-                        assert!(
-                            close(s.a[0], row.lg_lf_h[0]) && close(s.b, -row.psi_x - p),
-                            "{x:?}: {s:?} vs {row:?}"
-                        );
-                        compared += 1;
-                    }
-                }
-            }
-            assert!(compared >= 1000);
-        }
-    }
 }

@@ -286,8 +286,8 @@ pub fn certify_parts(
             ),
         ));
     }
-    let tape = RowsTape::new(&model.system, &model.barriers)
-        .map_err(|e| Error::argument("config", format!("the rows over intervals: {e}")))?;
+    // The model's one tape of the rows, here over intervals.
+    let tape = model.rows_tape();
     let hold = settings.hold.unwrap_or(model.dt);
     if !(hold.is_finite() && hold >= 0.0) {
         return Err(Error::argument(
@@ -324,7 +324,7 @@ pub fn certify_parts(
             let mut r = branch_and_bound(
                 model,
                 mlp,
-                &tape,
+                tape,
                 held_step.as_ref(),
                 &width,
                 lo,

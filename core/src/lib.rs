@@ -19,7 +19,8 @@
 //!   sampled-data margin of the held control from [`held_step`]; [`certificate`]
 //!   is its verified boxes as a lookup for the shield;
 //! - [`expr`] and [`symbolic`]: the expressions of a scenario file and their
-//!   derivatives, taken symbolically at load.
+//!   derivatives, taken symbolically at load into one tape per model, which [`jit`]
+//!   compiles to machine code: the one path of every robust row.
 
 pub mod barrier;
 pub mod certificate;
@@ -30,6 +31,7 @@ pub mod expr;
 pub mod falsify;
 pub mod held_step;
 pub mod interval;
+pub mod jit;
 pub mod limits;
 pub mod model;
 pub mod nn;

@@ -51,9 +51,9 @@ pub struct Model {
     pub dt: f64,
     /// FNV-1a of [`Model::canonical_bytes`].
     pub hash: u64,
-    /// Every row in one tape when the system is written in the file (see
-    /// [`Model::compile_rows`]); the built-in systems use their closed forms.
-    pub(crate) rows_tape: Option<RowsTape>,
+    /// Every row in one compiled tape (see [`Model::compile_rows`]): the one path of
+    /// the rows, for every system.
+    pub(crate) rows_tape: RowsTape,
     /// Pairs of states drawn as positions on the map (`[map] positions`; default the
     /// first two states). For pictures only: not in the hash.
     pub map_positions: Vec<[usize; 2]>,
@@ -181,7 +181,7 @@ impl Model {
                 int(&mut words, *velocity);
                 num(&mut words, *target);
             }
-            Reference::Expr { u } => {
+            Reference::Expr { u, .. } => {
                 int(&mut words, 3);
                 for p in u {
                     p.canonical_words(&mut words);
@@ -237,19 +237,12 @@ impl Model {
     /// Every barrier's row at `x` as a constraint on `u`: robust (eq. HOCBD2, the
     /// worst `w`) or nominal (`w = 0`, the standard HOCBF).
     pub fn rows(&self, x: &[f64], robust: bool) -> RowSet {
-        let sys = &self.system;
         let mut set = RowSet {
             len: self.barriers.len(),
             rows: [Constraint::default(); MAX_BARRIERS],
         };
-        if let Some(tape) = &self.rows_tape {
-            tape.constraints(&self.barriers, x, &sys.w_box, robust, &mut set);
-            return set;
-        }
-        let at = sys.at(x);
-        for (c, barrier) in set.rows.iter_mut().zip(&self.barriers) {
-            *c = barrier.constraint(sys, &at, x, robust);
-        }
+        self.rows_tape
+            .constraints(&self.barriers, x, &self.system.w_box, robust, &mut set);
         set
     }
 
@@ -283,25 +276,31 @@ impl Model {
         best.1
     }
 
-    /// Hands `visit` each barrier's robust row at `x`, in order: by the rows tape
-    /// when there is one, else by each barrier's fast path.
-    pub fn for_each_row(&self, x: &[f64], mut visit: impl FnMut(usize, &RobustRow)) {
-        if let Some(tape) = &self.rows_tape {
-            return tape.rows(&self.barriers, x, visit);
-        }
-        let at = self.system.at(x);
-        for (i, b) in self.barriers.iter().enumerate() {
-            visit(i, &b.row(&self.system, &at, x));
-        }
+    /// Hands `visit` each barrier's robust row at `x`, in order.
+    pub fn for_each_row(&self, x: &[f64], visit: impl FnMut(usize, &RobustRow)) {
+        self.rows_tape.rows(&self.barriers, x, visit)
     }
 
-    /// Builds the rows tape for a system written in the file (after any change to
-    /// the barriers); refuses derivatives that do not fit a tape.
+    /// Barrier `i`'s robust row at `x` (every row is computed: for a single look).
+    pub fn row(&self, i: usize, x: &[f64]) -> RobustRow {
+        let mut found = None;
+        self.for_each_row(x, |k, row| {
+            if k == i {
+                found = Some(row.clone());
+            }
+        });
+        found.expect("a barrier of this model")
+    }
+
+    /// The rows' tape, compiled.
+    pub fn rows_tape(&self) -> &RowsTape {
+        &self.rows_tape
+    }
+
+    /// Compiles every barrier's rows into one tape (after any change to the barriers);
+    /// refuses derivatives that do not fit a tape.
     pub fn compile_rows(&mut self) -> std::result::Result<(), SymbolicError> {
-        self.rows_tape = match &self.system.dynamics {
-            Dynamics::Expr(_) => Some(RowsTape::new(&self.system, &self.barriers)?),
-            _ => None,
-        };
+        self.rows_tape = RowsTape::new(&self.system, &self.barriers)?;
         Ok(())
     }
 

@@ -1,6 +1,8 @@
 //! The nominal (performance) controller `u_ref(x)` that the expert QP tracks.
 
 use crate::expr::Program;
+use crate::jit::CompiledTape;
+use crate::symbolic::{Graph, SymbolicError};
 use crate::system::wrap_angle;
 
 /// How `u_ref` is computed.
@@ -22,11 +24,23 @@ pub enum Reference {
         velocity: usize,
         target: f64,
     },
-    /// Written in the scenario file: one expression of the states per input.
-    Expr { u: Vec<Program> },
+    /// Written in the scenario file: one expression of the states per input, and
+    /// all of them compiled into one tape ([`Reference::expr`]).
+    Expr {
+        u: Vec<Program>,
+        compiled: CompiledTape,
+    },
 }
 
 impl Reference {
+    /// The reference written as expressions, compiled like the rows.
+    pub fn expr(u: Vec<Program>) -> Result<Reference, SymbolicError> {
+        let mut graph = Graph::new();
+        let outputs: Vec<_> = u.iter().map(|p| graph.add_program(p)).collect();
+        let compiled = CompiledTape::new(graph.tape(&outputs)?);
+        Ok(Reference::Expr { u, compiled })
+    }
+
     /// `u_ref(x)` into `u` (one entry per input).
     pub fn control(&self, x: &[f64], u: &mut [f64]) {
         match self {
@@ -48,10 +62,8 @@ impl Reference {
             } => {
                 u[0] = -kp * (x[*position] - target) - kd * x[*velocity];
             }
-            Reference::Expr { u: programs } => {
-                for (uj, p) in u.iter_mut().zip(programs) {
-                    *uj = p.eval(x);
-                }
+            Reference::Expr { compiled, .. } => {
+                compiled.with_outputs(x, |values| u[..values.len()].copy_from_slice(values))
             }
         }
     }

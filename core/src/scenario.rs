@@ -3,7 +3,7 @@
 //! DAgger, the network). The file is read into typed specs (an enum per `kind`,
 //! unknown keys refused), then checked; every error names its full key path.
 
-use crate::barrier::{Barrier, Shape};
+use crate::barrier::{Barrier, RowsTape, Shape};
 use crate::disturbance::DisturbanceSpec;
 use crate::error::{Error, Result};
 use crate::expr::{Names, Program, Smoothness};
@@ -749,7 +749,8 @@ impl Scenario {
                     finite_on("reference.u", &format!("[{j}]"), &p, &x0_samples)?;
                     programs.push(p);
                 }
-                Reference::Expr { u: programs }
+                Reference::expr(programs)
+                    .map_err(|e| Error::invalid("reference.u", e.to_string()))?
             }
         };
 
@@ -816,6 +817,8 @@ impl Scenario {
         }
 
         let run = run_settings(&raw, horizon_s, dt, system.n())?;
+        let rows_tape = RowsTape::new(&system, &barriers)
+            .map_err(|e| Error::invalid("barrier", format!("the robust rows: {e}")))?;
         let mut model = Model {
             name: raw.name,
             system,
@@ -825,14 +828,11 @@ impl Scenario {
             initial,
             dt,
             hash: 0,
-            rows_tape: None,
+            rows_tape,
             map_positions: Vec::new(),
         };
         model.map_positions = map_positions(raw.map.as_ref(), &model.state_names())?;
         model.hash = model.compute_hash();
-        model
-            .compile_rows()
-            .map_err(|e| Error::invalid("barrier", format!("the robust rows: {e}")))?;
         if let Err(e) = crate::nn::FeatureMap::configured(&model, run.nn.features.as_deref()) {
             let (key, message) = match e {
                 Error::Argument { what, message } => (format!("nn.{what}"), message),

@@ -554,17 +554,17 @@ impl Scalar for f64 {
     }
 }
 
-fn f64_call1(f: Func1, a: f64) -> f64 {
+pub(crate) fn f64_call1(f: Func1, a: f64) -> f64 {
     crate::expr::call1(f, &a)
 }
 
-fn f64_call2(f: Func2, a: f64, b: f64) -> f64 {
+pub(crate) fn f64_call2(f: Func2, a: f64, b: f64) -> f64 {
     crate::expr::call2(f, &a, b)
 }
 
 /// One instruction of a [`Tape`]: its operands are registers.
 #[derive(Clone, Copy, Debug, PartialEq)]
-enum Instr {
+pub(crate) enum Instr {
     Neg(u32),
     Add(u32, u32),
     Sub(u32, u32),
@@ -585,10 +585,10 @@ enum Instr {
 /// only is computed inside it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tape {
-    vars: usize,
-    constants: Vec<f64>,
-    code: Vec<Instr>,
-    outputs: Vec<u32>,
+    pub(crate) vars: usize,
+    pub(crate) constants: Vec<f64>,
+    pub(crate) code: Vec<Instr>,
+    pub(crate) outputs: Vec<u32>,
 }
 
 impl Tape {

@@ -9,7 +9,7 @@
 
 use crate::expr::Program;
 use crate::limits::*;
-use crate::symbolic::{Graph, NodeId, SymbolicError, Tape};
+use crate::symbolic::{Graph, SymbolicError};
 use num_dual::DualNum;
 
 /// An axis-aligned box `[lower, upper]` of dimension `dim`.
@@ -65,8 +65,8 @@ pub enum Dynamics {
 }
 
 /// A system written in the scenario file: `f_i(x)` and `g_ij(x)` as programs over
-/// the states. `df/dx` is differentiated symbolically at load, and `f`, `df/dx` and
-/// `g` are computed together by one tape ([`crate::symbolic`]).
+/// the states. Its rows are differentiated symbolically at load, with the barriers,
+/// into the model's one tape ([`crate::barrier::RowsTape`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExprDynamics {
     pub states: Vec<String>,
@@ -75,8 +75,6 @@ pub struct ExprDynamics {
     pub f: Vec<Program>,
     /// `g[i * m + j]`, row-major `n x m`.
     pub g: Vec<Program>,
-    /// Outputs `f` (n), then `df/dx` row-major (n x n), then `g` row-major (n x m).
-    at: Tape,
 }
 
 impl ExprDynamics {
@@ -86,20 +84,16 @@ impl ExprDynamics {
         f: Vec<Program>,
         g: Vec<Program>,
     ) -> std::result::Result<Self, SymbolicError> {
-        let n = states.len();
+        // `f` must have a derivative: refused here, naming the system, rather than by
+        // the rows' tape.
         let mut graph = Graph::new();
-        let f_nodes: Vec<NodeId> = f.iter().map(|p| graph.add_program(p)).collect();
-        let mut outputs = f_nodes.clone();
-        for fi in &f_nodes {
-            for k in 0..n {
-                outputs.push(graph.derivative(*fi, k)?);
+        for p in &f {
+            let fi = graph.add_program(p);
+            for k in 0..states.len() {
+                graph.derivative(fi, k)?;
             }
         }
-        for p in &g {
-            outputs.push(graph.add_program(p));
-        }
         Ok(ExprDynamics {
-            at: graph.tape(&outputs)?,
             states,
             inputs,
             f,
@@ -165,32 +159,6 @@ impl Dynamics {
         }
     }
 
-    /// Hand-derived `df/dx`, `jf[i][k] = d f_i / d x_k` (fast path; tests hold it
-    /// equal to the autodiff Jacobian).
-    pub fn drift_jacobian(&self, x: &[f64], jf: &mut [[f64; MAX_STATES]; MAX_STATES]) {
-        match self {
-            Dynamics::Unicycle { speed } => {
-                let (s, c) = x[2].sin_cos();
-                jf[0][..3].copy_from_slice(&[0.0, 0.0, -speed * s]);
-                jf[1][..3].copy_from_slice(&[0.0, 0.0, speed * c]);
-                jf[2][..3].copy_from_slice(&[0.0, 0.0, 0.0]);
-            }
-            Dynamics::DoubleIntegrator => {
-                jf[0][..2].copy_from_slice(&[0.0, 1.0]);
-                jf[1][..2].copy_from_slice(&[0.0, 0.0]);
-            }
-            // Differentiated symbolically at load.
-            Dynamics::Expr(e) => {
-                let n = e.states.len();
-                let mut at = SystemAt::zero();
-                e.fill(x, &mut at);
-                for i in 0..n {
-                    jf[i][..n].copy_from_slice(&at.jf[i][..n]);
-                }
-            }
-        }
-    }
-
     /// Puts a state into its canonical chart (the heading into `[-pi, pi)`); the
     /// dynamics are periodic in it, so this changes nothing physical.
     pub fn normalize(&self, x: &mut [f64]) {
@@ -234,7 +202,8 @@ pub struct System {
     pub rate_bound: [f64; MAX_DISTURBANCES],
 }
 
-/// `f`, `df/dx` and `g` at one state: shared by every barrier's row at that state.
+/// `f`, `df/dx` and `g` at one state, by automatic differentiation: what the reference
+/// rows ([`crate::barrier::Barrier::row_autodiff`]) are assembled from.
 #[derive(Clone, Debug)]
 pub struct SystemAt {
     pub f: [f64; MAX_STATES],
@@ -253,21 +222,6 @@ impl SystemAt {
     }
 }
 
-impl ExprDynamics {
-    /// `f`, `df/dx` and `g` at `x`, by one pass over the tape.
-    fn fill(&self, x: &[f64], at: &mut SystemAt) {
-        let (n, m) = (self.states.len(), self.inputs.len());
-        let mut out = [0.0; MAX_STATES * (1 + MAX_STATES + MAX_INPUTS)];
-        self.at.eval(x, &mut out);
-        at.f[..n].copy_from_slice(&out[..n]);
-        for i in 0..n {
-            at.jf[i][..n].copy_from_slice(&out[n + i * n..n + (i + 1) * n]);
-            let g = n + n * n + i * m;
-            at.g[i][..m].copy_from_slice(&out[g..g + m]);
-        }
-    }
-}
-
 impl System {
     pub fn n(&self) -> usize {
         self.dynamics.state_dim()
@@ -277,36 +231,6 @@ impl System {
     }
     pub fn l(&self) -> usize {
         self.w_box.dim
-    }
-
-    /// `f(x)`, `df/dx(x)` and `g(x)` by the hand-derived fast path.
-    pub fn at(&self, x: &[f64]) -> SystemAt {
-        let (n, m) = (self.n(), self.m());
-        let mut at = SystemAt::zero();
-        if let Dynamics::Unicycle { speed } = self.dynamics {
-            // One sin_cos for f and df/dx.
-            let (s, c) = x[2].sin_cos();
-            at.f[0] = speed * c;
-            at.f[1] = speed * s;
-            at.jf[0][2] = -speed * s;
-            at.jf[1][2] = speed * c;
-            at.g[2][0] = 1.0;
-            return at;
-        }
-        if let Dynamics::Expr(e) = &self.dynamics {
-            e.fill(x, &mut at);
-            return at;
-        }
-        self.dynamics.drift(x, &mut at.f[..n]);
-        self.dynamics.drift_jacobian(x, &mut at.jf);
-        let mut g = [0.0; MAX_STATES * MAX_INPUTS];
-        self.dynamics.input_gain(x, &mut g[..n * m]);
-        for i in 0..n {
-            for j in 0..m {
-                at.g[i][j] = g[i * m + j];
-            }
-        }
-        at
     }
 
     /// `f(x)`, `df/dx(x)` and `g(x)` by automatic differentiation (num-dual).
@@ -323,7 +247,7 @@ impl System {
             },
             &xv,
         );
-        let mut at = self.at(x);
+        let mut at = SystemAt::zero();
         for i in 0..n {
             at.f[i] = f[i];
             for k in 0..n {

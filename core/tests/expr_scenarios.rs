@@ -29,7 +29,7 @@ fn the_expression_twin_has_the_built_in_rows() {
             rng.random_range(-1.0..12.0),
             rng.random_range(-4.0..4.0),
         ];
-        let (a, b) = (built.system.at(&x), twin.system.at(&x));
+        let (a, b) = (built.system.at_autodiff(&x), twin.system.at_autodiff(&x));
         for i in 0..3 {
             assert!(close(a.f[i], b.f[i]), "f at {x:?}");
             for k in 0..3 {
@@ -37,25 +37,18 @@ fn the_expression_twin_has_the_built_in_rows() {
             }
             assert!(close(a.g[i][0], b.g[i][0]), "g at {x:?}");
         }
-        for (bb, bt) in built.barriers.iter().zip(&twin.barriers) {
-            let (rb, rt) = (bb.row(&built.system, &a, &x), bt.row(&twin.system, &b, &x));
-            assert!(close(rb.lg_lf_h[0], rt.lg_lf_h[0]), "{}", bb.name);
+        for i in 0..built.barriers.len() {
+            let (rb, rt) = (built.row(i, &x), twin.row(i, &x));
+            assert!(close(rb.lg_lf_h[0], rt.lg_lf_h[0]), "{i}");
             assert!(close(rb.psi_x, rt.psi_x) && close(rb.p_lin[0], rt.p_lin[0]));
             assert!(close(rb.p_quad[0][0], rt.p_quad[0][0]));
-            for robust in [true, false] {
-                let (cb, ct) = (
-                    bb.constraint(&built.system, &a, &x, robust),
-                    bt.constraint(&twin.system, &b, &x, robust),
-                );
-                assert!(close(cb.a[0], ct.a[0]) && close(cb.b, ct.b), "{x:?}");
-                compared += 1;
-            }
         }
-        // What the expert uses: the closed form against the twin's rows tape.
+        // What the expert uses: the constraints of the two tapes.
         for robust in [true, false] {
             let (rb, rt) = (built.rows(&x, robust), twin.rows(&x, robust));
             for (cb, ct) in rb.rows().iter().zip(rt.rows()) {
                 assert!(close(cb.a[0], ct.a[0]) && close(cb.b, ct.b), "{x:?}");
+                compared += 1;
             }
         }
         // The references agree away from the wrap's cut at +-pi.
@@ -76,25 +69,35 @@ fn the_expression_twin_has_the_built_in_rows() {
     assert_ne!(built.hash, twin.hash);
 }
 
-/// Every field of the rows tape's rows against the per-barrier rows built from
-/// num-dual's derivatives, on every shipped scenario whose system is written in the
-/// file, with and without DAgger's label margin, at states in and around `X0`.
+/// Every field of the compiled rows, and the constraints the expert solves, against
+/// the per-barrier rows built from num-dual's derivatives, within 1e-12, on 10^4 states
+/// in and around `X0` of every shipped scenario (built-in systems and systems written
+/// in the file), with and without DAgger's label margin.
 #[test]
-fn the_rows_tape_equals_autodiff_on_every_expression_system() {
+fn the_compiled_rows_equal_autodiff_on_every_shipped_scenario() {
     let configs = [
+        WATER,
         TWIN,
+        include_str!("../../config/double_integrator.toml"),
+        include_str!("../../config/water_vehicle_switching.toml"),
+        include_str!("../../config/water_vehicle_turn_limited.toml"),
         include_str!("../../config/unicycle_accel.toml"),
+        include_str!("../../config/robot_team.toml"),
         include_str!("../../config/acc.toml"),
     ];
-    let near = |a: f64, b: f64| (a - b).abs() <= 1e-10 * (1.0 + a.abs().max(b.abs()));
+    let near = |a: f64, b: f64| (a - b).abs() <= 1e-12 * (1.0 + a.abs().max(b.abs()));
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(44);
     for text in configs {
         let base = Scenario::from_toml(text).unwrap().model;
-        assert!(matches!(base.system.dynamics, Dynamics::Expr(_)));
+        assert!(
+            base.rows_tape().is_native(),
+            "{}: the rows run as machine code",
+            base.name
+        );
         for model in [(*base).clone(), base.with_label_margin(0.3)] {
             let sys = &model.system;
             let (m, l) = (sys.m(), sys.l());
-            for _ in 0..2000 {
+            for _ in 0..5000 {
                 let x: Vec<f64> = (0..sys.n())
                     .map(|i| {
                         let (lo, hi) = (model.initial.lower[i], model.initial.upper[i]);
@@ -125,6 +128,22 @@ fn the_rows_tape_equals_autodiff_on_every_expression_system() {
                     seen += 1;
                 });
                 assert_eq!(seen, model.barriers.len());
+                for robust in [true, false] {
+                    let rows = model.rows(&x, robust);
+                    for (i, c) in rows.rows().iter().enumerate() {
+                        let auto = model.barriers[i].row_autodiff(sys, &x);
+                        let p = if robust {
+                            auto.worst_case(&sys.w_box).1
+                        } else {
+                            0.0
+                        };
+                        let b = -auto.psi_x - p + auto.rate_term;
+                        assert!(near(c.b, b), "{}: b = {} vs {b} at {x:?}", model.name, c.b);
+                        for j in 0..m {
+                            assert!(near(c.a[j], auto.lg_lf_h[j]), "{} a at {x:?}", model.name);
+                        }
+                    }
+                }
             }
         }
     }
@@ -298,42 +317,6 @@ class_k = [1.0, 1.0]
     assert_eq!((sc.model.system.n(), sc.model.system.m()), (2, 1));
 }
 
-/// The real-time derivatives of an expression barrier (hyper-dual numbers, one pass
-/// per pair of states) equal num-dual's Hessian, cross terms included.
-#[test]
-fn expression_barrier_derivatives_equal_the_autodiff_hessian() {
-    use cbfd_core::expr::{Names, Program, Smoothness};
-    let states: Vec<String> = ["x1", "x2", "theta", "v"].map(String::from).to_vec();
-    let names = Names {
-        variables: &states,
-        constants: None,
-        forbidden: &[],
-    };
-    let text = "x1*x2^2 + sin(theta)*v^3 - exp(x1*v)/(1 + x2^2) + atan2(x2, x1)";
-    let program = Program::compile(text, &names, Smoothness::Differentiable).unwrap();
-    let b = Barrier {
-        name: "cross".into(),
-        shape: Shape::expr(program, 4).unwrap(),
-        relative_degree: 2,
-        gains: [1.0, 1.0],
-    };
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(43);
-    for _ in 0..1000 {
-        let x: Vec<f64> = (0..4).map(|_| rng.random_range(-2.0..2.0)).collect();
-        let (fast, auto) = (b.at(&x), b.at_autodiff(&x));
-        assert!(close(fast.h, auto.h));
-        for k in 0..4 {
-            assert!(close(fast.grad[k], auto.grad[k]), "dh/dx{k} at {x:?}");
-            for l in 0..4 {
-                assert!(
-                    close(fast.hess[k][l], auto.hess[k][l]),
-                    "d2h/dx{k}dx{l} at {x:?}"
-                );
-            }
-        }
-    }
-}
-
 /// DAgger's more cautious teacher (`dagger.label_margin`) lowers an expression
 /// barrier's `h` as it grows a circle.
 #[test]
@@ -343,7 +326,6 @@ fn the_label_margin_applies_to_expression_barriers() {
     let x = [6.0, 4.0, 2.5];
     for (b, t) in sc.model.barriers.iter().zip(&teacher.barriers) {
         assert!(close(b.h(&x) - 0.6, t.h(&x)), "{}", b.name);
-        assert!(close(b.at(&x).h - 0.6, t.at(&x).h));
     }
     let built = Scenario::from_toml(WATER)
         .unwrap()

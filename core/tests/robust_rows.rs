@@ -36,9 +36,7 @@ fn water_vehicle_rows_equal_the_papers_formula() {
         let (x1, x2, th) = (x[0], x[1], x[2]);
         let w = rng.random_range(-0.1..0.1);
         let u = rng.random_range(-5.0..5.0);
-        let at = sc.system.at(&x);
-        let b1 = &sc.barriers[0];
-        let row = b1.row(&sc.system, &at, &x);
+        let row = sc.row(0, &x);
         // Printed in the paper, obstacle 1:
         let lg_lf = -(2.0 * th.sin() * (x1 - 4.0) - 2.0 * th.cos() * (x2 - 2.5));
         let p = 4.0 * w * w + 4.0 * (th.cos() + th.sin() + 2.0 * ((x1 - 4.0) + (x2 - 2.5))) * w;
@@ -51,7 +49,7 @@ fn water_vehicle_rows_equal_the_papers_formula() {
         assert!(close(row.p(&[w]), p, 1e-12), "P(x, w) at {x:?}, w = {w}");
         assert!(close(row.psi_x, rest, 1e-12), "Psi(x) at {x:?}");
         assert!(close(row.psi_m(&[u], &[w]), lg_lf * u + p + rest, 1e-12));
-        for b in &sc.barriers {
+        for (i, b) in sc.barriers.iter().enumerate() {
             let Shape::Circle {
                 center, radius_sq, ..
             } = &b.shape
@@ -59,7 +57,7 @@ fn water_vehicle_rows_equal_the_papers_formula() {
                 panic!("circles")
             };
             let (p1, p2, r) = (center[0], center[1], *radius_sq);
-            let row = b.row(&sc.system, &at, &x);
+            let row = sc.row(i, &x);
             let lg_lf = -(2.0 * th.sin() * (x1 - p1) - 2.0 * th.cos() * (x2 - p2));
             let p = 4.0 * w * w + 4.0 * (th.cos() + th.sin() + 2.0 * ((x1 - p1) + (x2 - p2))) * w;
             let rest = 4.0 * (x1 - p1).powi(2)
@@ -87,7 +85,7 @@ fn double_integrator_psi2_equals_the_papers_formula() {
         let (x1, x2) = (x[0], x[1]);
         let w = rng.random_range(-0.1..0.1);
         let u = rng.random_range(-20.0..20.0);
-        let row = sc.barriers[0].row(&sc.system, &sc.system.at(&x), &x);
+        let row = sc.row(0, &x);
         assert!(close(row.lg_lf_h[0], 2.0 * x1, 1e-12));
         assert!(close(
             row.p(&[w]),
@@ -114,16 +112,15 @@ fn double_integrator_psi2_equals_the_papers_formula() {
 }
 
 #[test]
-fn autodiff_equals_the_hand_derived_fast_path() {
+fn the_compiled_rows_equal_autodiff() {
     for name in ["water_vehicle.toml", "double_integrator.toml"] {
         let sc = scenario(name);
         let n = sc.system.n();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
         for _ in 0..500 {
             let x: Vec<f64> = (0..n).map(|_| rng.random_range(-6.0..10.0)).collect();
-            let at = sc.system.at(&x);
-            for b in &sc.barriers {
-                let fast = b.row(&sc.system, &at, &x);
+            for (i, b) in sc.barriers.iter().enumerate() {
+                let fast = sc.row(i, &x);
                 let auto = b.row_autodiff(&sc.system, &x);
                 for (f, a) in [
                     (fast.h, auto.h),
@@ -132,6 +129,9 @@ fn autodiff_equals_the_hand_derived_fast_path() {
                     (fast.psi_x, auto.psi_x),
                     (fast.p_lin[0], auto.p_lin[0]),
                     (fast.p_quad[0][0], auto.p_quad[0][0]),
+                    (fast.lm_h[0], auto.lm_h[0]),
+                    (fast.lg_h[0], auto.lg_h[0]),
+                    (fast.rate_term, auto.rate_term),
                 ] {
                     assert!(close(f, a, 1e-12), "{name} {}: {f} vs {a} at {x:?}", b.name);
                 }
@@ -158,11 +158,11 @@ fn psi_series_agrees_with_finite_differences() {
             let eps = 1e-5;
             let shifted =
                 |s: f64| -> Vec<f64> { x.iter().zip(&v).map(|(a, d)| a + s * d).collect() };
-            for b in &sc.barriers {
+            for (i, b) in sc.barriers.iter().enumerate() {
                 let (xp, xm) = (shifted(eps), shifted(-eps));
-                let psi = |y: &[f64]| b.row(sys, &sys.at(y), y).psi_series(&w);
+                let psi = |y: &[f64]| sc.row(i, y).psi_series(&w);
                 let (pp, pm, p0) = (psi(&xp), psi(&xm), psi(&x));
-                let row = b.row(sys, &sys.at(&x), &x);
+                let row = sc.row(i, &x);
                 // psi_1 from h
                 let dh = (pp[0] - pm[0]) / (2.0 * eps);
                 assert!(close(p0[1], dh + b.gains[0] * p0[0], 1e-6), "{name} psi_1");
@@ -251,36 +251,31 @@ fn u_w_coupling_is_detected() {
     };
     b.grad[0] = 4.0;
     b.hess[0][0] = 2.0;
-    let ok = RobustRow::new(&sc.barriers[0], &sc.system, &sc.system.at(&x), &b);
+    let ok =
+        RobustRow::from_derivatives(&sc.barriers[0], &sc.system, &sc.system.at_autodiff(&x), &b);
     assert_eq!(ok.coupling, 0.0);
     // d2h/dx1dx2 != 0 with w entering x1 and u entering x2: psi_2 has a u*w term.
     b.hess[0][1] = 1.0;
     b.hess[1][0] = 1.0;
-    let coupled = RobustRow::new(&sc.barriers[0], &sc.system, &sc.system.at(&x), &b);
+    let coupled =
+        RobustRow::from_derivatives(&sc.barriers[0], &sc.system, &sc.system.at_autodiff(&x), &b);
     assert!(coupled.coupling > 0.5);
 }
 
-/// The real-time constraint path equals the rows assembled from autodiff derivatives.
+/// The real-time constraints (the compiled rows at the worst case) equal the rows
+/// assembled from autodiff derivatives.
 #[test]
-fn fast_constraints_equal_the_autodiff_rows() {
+fn the_compiled_constraints_equal_the_autodiff_rows() {
     for name in ["water_vehicle.toml", "double_integrator.toml"] {
         let sc = scenario(name);
         let n = sc.system.n();
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(8);
         for _ in 0..500 {
             let x: Vec<f64> = (0..n).map(|_| rng.random_range(-6.0..10.0)).collect();
-            let at = sc.system.at(&x);
-            let at_auto = sc.system.at_autodiff(&x);
-            for i in 0..n {
-                assert!(close(at.f[i], at_auto.f[i], 1e-14));
-                for k in 0..n {
-                    assert!(close(at.jf[i][k], at_auto.jf[i][k], 1e-14));
-                }
-            }
-            for b in &sc.barriers {
+            for (i, b) in sc.barriers.iter().enumerate() {
                 let row = b.row_autodiff(&sc.system, &x);
                 for robust in [true, false] {
-                    let c = b.constraint(&sc.system, &at, &x, robust);
+                    let c = sc.rows(&x, robust).rows()[i];
                     let p = if robust {
                         row.worst_case(&sc.system.w_box).1
                     } else {
@@ -391,14 +386,13 @@ fn the_untested_branches_equal_autodiff_and_finite_differences() {
         let x = [rng.random_range(-6.0..6.0), rng.random_range(-4.0..4.0)];
         let u = [rng.random_range(-5.0..5.0)];
         let w = [rng.random_range(-0.1..0.1), rng.random_range(-0.2..0.05)];
-        let at = sys.at(&x);
         let mut v = [0.0; 2];
         sys.vector_field(&x, &u, &w, &mut v);
         let eps = 1e-5;
         let xp = [x[0] + eps * v[0], x[1] + eps * v[1]];
         let xm = [x[0] - eps * v[0], x[1] - eps * v[1]];
-        for b in &sc.barriers {
-            let row = b.row(sys, &at, &x);
+        for (i, b) in sc.barriers.iter().enumerate() {
+            let row = sc.row(i, &x);
             let auto = b.row_autodiff(sys, &x);
             assert!(
                 close(row.psi_m(&u, &w), auto.psi_m(&u, &w), 1e-12),
@@ -406,12 +400,12 @@ fn the_untested_branches_equal_autodiff_and_finite_differences() {
                 b.name
             );
             // The real-time constraint is the row at the exact worst case.
-            let c = b.constraint(sys, &at, &x, true);
+            let c = sc.rows(&x, true).rows()[i];
             let (_, p) = row.worst_case(&sys.w_box);
             assert!(close(c.a[0], row.lg_lf_h[0], 1e-12) && close(c.b, -row.psi_x - p, 1e-12));
             // psi_m = d/dt psi_{m-1} + k_m psi_{m-1}, by central differences.
             let m = b.relative_degree;
-            let psi = |y: &[f64]| b.row(sys, &sys.at(y), y).psi_series(&w);
+            let psi = |y: &[f64]| sc.row(i, y).psi_series(&w);
             let d = (psi(&xp)[m - 1] - psi(&xm)[m - 1]) / (2.0 * eps);
             let expected = d + b.gains[m - 1] * psi(&x)[m - 1];
             assert!(
@@ -439,9 +433,8 @@ fn the_reported_minimum_is_p_at_the_returned_w_opt() {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(32);
         for _ in 0..400 {
             let x: Vec<f64> = (0..n).map(|_| rng.random_range(-6.0..10.0)).collect();
-            let at = sys.at(&x);
-            for b in &sc.barriers {
-                let row = b.row(sys, &at, &x);
+            for i in 0..sc.barriers.len() {
+                let row = sc.row(i, &x);
                 let (w_opt, p) = row.worst_case(w_box);
                 assert!(w_box.contains(&w_opt[..l]));
                 assert!(
@@ -501,11 +494,9 @@ fn worst_minimizes_the_smallest_psi_m_over_all_barriers() {
             continue;
         }
         let u = [rng.random_range(-3.0..3.0)];
-        let at = sys.at(&x);
         let smallest_psi = |w: &[f64]| {
-            sc.barriers
-                .iter()
-                .map(|b| b.row(sys, &at, &x).psi_m(&u, w))
+            (0..sc.barriers.len())
+                .map(|i| sc.row(i, &x).psi_m(&u, w))
                 .fold(f64::INFINITY, f64::min)
         };
         let w = sc.worst_disturbance(&x, &u);
@@ -515,7 +506,7 @@ fn worst_minimizes_the_smallest_psi_m_over_all_barriers() {
             assert!(at_worst <= smallest_psi(&probe) + 1e-12, "{x:?}: {w:?}");
         }
         let i = sc.min_h(&x).1;
-        let by_h = sc.barriers[i].row(sys, &at, &x).worst_case(&sys.w_box).0;
+        let by_h = sc.row(i, &x).worst_case(&sys.w_box).0;
         if smallest_psi(&by_h) > at_worst + 1e-9 {
             differs_from_smallest_h += 1;
         }
