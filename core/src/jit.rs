@@ -291,6 +291,7 @@ binary_fns!(atan2 => Atan2, min => Min, max => Max);
 mod tests {
     use super::*;
     use crate::expr::{Names, Program, Smoothness};
+    use crate::symbolic::tests::EVERY_DIFFERENTIABLE_OPERATION;
     use crate::symbolic::Graph;
     use rand::rngs::Xoshiro256PlusPlus;
     use rand::{RngExt, SeedableRng};
@@ -305,17 +306,13 @@ mod tests {
             constants: None,
             forbidden: &[],
         };
-        let texts = [
-            "a*b^2 - c/a + 3",
-            "-a^3 + a^-2 + b^0.5 + c^a",
-            "sin(a)*cos(b) + tan(c/4)",
-            "exp(a*b) + ln(2 + c^2) + sqrt(1 + a^2)",
-            "tanh(a - b) + atan2(b, a) + atan2(c + 2, 1)",
-            "abs(a - b) + min(a, c) + max(b, c) + wrap(7*a)",
-            "(a - 4)^2 + (b - 2.5)^2 - 0.7 + a*b + a*b*c",
-        ];
+        // The functions with no derivative as well.
+        let non_smooth = "abs(a - b) + min(a, c) + max(b, c) + wrap(7*a)";
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(11);
-        for text in texts {
+        for text in EVERY_DIFFERENTIABLE_OPERATION
+            .into_iter()
+            .chain([non_smooth])
+        {
             let program = Program::compile(text, &names, Smoothness::Any).unwrap();
             let mut g = Graph::new();
             let h = g.add_program(&program);

@@ -685,12 +685,24 @@ impl<S: Copy> Outputs<'_, S> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::expr::{Names, Smoothness};
     use num_dual::{hessian, Dual2DVec64};
     use rand::rngs::Xoshiro256PlusPlus;
     use rand::{RngExt, SeedableRng};
+
+    /// Every operation and function that may be differentiated, over `a`, `b`, `c`
+    /// (the JIT's tests run them too).
+    pub(crate) const EVERY_DIFFERENTIABLE_OPERATION: [&str; 7] = [
+        "a*b^2 - c/a + 3",
+        "-a^3 + a^-2 + b^0.5 + c^a",
+        "sin(a)*cos(b) + tan(c/4)",
+        "exp(a*b) + ln(2 + c^2) + sqrt(1 + a^2)",
+        "tanh(a - b) + atan2(b, a) + atan2(c + 2, 1)",
+        "(a + b)*(a + b) - (a + b)^2 + a*b*c",
+        "(a - 4)^2 + (b - 2.5)^2 - 0.7",
+    ];
 
     fn compile(text: &str, smoothness: Smoothness) -> Program {
         let vars = ["a", "b", "c"].map(String::from);
@@ -721,17 +733,8 @@ mod tests {
     // second-order duals at random points.
     #[test]
     fn value_gradient_and_hessian_match_autodiff_for_every_operation() {
-        let texts = [
-            "a*b^2 - c/a + 3",
-            "-a^3 + a^-2 + b^0.5 + c^a",
-            "sin(a)*cos(b) + tan(c/4)",
-            "exp(a*b) + ln(2 + c^2) + sqrt(1 + a^2)",
-            "tanh(a - b) + atan2(b, a) + atan2(c + 2, 1)",
-            "(a + b)*(a + b) - (a + b)^2 + a*b*c",
-            "(a - 4)^2 + (b - 2.5)^2 - 0.7",
-        ];
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
-        for text in texts {
+        for text in EVERY_DIFFERENTIABLE_OPERATION {
             let program = compile(text, Smoothness::Differentiable);
             let tape = derivatives(&program);
             for _ in 0..500 {
