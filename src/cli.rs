@@ -59,6 +59,93 @@ pub enum Command {
     Certify(CertifyArgs),
     /// Searches initial states and disturbance signals for a policy's worst case.
     Falsify(FalsifyArgs),
+    /// The controller and the plant as ROS 2 nodes (DDS; no ROS installation needed).
+    #[command(subcommand)]
+    Ros2(Ros2Command),
+}
+
+#[derive(clap::Subcommand)]
+pub enum Ros2Command {
+    /// Answers each state on <namespace>/state with a control on <namespace>/control,
+    /// and a diagnostic on <namespace>/diagnostics.
+    Controller(Ros2ControllerArgs),
+    /// Steps the disturbed dynamics, writes <namespace>/state, applies <namespace>/control.
+    Plant(Ros2PlantArgs),
+    /// The state-to-control round trip over DDS against a controller node it starts.
+    Bench(Ros2BenchArgs),
+}
+
+/// Where a ROS 2 node is: its scenario, DDS domain and namespace.
+#[derive(clap::Args, Clone)]
+pub struct Ros2Common {
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The DDS domain (default: ROS_DOMAIN_ID, else 0).
+    #[arg(long)]
+    pub domain: Option<u16>,
+    /// The topics' namespace (default: the file's [ros2] namespace, else /cbfd).
+    #[arg(long)]
+    pub namespace: Option<String>,
+}
+
+#[derive(clap::Args)]
+pub struct Ros2ControllerArgs {
+    #[command(flatten)]
+    pub common: Ros2Common,
+    #[command(flatten)]
+    pub policy: PolicyArgs,
+    /// DAgger's beta, for --policy mix.
+    #[arg(long, default_value_t = 1.0)]
+    pub beta: f64,
+    /// States with an entry beyond this magnitude are refused.
+    #[arg(long, default_value_t = 1e6)]
+    pub state_limit: f64,
+}
+
+#[derive(clap::Args)]
+pub struct Ros2PlantArgs {
+    #[command(flatten)]
+    pub common: Ros2Common,
+    #[arg(long, value_enum, default_value = "realtime")]
+    pub clock: Clock,
+    #[arg(long, default_value_t = 1)]
+    pub episodes: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// none, constant:<w>, random, worst or knots:..
+    #[arg(long, default_value = "none", allow_hyphen_values = true)]
+    pub disturbance: DisturbanceSpec,
+    /// Fraction of the period to wait for the control (realtime clock).
+    #[arg(long, default_value_t = 0.5)]
+    pub deadline: f64,
+    /// Lockstep: a step writes its state again after this many ms without a reply.
+    #[arg(long, default_value_t = 200)]
+    pub resend_ms: u64,
+    /// Lockstep: a step without a reply for this many s ends the run with an error.
+    #[arg(long, default_value_t = 60)]
+    pub give_up_s: u64,
+    /// Write every step as CSV (the columns of `simulate --trace`).
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(clap::Args)]
+pub struct Ros2BenchArgs {
+    #[command(flatten)]
+    pub common: Ros2Common,
+    #[arg(long, default_value = "exact")]
+    pub policy: PolicyKind,
+    /// The trained network (for nn, shielded, certified and mix).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long, default_value_t = 20000)]
+    pub samples: usize,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(clap::Args)]

@@ -44,6 +44,97 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Merge(a) => cbfd_clients::merge::run(&a.paths, a.out, a.json),
         Command::Certify(a) => certify(a),
         Command::Falsify(a) => falsify(a),
+        Command::Ros2(c) => ros2(c),
+    }
+}
+
+/// The scenario, the DDS domain and the `[ros2]` settings with `--namespace` applied.
+fn ros2_common(
+    c: &Ros2Common,
+) -> anyhow::Result<(cbfd_core::Scenario, cbfd_core::ros2_settings::Ros2Settings, u16)> {
+    let sc = cbfd_clients::load_scenario(&c.config)?;
+    let mut settings = sc.run.ros2.clone();
+    if let Some(ns) = &c.namespace {
+        cbfd_core::ros2_settings::check_namespace(ns)
+            .map_err(|m| anyhow::anyhow!("argument `--namespace`: {m}"))?;
+        settings.namespace = ns.clone();
+    }
+    let domain = cbfd_ros2::dds::domain_id(c.domain)?;
+    Ok((sc, settings, domain))
+}
+
+fn ros2(command: Ros2Command) -> anyhow::Result<()> {
+    match command {
+        Ros2Command::Controller(a) => {
+            let (sc, settings, domain) = ros2_common(&a.common)?;
+            cbfd_ros2::controller::run(cbfd_ros2::controller::ControllerOptions {
+                model: sc.model.clone(),
+                settings,
+                domain,
+                policy: a.policy.policy,
+                weights: a.policy.network.weights,
+                certificate: a.policy.network.certificate,
+                beta: a.beta,
+                label_margin: sc.run.dagger.label_margin,
+                state_limit: a.state_limit,
+            })
+        }
+        Ros2Command::Plant(a) => {
+            let (sc, settings, domain) = ros2_common(&a.common)?;
+            let report = cbfd_ros2::plant::run(cbfd_ros2::plant::PlantOptions {
+                model: sc.model.clone(),
+                settings,
+                domain,
+                clock: a.clock,
+                episodes: a.episodes,
+                seed: a.seed,
+                disturbance: a.disturbance,
+                horizon: sc.run.horizon,
+                deadline_fraction: a.deadline,
+                resend: Duration::from_millis(a.resend_ms),
+                give_up: Duration::from_secs(a.give_up_s),
+                trace: a.trace,
+            })?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            }
+            Ok(())
+        }
+        Ros2Command::Bench(a) => {
+            let (sc, settings, domain) = ros2_common(&a.common)?;
+            let mut controller = std::process::Command::new(std::env::current_exe()?);
+            controller
+                .args(["ros2", "controller", "--config"])
+                .arg(&a.common.config)
+                .args(["--domain", &domain.to_string(), "--namespace", &settings.namespace])
+                .args(["--policy", &a.policy.to_string()]);
+            if let Some(w) = &a.weights {
+                controller.arg("--weights").arg(w);
+            }
+            let report = cbfd_ros2::bench::run(cbfd_ros2::bench::BenchOptions {
+                model: sc.model.clone(),
+                settings,
+                domain,
+                samples: a.samples,
+                warmup: 200,
+                discovery: Duration::from_secs(20),
+                controller: Some(controller),
+            })?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!(
+                    "DDS round trip ({} samples): p50 {:.1} us, p99 {:.1} us, max {:.1} us; {:.0} round trips/s closed loop; {} lost",
+                    report.samples,
+                    report.p50_ns as f64 / 1e3,
+                    report.p99_ns as f64 / 1e3,
+                    report.max_ns as f64 / 1e3,
+                    report.rate_hz,
+                    report.lost
+                );
+            }
+            Ok(())
+        }
     }
 }
 

@@ -11,6 +11,7 @@ use crate::limits::*;
 use crate::model::{Goal, Model};
 use crate::nn::Activation;
 use crate::reference::Reference;
+use crate::ros2_settings::{Ros2Settings, Ros2Spec};
 use crate::system::{BoxSet, Dynamics, System};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -165,6 +166,8 @@ pub struct RunSettings {
     /// `[certify]`: the region `cbfd certify` and `dagger --certify` cover when no
     /// `--region` is given (`None`: `X0` widened to the obstacle field).
     pub certify_region: Option<BoxSet>,
+    /// `[ros2]`: the namespace, QoS and Twist mapping of `cbfd ros2`.
+    pub ros2: Ros2Settings,
 }
 
 impl RunSettings {
@@ -208,6 +211,8 @@ struct ScenarioFile {
     dagger: DaggerConfig,
     #[serde(default)]
     nn: NnConfig,
+    #[serde(default)]
+    ros2: Ros2Spec,
 }
 
 /// `[map]`: which pairs of states are positions in the plane, for the pictures.
@@ -816,7 +821,8 @@ impl Scenario {
             }
         }
 
-        let run = run_settings(&raw, horizon_s, dt, system.n())?;
+        let mut run = run_settings(&raw, horizon_s, dt, system.n())?;
+        run.ros2 = Ros2Settings::from_spec(&raw.ros2, &exprs.states, &exprs.inputs, &exprs.params)?;
         let rows_tape = RowsTape::new(&system, &barriers)
             .map_err(|e| Error::invalid("barrier", format!("the robust rows: {e}")))?;
         let mut model = Model {
@@ -1221,6 +1227,7 @@ fn run_settings(raw: &ScenarioFile, horizon_s: f64, dt: f64, n: usize) -> Result
         dagger,
         nn,
         certify_region,
+        ros2: Ros2Settings::default(),
     })
 }
 

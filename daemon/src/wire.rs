@@ -59,13 +59,21 @@ impl StateMsg {
             return Err(ReplyError::BadDimension);
         }
         let x = &self.x[..n];
-        if x.iter().any(|v| !v.is_finite()) {
-            Err(ReplyError::NotFinite)
-        } else if x.iter().any(|v| v.abs() > limit) {
-            Err(ReplyError::OutOfRange)
-        } else {
-            Ok(x)
-        }
+        check_state(x, n, limit).map(|()| x)
+    }
+}
+
+/// The check every transport runs on a state before a policy sees it: `n` entries,
+/// each finite and at most `limit` in magnitude.
+pub fn check_state(x: &[f64], n: usize, limit: f64) -> Result<(), ReplyError> {
+    if x.len() != n {
+        Err(ReplyError::BadDimension)
+    } else if x.iter().any(|v| !v.is_finite()) {
+        Err(ReplyError::NotFinite)
+    } else if x.iter().any(|v| v.abs() > limit) {
+        Err(ReplyError::OutOfRange)
+    } else {
+        Ok(())
     }
 }
 

@@ -1,0 +1,176 @@
+//! `[ros2]`: how the scenario meets ROS 2 (`cbfd ros2 controller` and `plant`): the
+//! namespace, the QoS of the state and the control, and an optional mapping of the
+//! control onto `geometry_msgs/msg/Twist`. Plain data, checked when the file loads;
+//! the DDS side lives in the `cbfd-ros2` crate.
+
+use crate::error::{Error, Result};
+use crate::expr::{Names, Program, Smoothness};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+
+/// The file's `[ros2]` table.
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct Ros2Spec {
+    namespace: Option<String>,
+    reliability: Option<Reliability>,
+    depth: Option<usize>,
+    twist: Option<BTreeMap<String, String>>,
+}
+
+/// The DDS reliability of the state and the control.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reliability {
+    /// A lost sample is not sent again: the next state replaces it (the default).
+    BestEffort,
+    /// Lost samples are repaired, at the cost of waiting for them.
+    Reliable,
+}
+
+/// The six fields of a `geometry_msgs/msg/Twist`, in the message's order.
+pub const TWIST_FIELDS: [&str; 6] = [
+    "linear_x",
+    "linear_y",
+    "linear_z",
+    "angular_x",
+    "angular_y",
+    "angular_z",
+];
+
+/// `[ros2.twist]`: each field of the Twist an expression of the states and the
+/// inputs (in that order in [`TwistMap::eval`]'s slice); a field not named is 0.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TwistMap {
+    fields: Vec<(usize, Program)>,
+}
+
+impl TwistMap {
+    /// The Twist's six fields at state `x` and control `u`.
+    pub fn eval(&self, x: &[f64], u: &[f64]) -> [f64; 6] {
+        let vars: Vec<f64> = x.iter().chain(u).copied().collect();
+        let mut out = [0.0; 6];
+        for (k, p) in &self.fields {
+            out[*k] = p.eval(&vars);
+        }
+        out
+    }
+}
+
+/// What `[ros2]` says, with its defaults.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Ros2Settings {
+    /// The topics' namespace (`/cbfd`): `<namespace>/state`, `/control`, ...
+    pub namespace: String,
+    pub reliability: Reliability,
+    /// Keep last `depth` samples of the state and the control (1).
+    pub depth: usize,
+    /// Also publish the control as a Twist on `<namespace>/cmd_vel`.
+    pub twist: Option<TwistMap>,
+}
+
+impl Default for Ros2Settings {
+    fn default() -> Self {
+        Ros2Settings {
+            namespace: "/cbfd".into(),
+            reliability: Reliability::BestEffort,
+            depth: 1,
+            twist: None,
+        }
+    }
+}
+
+impl Ros2Settings {
+    /// Checks `spec`; `states` and `inputs` are the names a Twist field may use,
+    /// `params` the named constants. Errors name the key.
+    pub(crate) fn from_spec(
+        spec: &Ros2Spec,
+        states: &[String],
+        inputs: &[String],
+        params: &BTreeMap<String, f64>,
+    ) -> Result<Ros2Settings> {
+        let mut s = Ros2Settings::default();
+        if let Some(ns) = &spec.namespace {
+            check_namespace(ns).map_err(|m| Error::invalid("ros2.namespace", m))?;
+            s.namespace = ns.trim_end_matches('/').to_string();
+            if s.namespace.is_empty() {
+                s.namespace = "/".into();
+            }
+        }
+        if let Some(r) = spec.reliability {
+            s.reliability = r;
+        }
+        if let Some(d) = spec.depth {
+            if !(1..=1000).contains(&d) {
+                return Err(Error::invalid("ros2.depth", "must be 1 to 1000"));
+            }
+            s.depth = d;
+        }
+        if let Some(map) = &spec.twist {
+            let variables: Vec<String> = states.iter().chain(inputs).cloned().collect();
+            let names = Names {
+                variables: &variables,
+                constants: Some(params),
+                forbidden: &[],
+            };
+            let mut fields = Vec::new();
+            for (field, text) in map {
+                let key = format!("ros2.twist.{field}");
+                let k = TWIST_FIELDS.iter().position(|f| f == field).ok_or_else(|| {
+                    Error::invalid(
+                        &key,
+                        format!("is not a Twist field (one of {})", TWIST_FIELDS.join(", ")),
+                    )
+                })?;
+                let p = Program::compile(text, &names, Smoothness::Any)
+                    .map_err(|e| Error::invalid(&key, e.to_string()))?;
+                fields.push((k, p));
+            }
+            if fields.is_empty() {
+                return Err(Error::invalid("ros2.twist", "names no field"));
+            }
+            s.twist = Some(TwistMap { fields });
+        }
+        Ok(s)
+    }
+}
+
+/// A ROS 2 namespace: absolute, its tokens letters, digits and `_`, none starting
+/// with a digit, no empty token.
+pub fn check_namespace(ns: &str) -> std::result::Result<(), String> {
+    let Some(rest) = ns.strip_prefix('/') else {
+        return Err(format!("\"{ns}\" must start with /"));
+    };
+    let rest = rest.strip_suffix('/').unwrap_or(rest);
+    if rest.is_empty() {
+        return Ok(());
+    }
+    for token in rest.split('/') {
+        let ok = token
+            .chars()
+            .next()
+            .is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
+            && token.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+        if !ok {
+            return Err(format!(
+                "\"{ns}\": \"{token}\" is not a name (a letter or _, then letters, digits or _)"
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn namespaces_follow_the_ros_rules() {
+        for ok in ["/", "/cbfd", "/robot_1/cbfd", "/cbfd/"] {
+            assert!(check_namespace(ok).is_ok(), "{ok}");
+        }
+        for bad in ["cbfd", "/1robot", "/a//b", "/a-b", ""] {
+            assert!(check_namespace(bad).is_err(), "{bad}");
+        }
+    }
+}

@@ -1,0 +1,323 @@
+//! `cbfd ros2 plant`: the plant as a ROS 2 node. Each step it writes the state on
+//! `<ns>/state`, waits for the control and the diagnostic that carry the state's
+//! stamp, and steps the disturbed dynamics with the stepper `cbfd simulate` runs
+//! ([`run_episode_while`]). Realtime: on the scenario's grid, a late reply is a miss
+//! and the last control is held. Lockstep: each step waits for its reply (the state
+//! is written again every `resend`), so an episode is `cbfd simulate`'s.
+
+use crate::controller::control_of;
+use crate::dds::{self, RosNode, Writer};
+use crate::msgs::*;
+use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
+use cbfd_core::policy::{Control, Policy};
+use cbfd_core::ros2_settings::Ros2Settings;
+use cbfd_core::shard::episode_seed;
+use cbfd_core::simulate::{run_episode_while, trace_header, trace_line, Summary, Tally};
+use cbfd_core::Model;
+use cbfd_daemon::plant::Clock;
+use cbfd_daemon::signals;
+use hdrhistogram::Histogram;
+use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
+use ros2_client::Subscription;
+use std::io::Write;
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+pub struct PlantOptions {
+    pub model: Arc<Model>,
+    pub settings: Ros2Settings,
+    pub domain: u16,
+    pub clock: Clock,
+    pub episodes: usize,
+    pub seed: u64,
+    pub disturbance: DisturbanceSpec,
+    /// Episode length in steps of the model's `dt`.
+    pub horizon: usize,
+    /// Realtime: the fraction of a period a reply may take.
+    pub deadline_fraction: f64,
+    /// Lockstep: how long a step waits before it writes the state again.
+    pub resend: Duration,
+    /// Lockstep: how long a step waits in all before the run fails.
+    pub give_up: Duration,
+    pub trace: Option<PathBuf>,
+}
+
+/// The node's name in the ROS graph.
+pub const NODE_NAME: &str = "cbfd_plant";
+
+/// What the plant prints with `--json`: `simulate`'s summary and the loop's numbers.
+#[derive(serde::Serialize)]
+pub struct PlantReport {
+    pub summary: Summary,
+    pub clock: String,
+    pub deadline_misses: u64,
+    pub round_trip_p50_ns: u64,
+    pub round_trip_p99_ns: u64,
+    pub wall_s: f64,
+}
+
+struct Ports {
+    state: Writer<Float64MultiArray>,
+    control: Subscription<Float64MultiArray>,
+    diagnostics: Subscription<DiagnosticArray>,
+    poll: Poll,
+    events: Events,
+}
+
+/// Flies `episodes` from `X0` samples (as `cbfd simulate --seed` does) and reports.
+pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
+    signals::install();
+    if !(opts.deadline_fraction > 0.0 && opts.deadline_fraction <= 1.0) {
+        anyhow::bail!("--deadline-fraction must be in (0, 1]");
+    }
+    let model = &*opts.model;
+    let (n, m, l) = (model.system.n(), model.system.m(), model.system.l());
+    let s = &opts.settings;
+    let mut node = RosNode::new(opts.domain, &s.namespace, NODE_NAME)?;
+    let mut control = node.subscribe::<Float64MultiArray>("control", dds::stream_qos(s))?;
+    let mut diagnostics = node.subscribe::<DiagnosticArray>("diagnostics", dds::diagnostics_qos())?;
+    let poll = Poll::new()?;
+    poll.registry()
+        .register(&mut control, Token(0), Interest::READABLE)?;
+    poll.registry()
+        .register(&mut diagnostics, Token(1), Interest::READABLE)?;
+    let mut ports = Ports {
+        state: node.writer("state", dds::stream_qos(s))?,
+        control,
+        diagnostics,
+        poll,
+        events: Events::with_capacity(8),
+    };
+    let mut trace = match &opts.trace {
+        Some(p) => {
+            let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
+            writeln!(f, "{}", trace_header(n, m, l))?;
+            Some(f)
+        }
+        None => None,
+    };
+    eprintln!(
+        "[ros2 plant] domain {}, {:?} clock, dt = {} s, {}/state",
+        node.domain(),
+        opts.clock,
+        model.dt,
+        s.namespace
+    );
+    let mut round_trip = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
+    let mut misses = 0u64;
+    let mut tally = Tally::default();
+    let started = Instant::now();
+    for (i, x0) in model
+        .sample_initial_states(opts.episodes, opts.seed)
+        .iter()
+        .enumerate()
+    {
+        if signals::stop_requested() {
+            break;
+        }
+        let d = Disturbance::new(
+            &opts.disturbance,
+            &model.system.w_box,
+            episode_seed(opts.seed, i),
+        )?;
+        let mut remote = DdsPolicy {
+            ports: &mut ports,
+            opts: &opts,
+            m,
+            period: Duration::from_secs_f64(model.dt),
+            start: Instant::now(),
+            tick: 0,
+            last_u: vec![0.0; m],
+            misses: 0,
+            round_trip: &mut round_trip,
+            failed: None,
+        };
+        let mut io_error = None;
+        let summary = run_episode_while(model, opts.horizon, &mut remote, d, x0, |r| {
+            if let Some(t) = trace.as_mut() {
+                if let Err(e) = writeln!(t, "{}", trace_line(i as u64 + 1, r, n, m, l)) {
+                    io_error = Some(e);
+                    return ControlFlow::Break(());
+                }
+            }
+            if signals::stop_requested() {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        });
+        misses += remote.misses;
+        if let Some(e) = remote.failed.take() {
+            anyhow::bail!("episode {}: {e}", i + 1);
+        }
+        if let Some(e) = io_error {
+            return Err(e.into());
+        }
+        tally.add(&summary);
+    }
+    if let Some(t) = trace.as_mut() {
+        t.flush()?;
+    }
+    let summary = Summary::from_tally(
+        "ros2",
+        &opts.disturbance.to_string(),
+        opts.seed,
+        model.dt,
+        &tally,
+    );
+    let q = |p| {
+        if round_trip.is_empty() {
+            0
+        } else {
+            round_trip.value_at_quantile(p)
+        }
+    };
+    eprintln!(
+        "[ros2 plant] {} episodes, {} deadline misses, round trip p50 {} us, p99 {} us",
+        tally.episodes,
+        misses,
+        q(0.5) / 1000,
+        q(0.99) / 1000
+    );
+    Ok(PlantReport {
+        summary,
+        clock: format!("{:?}", opts.clock).to_lowercase(),
+        deadline_misses: misses,
+        round_trip_p50_ns: q(0.5),
+        round_trip_p99_ns: q(0.99),
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// The controller node as a [`Policy`].
+struct DdsPolicy<'a> {
+    ports: &'a mut Ports,
+    opts: &'a PlantOptions,
+    m: usize,
+    period: Duration,
+    start: Instant,
+    tick: u32,
+    last_u: Vec<f64>,
+    misses: u64,
+    round_trip: &'a mut Histogram<u64>,
+    /// Lockstep: no reply within `give_up`; the episode stops.
+    failed: Option<String>,
+}
+
+/// A reply's parts as they arrive.
+#[derive(Default)]
+struct Reply {
+    u: Option<Vec<f64>>,
+    control: Option<Control>,
+    /// The controller refused the state (its diagnostic says why).
+    refused: Option<String>,
+}
+
+impl Policy for DdsPolicy<'_> {
+    fn control(&mut self, x: &[f64], u: &mut [f64]) -> Control {
+        let m = self.m;
+        u[..m].copy_from_slice(&self.last_u);
+        if self.failed.is_some() {
+            return Control::default();
+        }
+        let lockstep = self.opts.clock == Clock::Lockstep;
+        let deadline = if lockstep {
+            Instant::now() + self.opts.give_up
+        } else {
+            let due = self.start + self.period * self.tick;
+            std::thread::sleep(due.saturating_duration_since(Instant::now()));
+            due + self.period.mul_f64(self.opts.deadline_fraction)
+        };
+        self.tick += 1;
+        // Every stamp this state went out with: a reply to any of them is its reply.
+        let mut stamps = Vec::new();
+        let mut reply = Reply::default();
+        while Instant::now() < deadline && !signals::stop_requested() {
+            let msg = Float64MultiArray::vector("x".into(), x.to_vec());
+            match self.ports.state.write_now(msg) {
+                Ok(s) => stamps.push(s),
+                Err(e) => eprintln!("[ros2 plant] {e:#}"),
+            }
+            let wait_until = if lockstep {
+                deadline.min(Instant::now() + self.opts.resend)
+            } else {
+                deadline
+            };
+            if self.ports.wait(&stamps, m, wait_until, &mut reply) {
+                break;
+            }
+        }
+        match reply {
+            Reply {
+                u: Some(v),
+                control,
+                refused: None,
+            } => {
+                u[..m].copy_from_slice(&v);
+                self.last_u = v;
+                if let Some(&s) = stamps.last() {
+                    let rt = now_stamp().0.saturating_sub(s.0).max(1) as u64;
+                    self.round_trip.saturating_record(rt);
+                }
+                control.unwrap_or_default()
+            }
+            Reply { refused, .. } => {
+                self.misses += 1;
+                if lockstep {
+                    self.failed = Some(refused.unwrap_or_else(|| {
+                        format!("no control within {:?}", self.opts.give_up)
+                    }));
+                }
+                Control::default()
+            }
+        }
+    }
+}
+
+impl Ports {
+    /// Reads replies to `stamps` until the control and its diagnostic are in, a
+    /// refusal is, or `until`; true when the reply is complete.
+    fn wait(&mut self, stamps: &[Stamp], m: usize, until: Instant, reply: &mut Reply) -> bool {
+        loop {
+            while let Ok(Some((msg, _))) = self.control.take() {
+                let ours = msg.stamp().is_some_and(|s| stamps.contains(&s));
+                // Applied only when well-formed: m finite entries.
+                if ours && msg.data.len() == m && msg.data.iter().all(|v| v.is_finite()) {
+                    reply.u = Some(msg.data);
+                }
+            }
+            while let Ok(Some((msg, _))) = self.diagnostics.take() {
+                let Some(status) = msg.status.first() else {
+                    continue;
+                };
+                if !stamps.iter().any(|s| s.time() == msg.header.stamp) {
+                    continue;
+                }
+                if status.level == DiagnosticStatus::ERROR {
+                    reply.refused = Some(status.message.clone());
+                } else {
+                    reply.control = control_of(status);
+                }
+            }
+            if reply.refused.is_some() || (reply.u.is_some() && reply.control.is_some()) {
+                return true;
+            }
+            let now = Instant::now();
+            if now >= until {
+                return false;
+            }
+            let _ = self.poll.poll(&mut self.events, Some(until - now));
+        }
+    }
+}
+
+/// Now on the clock DDS source timestamps use (the system clock).
+pub fn now_stamp() -> Stamp {
+    Stamp(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as i64),
+    )
+}
