@@ -51,7 +51,11 @@ fn run(command: Command) -> anyhow::Result<()> {
 /// The scenario, the DDS domain and the `[ros2]` settings with `--namespace` applied.
 fn ros2_common(
     c: &Ros2Common,
-) -> anyhow::Result<(cbfd_core::Scenario, cbfd_core::ros2_settings::Ros2Settings, u16)> {
+) -> anyhow::Result<(
+    cbfd_core::Scenario,
+    cbfd_core::ros2_settings::Ros2Settings,
+    u16,
+)> {
     let sc = cbfd_clients::load_scenario(&c.config)?;
     let mut settings = sc.run.ros2.clone();
     if let Some(ns) = &c.namespace {
@@ -106,7 +110,12 @@ fn ros2(command: Ros2Command) -> anyhow::Result<()> {
             controller
                 .args(["ros2", "controller", "--config"])
                 .arg(&a.common.config)
-                .args(["--domain", &domain.to_string(), "--namespace", &settings.namespace])
+                .args([
+                    "--domain",
+                    &domain.to_string(),
+                    "--namespace",
+                    &settings.namespace,
+                ])
                 .args(["--policy", &a.policy.to_string()]);
             if let Some(w) = &a.weights {
                 controller.arg("--weights").arg(w);

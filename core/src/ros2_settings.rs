@@ -116,12 +116,15 @@ impl Ros2Settings {
             let mut fields = Vec::new();
             for (field, text) in map {
                 let key = format!("ros2.twist.{field}");
-                let k = TWIST_FIELDS.iter().position(|f| f == field).ok_or_else(|| {
-                    Error::invalid(
-                        &key,
-                        format!("is not a Twist field (one of {})", TWIST_FIELDS.join(", ")),
-                    )
-                })?;
+                let k = TWIST_FIELDS
+                    .iter()
+                    .position(|f| f == field)
+                    .ok_or_else(|| {
+                        Error::invalid(
+                            &key,
+                            format!("is not a Twist field (one of {})", TWIST_FIELDS.join(", ")),
+                        )
+                    })?;
                 let p = Program::compile(text, &names, Smoothness::Any)
                     .map_err(|e| Error::invalid(&key, e.to_string()))?;
                 fields.push((k, p));
@@ -171,6 +174,55 @@ mod tests {
         }
         for bad in ["cbfd", "/1robot", "/a//b", "/a-b", ""] {
             assert!(check_namespace(bad).is_err(), "{bad}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod scenario_tests {
+    use crate::Scenario;
+
+    /// The water vehicle's file with its `[ros2]` tables replaced by `ros2`.
+    fn load(ros2: &str) -> crate::Result<Scenario> {
+        let text = include_str!("../../config/water_vehicle.toml");
+        let base = &text[..text.find("[ros2]").expect("the file has [ros2]")];
+        Scenario::from_toml(&format!("{base}\n{ros2}"))
+    }
+
+    #[test]
+    fn the_ros2_table_is_read_with_its_defaults() {
+        let s = load("").unwrap().run.ros2;
+        assert_eq!(s, super::Ros2Settings::default());
+        let s = load("[ros2]\nnamespace = \"/robot_1/\"\nreliability = \"reliable\"\ndepth = 5\n[ros2.twist]\nangular_z = \"2 * u + x3\"\n")
+            .unwrap()
+            .run
+            .ros2;
+        assert_eq!(s.namespace, "/robot_1");
+        assert_eq!(s.reliability, super::Reliability::Reliable);
+        assert_eq!(s.depth, 5);
+        assert_eq!(
+            s.twist.unwrap().eval(&[0.0, 0.0, 0.5], &[1.0]),
+            [0.0, 0.0, 0.0, 0.0, 0.0, 2.5]
+        );
+    }
+
+    #[test]
+    fn a_bad_ros2_table_is_refused_naming_the_key() {
+        for (table, key) in [
+            ("[ros2]\nnamespace = \"cbfd\"\n", "ros2.namespace"),
+            ("[ros2]\ndepth = 0\n", "ros2.depth"),
+            ("[ros2]\nreliability = \"sometimes\"\n", "ros2.reliability"),
+            ("[ros2]\nqos = 1\n", "qos"),
+            ("[ros2.twist]\nlinear_w = \"u\"\n", "ros2.twist.linear_w"),
+            (
+                "[ros2.twist]\nangular_z = \"u + y\"\n",
+                "ros2.twist.angular_z",
+            ),
+        ] {
+            let e = load(table)
+                .err()
+                .unwrap_or_else(|| panic!("{table} was accepted"));
+            assert!(e.to_string().contains(key), "{table}: {e}");
         }
     }
 }

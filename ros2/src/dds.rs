@@ -6,9 +6,8 @@ use crate::msgs::{RosMessage, Stamp};
 use cbfd_core::ros2_settings::{Reliability, Ros2Settings};
 use ros2_client::dds::rustdds;
 use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{
-    Context, ContextOptions, Name, Node, NodeName, NodeOptions, QosProfile, Subscription,
-};
+pub use ros2_client::Subscription;
+use ros2_client::{Context, ContextOptions, Name, Node, NodeName, NodeOptions, QosProfile};
 use rustdds::no_key::DataWriterCdr;
 use rustdds::Timestamp;
 use std::time::Duration;
@@ -18,9 +17,7 @@ use std::time::Duration;
 pub fn stream_qos(s: &Ros2Settings) -> QosProfile {
     let q = QosProfile::publisher_default()
         .durability(Durability::Volatile)
-        .history(History::KeepLast {
-            depth: s.depth,
-        });
+        .history(History::KeepLast { depth: s.depth });
     match s.reliability {
         Reliability::BestEffort => q.reliability_best_effort(),
         Reliability::Reliable => q.reliability_reliable(WhenFull::Wait(Duration::from_millis(10))),
@@ -135,8 +132,14 @@ pub fn stamp_of(ts: Timestamp) -> Stamp {
     )
 }
 
+/// The RTPS time a reader sees as `stamp` ([`stamp_of`] inverted): the fraction
+/// rounded up, so that `floor(fraction * 10^9 / 2^32)` gives the ns back exactly.
+/// (Rounding to nearest would lose a nanosecond on some stamps.)
 fn timestamp_of(stamp: Stamp) -> Timestamp {
-    Timestamp::from(ros2_client::ROSTime::from_nanos(stamp.0))
+    let ns = stamp.0.max(0) as u64;
+    let (sec, nanos) = (ns / 1_000_000_000, ns % 1_000_000_000);
+    let fraction = ((nanos << 32) + 999_999_999) / 1_000_000_000;
+    Timestamp::from_ticks((sec << 32) + fraction)
 }
 
 /// The stamp of a received sample: its DDS source timestamp.
@@ -163,3 +166,21 @@ pub fn domain_id(flag: Option<u16>) -> anyhow::Result<u16> {
 
 /// Ticks of a poll that also watches the stop flag.
 pub const POLL: Duration = Duration::from_millis(50);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stamp_survives_the_rtps_clock() {
+        let mut ns: i64 = 1_797_513_785_425_797_035;
+        for _ in 0..200_000 {
+            assert_eq!(stamp_of(timestamp_of(Stamp(ns))), Stamp(ns), "{ns}");
+            ns += 7_919;
+        }
+        for nanos in [0, 1, 999_999_999] {
+            let s = Stamp(1_700_000_000_000_000_000 + nanos);
+            assert_eq!(stamp_of(timestamp_of(s)), s);
+        }
+    }
+}

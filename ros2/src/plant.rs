@@ -6,6 +6,7 @@
 //! is written again every `resend`), so an episode is `cbfd simulate`'s.
 
 use crate::controller::control_of;
+use crate::dds::Subscription;
 use crate::dds::{self, RosNode, Writer};
 use crate::msgs::*;
 use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
@@ -18,7 +19,6 @@ use cbfd_daemon::plant::Clock;
 use cbfd_daemon::signals;
 use hdrhistogram::Histogram;
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
-use ros2_client::Subscription;
 use std::io::Write;
 use std::ops::ControlFlow;
 use std::path::PathBuf;
@@ -77,7 +77,8 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
     let s = &opts.settings;
     let mut node = RosNode::new(opts.domain, &s.namespace, NODE_NAME)?;
     let mut control = node.subscribe::<Float64MultiArray>("control", dds::stream_qos(s))?;
-    let mut diagnostics = node.subscribe::<DiagnosticArray>("diagnostics", dds::diagnostics_qos())?;
+    let mut diagnostics =
+        node.subscribe::<DiagnosticArray>("diagnostics", dds::diagnostics_qos())?;
     let poll = Poll::new()?;
     poll.registry()
         .register(&mut control, Token(0), Interest::READABLE)?;
@@ -266,9 +267,10 @@ impl Policy for DdsPolicy<'_> {
             Reply { refused, .. } => {
                 self.misses += 1;
                 if lockstep {
-                    self.failed = Some(refused.unwrap_or_else(|| {
-                        format!("no control within {:?}", self.opts.give_up)
-                    }));
+                    self.failed =
+                        Some(refused.unwrap_or_else(|| {
+                            format!("no control within {:?}", self.opts.give_up)
+                        }));
                 }
                 Control::default()
             }
