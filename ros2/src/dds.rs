@@ -138,7 +138,7 @@ pub fn stamp_of(ts: Timestamp) -> Stamp {
 fn timestamp_of(stamp: Stamp) -> Timestamp {
     let ns = stamp.0.max(0) as u64;
     let (sec, nanos) = (ns / 1_000_000_000, ns % 1_000_000_000);
-    let fraction = ((nanos << 32) + 999_999_999) / 1_000_000_000;
+    let fraction = (nanos << 32).div_ceil(1_000_000_000);
     Timestamp::from_ticks((sec << 32) + fraction)
 }
 

@@ -106,15 +106,17 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
         model.dt,
         s.namespace
     );
+    let x0s = model.sample_initial_states(opts.episodes, opts.seed);
+    if let Some(x0) = x0s.first() {
+        // Discovery takes a few hundred ms: a realtime grid started before the
+        // controller is matched would miss its first steps.
+        ports.await_controller(x0, m, opts.resend, opts.give_up)?;
+    }
     let mut round_trip = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
     let mut misses = 0u64;
     let mut tally = Tally::default();
     let started = Instant::now();
-    for (i, x0) in model
-        .sample_initial_states(opts.episodes, opts.seed)
-        .iter()
-        .enumerate()
-    {
+    for (i, x0) in x0s.iter().enumerate() {
         if signals::stop_requested() {
             break;
         }
@@ -279,6 +281,29 @@ impl Policy for DdsPolicy<'_> {
 }
 
 impl Ports {
+    /// Writes `x` until the controller answers it (the answer is not applied).
+    fn await_controller(
+        &mut self,
+        x: &[f64],
+        m: usize,
+        resend: Duration,
+        give_up: Duration,
+    ) -> anyhow::Result<()> {
+        let end = Instant::now() + give_up;
+        let mut stamps = Vec::new();
+        let mut reply = Reply::default();
+        while Instant::now() < end && !signals::stop_requested() {
+            stamps.push(
+                self.state
+                    .write_now(Float64MultiArray::vector("x".into(), x.to_vec()))?,
+            );
+            if self.wait(&stamps, m, end.min(Instant::now() + resend), &mut reply) {
+                return Ok(());
+            }
+        }
+        anyhow::bail!("no controller answered on `state` within {give_up:?}")
+    }
+
     /// Reads replies to `stamps` until the control and its diagnostic are in, a
     /// refusal is, or `until`; true when the reply is complete.
     fn wait(&mut self, stamps: &[Stamp], m: usize, until: Instant, reply: &mut Reply) -> bool {
