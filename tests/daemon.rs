@@ -69,13 +69,7 @@ fn lockstep_episode_through_two_processes_equals_simulate() {
     ]))
     .finish(Duration::from_secs(60));
     assert_eq!(code, Some(0), "{err}");
-    let a = std::fs::read_to_string(&plant_trace).unwrap();
-    let b = std::fs::read_to_string(&sim_trace).unwrap();
-    assert!(a.lines().count() > 500);
-    for (i, (la, lb)) in a.lines().zip(b.lines()).enumerate() {
-        assert_eq!(la, lb, "step {i} differs");
-    }
-    assert_eq!(a.lines().count(), b.lines().count());
+    common::assert_same_trace(&plant_trace, &sim_trace);
     let _ = std::fs::remove_dir_all(&dir);
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }

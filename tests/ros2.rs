@@ -268,13 +268,7 @@ fn plant_and_controller_nodes_in_lockstep_fly_the_episodes_of_cbfd_simulate() {
     let mut summary = report["summary"].clone();
     summary["policy"] = sim["policy"].clone();
     assert_eq!(summary, sim);
-    let a = std::fs::read_to_string(&plant_trace).unwrap();
-    let b = std::fs::read_to_string(&sim_trace).unwrap();
-    assert!(a.lines().count() > 500);
-    for (i, (la, lb)) in a.lines().zip(b.lines()).enumerate() {
-        assert_eq!(la, lb, "step {i} differs");
-    }
-    assert_eq!(a.lines().count(), b.lines().count());
+    common::assert_same_trace(&plant_trace, &sim_trace);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -46,7 +46,7 @@ pub fn run(opts: ControllerOptions) -> anyhow::Result<()> {
     )?;
     let s = &opts.settings;
     let mut node = RosNode::new(opts.domain, &s.namespace, NODE_NAME)?;
-    let states = node.subscribe::<Float64MultiArray>("state", dds::stream_qos(s))?;
+    let mut states = node.subscribe::<Float64MultiArray>("state", dds::stream_qos(s))?;
     let ports = Ports {
         control: node.writer("control", dds::stream_qos(s))?,
         twist: match s.twist {
@@ -56,7 +56,6 @@ pub fn run(opts: ControllerOptions) -> anyhow::Result<()> {
         diagnostics: node.writer("diagnostics", dds::diagnostics_qos())?,
     };
     let mut poll = Poll::new()?;
-    let mut states = states;
     poll.registry()
         .register(&mut states, Token(0), Interest::READABLE)?;
     let mut events = Events::with_capacity(4);

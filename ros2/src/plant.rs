@@ -70,7 +70,10 @@ struct Ports {
 pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
     signals::install();
     if !(opts.deadline_fraction > 0.0 && opts.deadline_fraction <= 1.0) {
-        anyhow::bail!("--deadline-fraction must be in (0, 1]");
+        anyhow::bail!("argument `--deadline`: must be in (0, 1]");
+    }
+    if opts.episodes == 0 {
+        anyhow::bail!("argument `--episodes`: must be at least 1");
     }
     let model = &*opts.model;
     let (n, m, l) = (model.system.n(), model.system.m(), model.system.l());

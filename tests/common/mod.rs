@@ -312,3 +312,15 @@ pub fn decode(path: &Path) -> std::collections::BTreeMap<String, usize> {
     }
     rows
 }
+
+/// Two step traces (`--trace` CSV) equal line for line, each line the same bits; a
+/// trace of more than 500 steps, so that the episodes really ran.
+pub fn assert_same_trace(a: &Path, b: &Path) {
+    let a = std::fs::read_to_string(a).unwrap();
+    let b = std::fs::read_to_string(b).unwrap();
+    assert!(a.lines().count() > 500);
+    for (i, (la, lb)) in a.lines().zip(b.lines()).enumerate() {
+        assert_eq!(la, lb, "step {i} differs");
+    }
+    assert_eq!(a.lines().count(), b.lines().count());
+}
