@@ -853,4 +853,31 @@ mod tests {
             assert_eq!((a.common.spec(), a.spec()), (common(), spec));
         }
     }
+
+    #[test]
+    fn the_ros2_bench_s_controller_child_parses_back_to_itself() {
+        for weights in [None, Some("runs/x/best.safetensors".into())] {
+            let child = cbfd_ros2::controller::ControllerChild {
+                config: "config/water_vehicle.toml".into(),
+                domain: 17,
+                namespace: "/robot_1/cbfd".into(),
+                policy: PolicyKind::Shielded,
+                weights,
+            };
+            let args = std::iter::once("cbfd".into()).chain(child.args());
+            let Command::Ros2(Ros2Command::Controller(a)) =
+                Cli::try_parse_from(args).unwrap().command
+            else {
+                panic!("not `ros2 controller`");
+            };
+            let back = cbfd_ros2::controller::ControllerChild {
+                config: a.common.config,
+                domain: a.common.domain.unwrap(),
+                namespace: a.common.namespace.unwrap(),
+                policy: a.policy.policy,
+                weights: a.policy.network.weights,
+            };
+            assert_eq!(back, child);
+        }
+    }
 }

@@ -59,9 +59,9 @@ fn ros2_common(
     let sc = cbfd_clients::load_scenario(&c.config)?;
     let mut settings = sc.run.ros2.clone();
     if let Some(ns) = &c.namespace {
-        cbfd_core::ros2_settings::check_namespace(ns)
+        settings
+            .set_namespace(ns)
             .map_err(|m| anyhow::anyhow!("argument `--namespace`: {m}"))?;
-        settings.namespace = ns.clone();
     }
     let domain = cbfd_ros2::dds::domain_id(c.domain)?;
     Ok((sc, settings, domain))
@@ -106,20 +106,15 @@ fn ros2(command: Ros2Command) -> anyhow::Result<()> {
         }
         Ros2Command::Bench(a) => {
             let (sc, settings, domain) = ros2_common(&a.common)?;
+            let child = cbfd_ros2::controller::ControllerChild {
+                config: a.common.config.clone(),
+                domain,
+                namespace: settings.namespace.clone(),
+                policy: a.policy,
+                weights: a.weights.clone(),
+            };
             let mut controller = std::process::Command::new(std::env::current_exe()?);
-            controller
-                .args(["ros2", "controller", "--config"])
-                .arg(&a.common.config)
-                .args([
-                    "--domain",
-                    &domain.to_string(),
-                    "--namespace",
-                    &settings.namespace,
-                ])
-                .args(["--policy", &a.policy.to_string()]);
-            if let Some(w) = &a.weights {
-                controller.arg("--weights").arg(w);
-            }
+            controller.args(child.args());
             let report = cbfd_ros2::bench::run(cbfd_ros2::bench::BenchOptions {
                 model: sc.model.clone(),
                 settings,
@@ -132,15 +127,7 @@ fn ros2(command: Ros2Command) -> anyhow::Result<()> {
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
-                println!(
-                    "DDS round trip ({} samples): p50 {:.1} us, p99 {:.1} us, max {:.1} us; {:.0} round trips/s closed loop; {} lost",
-                    report.samples,
-                    report.p50_ns as f64 / 1e3,
-                    report.p99_ns as f64 / 1e3,
-                    report.max_ns as f64 / 1e3,
-                    report.rate_hz,
-                    report.lost
-                );
+                println!("{report}");
             }
             Ok(())
         }

@@ -157,12 +157,12 @@ fn eval_u_qp(config_file: &str, x: &[f64]) -> Vec<f64> {
 #[test]
 fn a_ros2_client_peer_gets_the_controls_of_cbfd_eval() {
     let d = domain(0);
-    for (file, twist) in [("water_vehicle.toml", true), ("unicycle_accel.toml", true)] {
+    for file in ["water_vehicle.toml", "unicycle_accel.toml"] {
         let sc = cbfd_core::Scenario::from_file(&root().join("config").join(file)).unwrap();
         let ctl = controller(d, file, "qp");
         let peer = Peer::new(d);
         for x in sc.model.sample_initial_states(12, 7) {
-            let a = peer.ask(&x, twist);
+            let a = peer.ask(&x, true);
             let diag = a.diagnostic.expect("a diagnostic");
             assert_eq!(diag.level, DiagnosticStatus::OK, "{diag:?}");
             assert_eq!(diag.value("qp_status"), Some("solved"));

@@ -81,6 +81,14 @@ impl Default for Ros2Settings {
 }
 
 impl Ros2Settings {
+    /// Sets the namespace after [`check_namespace`], without a trailing `/` (but `/`).
+    pub fn set_namespace(&mut self, ns: &str) -> std::result::Result<(), String> {
+        check_namespace(ns)?;
+        let trimmed = ns.trim_end_matches('/');
+        self.namespace = if trimmed.is_empty() { "/" } else { trimmed }.to_string();
+        Ok(())
+    }
+
     /// Checks `spec`; `states` and `inputs` are the names a Twist field may use,
     /// `params` the named constants. Errors name the key.
     pub(crate) fn from_spec(
@@ -91,11 +99,8 @@ impl Ros2Settings {
     ) -> Result<Ros2Settings> {
         let mut s = Ros2Settings::default();
         if let Some(ns) = &spec.namespace {
-            check_namespace(ns).map_err(|m| Error::invalid("ros2.namespace", m))?;
-            s.namespace = ns.trim_end_matches('/').to_string();
-            if s.namespace.is_empty() {
-                s.namespace = "/".into();
-            }
+            s.set_namespace(ns)
+                .map_err(|m| Error::invalid("ros2.namespace", m))?;
         }
         if let Some(r) = spec.reliability {
             s.reliability = r;

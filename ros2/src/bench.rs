@@ -53,6 +53,21 @@ pub fn run(mut opts: BenchOptions) -> anyhow::Result<BenchReport> {
     report
 }
 
+impl std::fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "DDS round trip ({} samples): p50 {:.1} us, p99 {:.1} us, max {:.1} us; {:.0} round trips/s closed loop; {} lost",
+            self.samples,
+            self.p50_ns as f64 / 1e3,
+            self.p99_ns as f64 / 1e3,
+            self.max_ns as f64 / 1e3,
+            self.rate_hz,
+            self.lost
+        )
+    }
+}
+
 fn measure(opts: &BenchOptions) -> anyhow::Result<BenchReport> {
     let s = &opts.settings;
     let mut node = RosNode::new(opts.domain, &s.namespace, "cbfd_bench")?;

@@ -30,6 +30,32 @@ pub struct ControllerOptions {
     pub state_limit: f64,
 }
 
+/// A controller node to start as a child process (`cbfd ros2 bench`): its command
+/// line is rendered here only, and the CLI's tests parse it back.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ControllerChild {
+    pub config: PathBuf,
+    pub domain: u16,
+    pub namespace: String,
+    pub policy: PolicyKind,
+    pub weights: Option<PathBuf>,
+}
+
+impl ControllerChild {
+    /// The arguments after the executable's name.
+    pub fn args(&self) -> Vec<std::ffi::OsString> {
+        let mut a: Vec<std::ffi::OsString> = vec!["ros2".into(), "controller".into()];
+        a.extend(["--config".into(), self.config.clone().into_os_string()]);
+        a.extend(["--domain".into(), self.domain.to_string().into()]);
+        a.extend(["--namespace".into(), self.namespace.clone().into()]);
+        a.extend(["--policy".into(), self.policy.to_string().into()]);
+        if let Some(w) = &self.weights {
+            a.extend(["--weights".into(), w.clone().into_os_string()]);
+        }
+        a
+    }
+}
+
 /// The node's name in the ROS graph.
 pub const NODE_NAME: &str = "cbfd_controller";
 
