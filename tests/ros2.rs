@@ -6,7 +6,7 @@ mod common;
 
 use cbfd_core::ros2_settings::Ros2Settings;
 use cbfd_ros2::dds::{self, RosNode};
-use cbfd_ros2::msgs::{DiagnosticArray, DiagnosticStatus, Float64MultiArray, Twist};
+use cbfd_ros2::msgs::{DiagnosticArray, DiagnosticStatus, Float64MultiArray, Twist, TwistStamped};
 use common::{config, root, Proc};
 use serde_json::Value;
 use std::process::{Command, Stdio};
@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 /// A DDS domain no other test of this run uses (the pid spreads concurrent runs).
 fn domain(k: u16) -> u16 {
-    100 + (std::process::id() % 25) as u16 * 5 + k
+    100 + (std::process::id() % 20) as u16 * 6 + k
 }
 
 fn cbfd(args: &[&str]) -> Command {
@@ -24,12 +24,16 @@ fn cbfd(args: &[&str]) -> Command {
 }
 
 fn controller(domain: u16, config_file: &str, policy: &str) -> Proc {
+    controller_at(domain, &config(config_file), policy)
+}
+
+fn controller_at(domain: u16, config_path: &str, policy: &str) -> Proc {
     let d = domain.to_string();
     let mut p = Proc::spawn(cbfd(&[
         "ros2",
         "controller",
         "--config",
-        &config(config_file),
+        config_path,
         "--domain",
         &d,
         "--policy",
@@ -190,6 +194,49 @@ fn a_ros2_client_peer_gets_the_controls_of_cbfd_eval() {
         }
         stop(ctl);
     }
+}
+
+#[test]
+fn a_stamped_twist_carries_the_state_s_stamp_in_its_header() {
+    let d = domain(5);
+    let dir = std::env::temp_dir().join(format!("cbfd-ros2-stamped-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("water_vehicle_stamped.toml");
+    let text = std::fs::read_to_string(config("water_vehicle.toml")).unwrap();
+    assert!(text.contains("\ndepth = 1\n"));
+    std::fs::write(
+        &file,
+        text.replace("\ndepth = 1\n", "\ndepth = 1\nstamped_twist = true\n"),
+    )
+    .unwrap();
+    let ctl = controller_at(d, file.to_str().unwrap(), "qp");
+    let s = Ros2Settings::default();
+    let mut node = RosNode::new(d, &s.namespace, "stamped_peer").unwrap();
+    let state = node
+        .writer::<Float64MultiArray>("state", dds::stream_qos(&s))
+        .unwrap();
+    let twist = node
+        .subscribe::<TwistStamped>("cmd_vel", dds::stream_qos(&s))
+        .unwrap();
+    let x = [8.5, 8.0, 0.3];
+    let u = eval_u_qp("water_vehicle.toml", &x);
+    let end = Instant::now() + Duration::from_secs(20);
+    let mut got = None;
+    while got.is_none() && Instant::now() < end {
+        let stamp = state
+            .write_now(Float64MultiArray::vector("x".into(), x.to_vec()))
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        while let Ok(Some((t, _))) = twist.take() {
+            if t.header.stamp == stamp.time() {
+                got = Some(t);
+            }
+        }
+    }
+    stop(ctl);
+    let t = got.expect("a TwistStamped with the state's stamp");
+    assert_eq!((t.twist.linear.x, t.twist.angular.z), (1.0, u[0]));
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

@@ -15,6 +15,7 @@ pub(crate) struct Ros2Spec {
     namespace: Option<String>,
     reliability: Option<Reliability>,
     depth: Option<usize>,
+    stamped_twist: Option<bool>,
     twist: Option<BTreeMap<String, String>>,
 }
 
@@ -67,6 +68,9 @@ pub struct Ros2Settings {
     pub depth: usize,
     /// Also publish the control as a Twist on `<namespace>/cmd_vel`.
     pub twist: Option<TwistMap>,
+    /// `cmd_vel` as `geometry_msgs/msg/TwistStamped` (what Jazzy's diff_drive_controller
+    /// reads), its header stamped with the state's stamp; else a plain `Twist`.
+    pub stamped_twist: bool,
 }
 
 impl Default for Ros2Settings {
@@ -76,6 +80,7 @@ impl Default for Ros2Settings {
             reliability: Reliability::BestEffort,
             depth: 1,
             twist: None,
+            stamped_twist: false,
         }
     }
 }
@@ -110,6 +115,15 @@ impl Ros2Settings {
                 return Err(Error::invalid("ros2.depth", "must be 1 to 1000"));
             }
             s.depth = d;
+        }
+        if let Some(stamped) = spec.stamped_twist {
+            if spec.twist.is_none() {
+                return Err(Error::invalid(
+                    "ros2.stamped_twist",
+                    "needs a [ros2.twist] mapping",
+                ));
+            }
+            s.stamped_twist = stamped;
         }
         if let Some(map) = &spec.twist {
             let variables: Vec<String> = states.iter().chain(inputs).cloned().collect();
@@ -216,6 +230,7 @@ mod scenario_tests {
         for (table, key) in [
             ("[ros2]\nnamespace = \"cbfd\"\n", "ros2.namespace"),
             ("[ros2]\ndepth = 0\n", "ros2.depth"),
+            ("[ros2]\nstamped_twist = true\n", "ros2.stamped_twist"),
             ("[ros2]\nreliability = \"sometimes\"\n", "ros2.reliability"),
             ("[ros2]\nqos = 1\n", "qos"),
             ("[ros2.twist]\nlinear_w = \"u\"\n", "ros2.twist.linear_w"),

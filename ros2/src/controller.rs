@@ -75,9 +75,14 @@ pub fn run(opts: ControllerOptions) -> anyhow::Result<()> {
     let mut states = node.subscribe::<Float64MultiArray>("state", dds::stream_qos(s))?;
     let ports = Ports {
         control: node.writer("control", dds::stream_qos(s))?,
-        twist: match s.twist {
-            Some(_) => Some(node.writer("cmd_vel", dds::stream_qos(s))?),
-            None => None,
+        twist: match (&s.twist, s.stamped_twist) {
+            (None, _) => None,
+            (Some(_), false) => Some(TwistWriter::Plain(
+                node.writer("cmd_vel", dds::stream_qos(s))?,
+            )),
+            (Some(_), true) => Some(TwistWriter::Stamped(
+                node.writer("cmd_vel", dds::stream_qos(s))?,
+            )),
         },
         diagnostics: node.writer("diagnostics", dds::diagnostics_qos())?,
     };
@@ -127,8 +132,29 @@ pub fn run(opts: ControllerOptions) -> anyhow::Result<()> {
 
 struct Ports {
     control: Writer<Float64MultiArray>,
-    twist: Option<Writer<Twist>>,
+    twist: Option<TwistWriter>,
     diagnostics: Writer<DiagnosticArray>,
+}
+
+/// `cmd_vel`, as `[ros2] stamped_twist` says.
+enum TwistWriter {
+    Plain(Writer<Twist>),
+    Stamped(Writer<TwistStamped>),
+}
+
+impl TwistWriter {
+    fn write(&self, twist: Twist, stamp: Stamp) -> anyhow::Result<()> {
+        match self {
+            TwistWriter::Plain(w) => w.write_stamped(twist, stamp),
+            TwistWriter::Stamped(w) => {
+                let header = Header {
+                    stamp: stamp.time(),
+                    frame_id: String::new(),
+                };
+                w.write_stamped(TwistStamped { header, twist }, stamp)
+            }
+        }
+    }
 }
 
 /// The control of one state, or the reason there is none, each with its diagnostic.
@@ -170,7 +196,7 @@ fn answer(
         .map(|b| b.h(x))
         .fold(f64::INFINITY, f64::min);
     if let (Some(w), Some(map)) = (&ports.twist, &opts.settings.twist) {
-        w.write_stamped(Twist::from_fields(map.eval(x, &u)), stamp)?;
+        w.write(Twist::from_fields(map.eval(x, &u)), stamp)?;
     }
     ports
         .control

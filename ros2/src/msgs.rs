@@ -106,6 +106,14 @@ impl Twist {
     }
 }
 
+/// `geometry_msgs/msg/TwistStamped`: the Twist with the state's stamp.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TwistStamped {
+    pub header: Header,
+    pub twist: Twist,
+}
+ros_message!(TwistStamped, "geometry_msgs", "TwistStamped");
+
 /// `builtin_interfaces/msg/Time`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Time {
