@@ -173,7 +173,7 @@ fn certified_shield(c: &mut Criterion) {
     for (name, with) in [("shielded", false), ("shielded_certified", true)] {
         let mut p = ShieldedPolicy::new(mlp.clone(), sc.clone());
         if with {
-            p = p.with_certificate(cert.clone());
+            p = p.with_certificate(cert.clone()).expect("the held step");
         }
         let mut i = 0;
         group.bench_function(name, |b| {

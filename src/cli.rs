@@ -607,10 +607,15 @@ pub struct CertifyArgs {
     pub config: PathBuf,
     #[arg(long)]
     pub weights: PathBuf,
-    /// The region, LOWER..UPPER with comma-separated bounds (default: the scenario's
-    /// [certify] box, else X0 widened to the obstacle field and the goal).
+    /// The workspace, LOWER..UPPER with comma-separated bounds (default: the
+    /// scenario's [certify] box, else X0 widened to the obstacle field and the goal):
+    /// the rows are proven in its barriers' layers, and nothing is claimed outside it.
     #[arg(long, value_parser = parse_region, allow_hyphen_values = true)]
     pub region: Option<Region>,
+    /// Ask every barrier's row in every box of the union set K, not only in the
+    /// barriers' layers (no box is cleared).
+    #[arg(long)]
+    pub everywhere: bool,
     /// Boxes to evaluate at most.
     #[arg(long, default_value_t = 20_000)]
     pub max_boxes: usize,

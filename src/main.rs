@@ -288,6 +288,7 @@ fn certify(a: CertifyArgs) -> anyhow::Result<()> {
         samples_per_box: a.samples_per_box,
         seed: a.seed,
         hold: a.hold,
+        everywhere: a.everywhere,
         parts: a.parts.unwrap_or(a.shard.map_or(1, |s| s.count)),
         ..Default::default()
     };

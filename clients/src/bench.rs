@@ -72,7 +72,7 @@ pub fn bench_states(scenario: &Scenario, count: usize, seed: u64) -> anyhow::Res
             .remove(0);
         let d = Disturbance::new(
             &DisturbanceSpec::Random,
-            &sc.system.w_box,
+            &sc.system,
             episode_seed(seed, i),
         )?;
         let mut k = 0;

@@ -136,6 +136,15 @@ pub fn write(
     Ok(v)
 }
 
+/// What disturbance the guarantee covers, in one line.
+pub fn disturbance_line(r: &CertifyReport) -> &'static str {
+    if r.rate_bounded {
+        "disturbance: any w(t) in W with |w_k'| <= L_k (disturbance.rate_bound)"
+    } else {
+        "disturbance: the guarantee covers only a constant w (the file declares no disturbance.rate_bound)"
+    }
+}
+
 /// The `cbfd eval` command that shows the rows at a witness state.
 pub fn eval_command(config: &Path, state: &[f64]) -> String {
     let x: Vec<String> = state.iter().map(|v| format!("{v:?}")).collect();
@@ -149,9 +158,9 @@ pub fn eval_command(config: &Path, state: &[f64]) -> String {
 /// The report for people.
 pub fn summary(config: &Path, r: &CertifyReport) -> String {
     let mut s = format!(
-        "| verified | proven infeasible | falsified | undecided | worst certified bound | largest held-step margin | boxes | outside K | time [s] | boxes/s |\n\
-         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n\
-         | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {} | {} | {} | {} | {:.1} | {:.0} |\n",
+        "| verified | proven infeasible | falsified | undecided | worst certified bound | largest held-step margin | boxes | outside K | cleared | time [s] | boxes/s |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n\
+         | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {} | {} | {} | {} | {} | {:.1} | {:.0} |\n",
         100.0 * r.verified,
         100.0 * r.proven_infeasible,
         100.0 * r.falsified,
@@ -161,14 +170,31 @@ pub fn summary(config: &Path, r: &CertifyReport) -> String {
         r.largest_margin.map_or("-".to_string(), |b| format!("{b:.4}")),
         r.boxes,
         r.dropped_outside_union_set,
+        r.cleared,
         r.seconds,
         r.boxes_per_second,
     );
     s += &format!(
-        "\n(shares of the volume of K = {{h >= 0, max_W psi_1 >= 0}} in the region {:?} .. {:?}; \
+        "\n(shares of the volume of the layers, the states of K = {{h >= 0, max_W psi_1 >= 0}} \
+         where some barrier's psi_1 can reach 0 within one hold, in the workspace {:?} .. {:?}; \
          the control held for {} s)\n",
         r.region_lower, r.region_upper, r.hold
     );
+    s += &format!("\n{}\n", disturbance_line(r));
+    s += "\n| barrier | epsilon | layer's share | verified | proven infeasible | falsified | undecided |\n\
+          | --- | --- | --- | --- | --- | --- | --- |\n";
+    for b in &r.barriers {
+        s += &format!(
+            "| {} | {} | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {:.3}% |\n",
+            b.barrier,
+            b.epsilon.map_or("-".to_string(), |e| format!("{e:.4}")),
+            100.0 * b.volume,
+            100.0 * b.verified,
+            100.0 * b.proven_infeasible,
+            100.0 * b.falsified,
+            100.0 * b.undecided
+        );
+    }
     if let Some(gap) = r.falsified_gap {
         s += &format!(
             "\nfalsified apart from the proven-infeasible boxes: {:.4}% (in boxes that \

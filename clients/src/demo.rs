@@ -53,7 +53,7 @@ fn tracks(
     let mut p = build_policy(policy, sc.clone(), mlp.cloned(), None, 1.0, 0.0)?;
     let mut out = Vec::new();
     for (i, x0) in x0s.iter().enumerate() {
-        let d = Disturbance::new(spec, &sc.system.w_box, episode_seed(99, i))?;
+        let d = Disturbance::new(spec, &sc.system, episode_seed(99, i))?;
         let mut pts = Vec::new();
         let e = run_episode(sc, scenario.run.horizon, &mut p, d, x0, |r| {
             if r.step % 5 == 0 {

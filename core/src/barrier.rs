@@ -390,6 +390,19 @@ impl RobustRow {
         self.psi_1_margin(w_box, f64::max)
     }
 
+    /// `min_{w in W} psi_1(x, w)` (relative degree 2; `h` for relative degree 1): the
+    /// value whose sign the barrier's row keeps, and whose size says whether the
+    /// state lies in the barrier's layer (docs/certify.md).
+    pub fn min_psi_1(&self, w_box: &BoxSet) -> f64 {
+        if self.relative_degree != 2 {
+            return self.h;
+        }
+        let w_term: f64 = (0..self.l)
+            .map(|k| (self.lm_h[k] * w_box.lower[k]).min(self.lm_h[k] * w_box.upper[k]))
+            .sum();
+        self.lf_h + w_term + self.gains[0] * self.h
+    }
+
     /// `min(h, psi_1)` at the vertex of `W` that `pick` (`min` or `max`) chooses per
     /// channel: `psi_1` is affine in `w`, so its extremes over the box are there.
     fn psi_1_margin(&self, w_box: &BoxSet, pick: fn(f64, f64) -> f64) -> f64 {
@@ -694,10 +707,12 @@ impl RowsTape {
                         h: p.h,
                         lf_h: p.lf_h,
                         lm_h: p.lm_h,
+                        lg_h: p.lg_h,
                         a: p.a,
                         psi_x: p.psi_x,
                         p_lin: p.p_lin,
                         p_quad: p.p_quad,
+                        coupling: p.coupling,
                         rate_bound: self.rate_bound,
                     };
                     visit(i, &e);
@@ -841,14 +856,76 @@ pub struct RowEnclosure {
     pub h: Interval,
     pub lf_h: Interval,
     pub lm_h: [Interval; MAX_DISTURBANCES],
+    /// `Lg h`: identically zero over the box for a barrier of relative degree 2.
+    pub lg_h: [Interval; MAX_INPUTS],
     pub a: [Interval; MAX_INPUTS],
     pub psi_x: Interval,
     pub p_lin: [Interval; MAX_DISTURBANCES],
     pub p_quad: [[Interval; MAX_DISTURBANCES]; MAX_DISTURBANCES],
+    /// `L_{g_j} L_{M_k} h`, `j`-major: identically zero for the row to be the row.
+    pub coupling: [Interval; MAX_INPUTS * MAX_DISTURBANCES],
     pub rate_bound: [f64; MAX_DISTURBANCES],
 }
 
 impl RowEnclosure {
+    /// Whether some piece may be NaN somewhere in the box: then nothing about the box
+    /// is proven (not verified, not dropped, not cleared, not proven infeasible).
+    pub fn may_be_nan(&self) -> bool {
+        let (m, l) = (self.m, self.l);
+        self.h.is_nan()
+            || self.lf_h.is_nan()
+            || self.psi_x.is_nan()
+            || self.lm_h[..l].iter().any(Interval::is_nan)
+            || self.lg_h[..m].iter().any(Interval::is_nan)
+            || self.a[..m].iter().any(Interval::is_nan)
+            || self.p_lin[..l].iter().any(Interval::is_nan)
+            || self.p_quad[..l].iter().any(|r| r[..l].iter().any(Interval::is_nan))
+            || self.coupling[..m * l].iter().any(Interval::is_nan)
+    }
+
+    /// The structural hypotheses of the row, proven over the box: for relative degree
+    /// 2, `Lg h` and `L_g L_M h` are exactly `{0}` (the input does not reach `psi_1`,
+    /// and `u` and `w` do not multiply in `psi_2`). A point sample of them proves
+    /// nothing about the box; their enclosures do.
+    pub fn structure_holds(&self) -> bool {
+        let zero = |v: &Interval| v.lo == 0.0 && v.hi == 0.0;
+        self.relative_degree != 2
+            || (self.lg_h[..self.m].iter().all(zero)
+                && self.coupling[..self.m * self.l].iter().all(zero))
+    }
+
+    /// `psi_1(x, w)` over the box and every `w` in `W` (relative degree 2; `h` for
+    /// relative degree 1, whose `psi_0 = h` is free of `w`).
+    pub fn psi_1(&self, w_box: &BoxSet) -> Interval {
+        if self.relative_degree != 2 {
+            return self.h;
+        }
+        let mut v = self.lf_h.add(self.h.mul(Interval::point(self.gains[0])));
+        for k in 0..self.l {
+            v = v.add(self.lm_h[k].mul(Interval::new(w_box.lower[k], w_box.upper[k])));
+        }
+        v
+    }
+
+    /// A lower bound over the box of `d psi_1 / dt` along `x' = f + g u + M w` with
+    /// `u` in the boxes `u`, `w` in `W` and `|w_k'| <= L_k`: `psi_2 - alpha_2(psi_1)`,
+    /// with `psi_2 = a . u + Psi + P(x, w) + L_M h . w'` (relative degree 2; for
+    /// relative degree 1 the row itself is `dh/dt + k1 h`, so `dh/dt = row - k1 h`).
+    pub fn psi_1_rate_lower(&self, u: &[Interval], w_box: &BoxSet) -> f64 {
+        let w: Vec<Interval> = (0..self.l)
+            .map(|k| Interval::new(w_box.lower[k], w_box.upper[k]))
+            .collect();
+        let mut v = self.psi_x.add(self.disturbance_at(&w));
+        for j in 0..self.m {
+            v = v.add(self.a[j].mul(u[j]));
+        }
+        let last_gain = if self.relative_degree == 2 {
+            self.gains[1]
+        } else {
+            self.gains[0]
+        };
+        v.sub(Interval::point(last_gain).mul(self.psi_1(w_box))).lo
+    }
     /// A lower bound, over the box, of `min_{w in W} P(x, w) - sum_k L_k |L_{M_k} h|`:
     /// `P` by interval arithmetic over `W` (sound, not tight).
     pub fn worst_disturbance_lower(&self, w_box: &BoxSet) -> f64 {
@@ -874,6 +951,9 @@ impl RowEnclosure {
     /// ([`RobustRow::union_set_margin`]): below zero, the whole box lies outside every
     /// `C_1 n C_2(w)`, and no trajectory the theorem speaks of passes through it.
     pub fn union_set_margin_upper(&self, w_box: &BoxSet) -> f64 {
+        if self.h.is_nan() {
+            return f64::NAN;
+        }
         let mut upper = self.h.hi;
         if self.relative_degree == 2 {
             // psi_1 over the box and every w in W, whose upper end bounds max_W psi_1.
@@ -881,6 +961,9 @@ impl RowEnclosure {
             for k in 0..self.l {
                 let w = Interval::new(w_box.lower[k], w_box.upper[k]);
                 v = v.add(self.lm_h[k].mul(w));
+            }
+            if v.is_nan() {
+                return f64::NAN;
             }
             upper = upper.min(v.hi);
         }

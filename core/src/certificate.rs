@@ -25,10 +25,13 @@ pub struct Certificate {
     bits: Vec<u64>,
     model_hash: u64,
     network_digest: u64,
+    /// Seconds the control is held, whose sampled-data margin the proven boxes include
+    /// (0: the continuous-time rows alone).
+    hold: f64,
 }
 
-/// The format tag in a certificate file's safetensors metadata.
-const CERTIFICATE_FORMAT: &str = "cbfd-certificate-v1";
+/// The format tag in a certificate file's safetensors metadata (v2 binds the hold).
+const CERTIFICATE_FORMAT: &str = "cbfd-certificate-v2";
 /// Most cells a certificate file may hold (`2^32`: 512 MiB of bits).
 const MAX_CERTIFICATE_BITS: u32 = 32;
 
@@ -39,10 +42,12 @@ impl Certificate {
         let width: Vec<f64> = (0..n)
             .map(|i| (report.region_upper[i] - report.region_lower[i]).max(1e-12))
             .collect();
+        // A cleared box asks no row: the network's control is as safe there as the
+        // expert's, so the shield may pass it through.
         let verified: Vec<&Leaf> = report
             .leaves
             .iter()
-            .filter(|l| l.verdict == Verdict::Verified)
+            .filter(|l| matches!(l.verdict, Verdict::Verified | Verdict::Cleared))
             .collect();
         // Cells per axis: a power of two at least as fine as every verified box.
         let mut level = vec![0u32; n];
@@ -66,6 +71,7 @@ impl Certificate {
             bits: vec![0; total.div_ceil(64)],
             model_hash: model.hash,
             network_digest: mlp.digest(),
+            hold: report.hold,
         };
         for l in verified {
             // The cells every state of which, as [`Certificate::verified`] maps states
@@ -119,6 +125,28 @@ impl Certificate {
             .zip(&self.cells)
             .rev()
             .fold(0, |acc, (i, n)| acc * n + i)
+    }
+
+    /// The hold the certificate was proven for, in seconds.
+    pub fn hold(&self) -> f64 {
+        self.hold
+    }
+
+    /// Refuses a certificate proven for a hold shorter than `period`, the seconds
+    /// between the samples the controller answers: its margin would not cover the
+    /// states the system passes through while a control is held.
+    pub fn check_period(&self, period: f64) -> Result<()> {
+        if self.hold < period {
+            return Err(Error::argument(
+                "certificate",
+                format!(
+                    "proven for a hold of {} s, shorter than the controller's period of {period} s \
+                     (certify again with `--hold {period}` or longer)",
+                    self.hold
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// Refuses a certificate of another model or another network.
@@ -188,6 +216,7 @@ impl Certificate {
                 "network_digest".to_string(),
                 format!("{:016x}", self.network_digest),
             ),
+            ("hold".to_string(), format!("{:016x}", self.hold.to_bits())),
         ]);
         safetensors::serialize(views, Some(meta))
             .map_err(|e| Error::argument("certificate", e.to_string()))
@@ -264,6 +293,13 @@ impl Certificate {
             bits,
             model_hash: hex("scenario_hash")?,
             network_digest: hex("network_digest")?,
+            hold: {
+                let hold = f64::from_bits(hex("hold")?);
+                if !(hold.is_finite() && hold >= 0.0) {
+                    return Err(bad(format!("hold {hold} s is not finite and >= 0")));
+                }
+                hold
+            },
         })
     }
 

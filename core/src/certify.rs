@@ -49,6 +49,9 @@ pub enum Verdict {
     #[serde(rename = "proven_infeasible")]
     ProvenInfeasible,
     Undecided,
+    /// No barrier asks its row anywhere in the box: from every state of it, each
+    /// `psi_1` stays `>= 0` over one hold under any control in `U` (outside every layer).
+    Cleared,
 }
 
 /// A decided or undecided box.
@@ -69,6 +72,34 @@ pub struct Leaf {
     /// (looked for in infeasible and falsified boxes).
     #[serde(default)]
     pub no_control_seen: bool,
+    /// Per barrier: the estimated share of the box in `K` and in the barrier's layer.
+    #[serde(default)]
+    pub layer_shares: Vec<f64>,
+    /// Per barrier: `None` when the box is clear of its layer, else the bound of what
+    /// `psi_1` can lose in one hold from the box (the barrier asks its row there).
+    #[serde(default)]
+    pub losses: Vec<Option<f64>>,
+    /// Per barrier: its row is proven over the box (or not asked).
+    #[serde(default)]
+    pub rows_verified: Vec<bool>,
+}
+
+/// One barrier's part of a report: the shares of its layer's volume.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BarrierShares {
+    pub barrier: String,
+    /// `epsilon_j`: the largest bound of what `psi_1` can lose in one hold among the
+    /// boxes where the barrier asked its row. Every box where the barrier's
+    /// `min_W psi_1` is provably at least its loss was cleared, so the layer lies
+    /// within `{min_W psi_1 < epsilon_j}` up to the boxes' width.
+    pub epsilon: Option<f64>,
+    /// The layer's share of the layers' volume (the layers overlap, so these add up
+    /// to at least 1).
+    pub volume: f64,
+    pub verified: f64,
+    pub proven_infeasible: f64,
+    pub falsified: f64,
+    pub undecided: f64,
 }
 
 /// A state where the network violates a robust row (in `infeasible_witnesses`: a state
@@ -132,8 +163,15 @@ pub struct CertifyReport {
     pub worst_certified_bound: Option<f64>,
     /// The largest held-step margin among verified boxes.
     pub largest_margin: Option<f64>,
+    /// Per barrier: its layer's shares and `epsilon_j`.
+    pub barriers: Vec<BarrierShares>,
+    /// Whether the disturbance class is rate-bounded (`disturbance.rate_bound`):
+    /// without it the guarantee covers only a constant `w`.
+    pub rate_bounded: bool,
     pub boxes: usize,
     pub dropped_outside_union_set: usize,
+    /// Boxes outside every layer (no row asked).
+    pub cleared: usize,
     pub seconds: f64,
     pub boxes_per_second: f64,
     pub witnesses: Vec<Witness>,
@@ -164,6 +202,9 @@ pub struct CertifySettings {
     /// Seconds the controller holds its control (`None`: the model's `dt`; `0`: the
     /// continuous-time rows, with no margin).
     pub hold: Option<f64>,
+    /// Ask every barrier's row in every box of `K`, not only in the barriers' layers
+    /// (no box is cleared): a proof of the rows over the whole region.
+    pub everywhere: bool,
 }
 
 impl Default for CertifySettings {
@@ -176,6 +217,7 @@ impl Default for CertifySettings {
             max_witnesses: 10,
             parts: 1,
             hold: None,
+            everywhere: false,
         }
     }
 }
@@ -254,6 +296,11 @@ pub struct CertifyPart {
     /// The largest local Lipschitz bound per state over the part's leaves.
     #[serde(default)]
     pub lipschitz: Option<Vec<f64>>,
+    /// The barriers' names, in the model's order.
+    #[serde(default)]
+    pub barriers: Vec<String>,
+    #[serde(default)]
+    pub rate_bounded: bool,
 }
 
 /// The parts `shard` holds, each with its index, run in parallel. Part `p` of `P`
@@ -334,6 +381,10 @@ pub fn certify_parts(
             )?;
             r.region_lower = region.lower[..n].to_vec();
             r.region_upper = region.upper[..n].to_vec();
+            r.barriers = model.barriers.iter().map(|b| b.name.clone()).collect();
+            r.rate_bounded = model.system.rate_bound[..model.system.l()]
+                .iter()
+                .any(|v| *v > 0.0);
             Ok((p, r))
         })
         .collect()
@@ -436,7 +487,46 @@ impl CertifyReport {
             .map(|(_, r)| r.lipschitz.clone())
             .reduce(largest_each)
             .flatten();
+        let names = order.first().map(|(_, r)| r.barriers.clone()).unwrap_or_default();
+        let barriers = names
+            .iter()
+            .enumerate()
+            .map(|(j, name)| {
+                let in_layer = |l: &Leaf| {
+                    (0..n)
+                        .map(|i| (l.upper[i] - l.lower[i]) / width[i])
+                        .product::<f64>()
+                        * l.layer_shares.get(j).copied().unwrap_or(0.0)
+                };
+                let layer: f64 = leaves.iter().map(in_layer).sum();
+                let part = |pick: &dyn Fn(&Leaf) -> bool| {
+                    if layer <= 0.0 {
+                        0.0
+                    } else {
+                        leaves.iter().filter(|l| pick(l)).map(in_layer).sum::<f64>() / layer + 0.0
+                    }
+                };
+                let row_ok = |l: &Leaf| l.rows_verified.get(j).copied().unwrap_or(false);
+                BarrierShares {
+                    barrier: name.clone(),
+                    epsilon: leaves
+                        .iter()
+                        .filter_map(|l| l.losses.get(j).copied().flatten())
+                        .reduce(f64::max),
+                    volume: if total > 0.0 { layer / total } else { 0.0 },
+                    verified: part(&|l| row_ok(l)),
+                    proven_infeasible: part(&|l| {
+                        !row_ok(l) && l.verdict == Verdict::ProvenInfeasible
+                    }),
+                    falsified: part(&|l| !row_ok(l) && l.verdict == Verdict::Falsified),
+                    undecided: part(&|l| !row_ok(l) && l.verdict == Verdict::Undecided),
+                }
+            })
+            .collect();
         CertifyReport {
+            barriers,
+            rate_bounded: order.first().is_some_and(|(_, r)| r.rate_bounded),
+            cleared: leaves.iter().filter(|l| l.verdict == Verdict::Cleared).count(),
             hold: order.first().map_or(0.0, |(_, r)| r.hold),
             verified: share(Verdict::Verified),
             falsified: share(Verdict::Falsified),
@@ -468,7 +558,8 @@ impl CertifyReport {
     }
 }
 
-/// One part's branch and bound over `[lo, hi]`.
+/// One part's branch and bound over `[lo, hi]`: each box is judged ([`judge_box`]),
+/// and an undecided one is split along its widest side while the budget lasts.
 #[allow(clippy::too_many_arguments)]
 fn branch_and_bound(
     model: &Model,
@@ -482,10 +573,20 @@ fn branch_and_bound(
     part: &PartSettings,
 ) -> Result<CertifyPart> {
     let n = model.system.n();
-    let m = model.system.m();
-    let features = mlp.features.bounds()?;
-    let w_box = &model.system.w_box;
-    let u_box = model.system.u_box.as_ref();
+    let judge = Judge {
+        model,
+        mlp,
+        tape,
+        held,
+        features: mlp.features.bounds()?,
+        u_box: model.system.u_box.as_ref().map(|b| {
+            (0..model.system.m())
+                .map(|j| Interval::new(b.lower[j], b.upper[j]))
+                .collect()
+        }),
+        samples: settings.samples_per_box,
+        everywhere: settings.everywhere,
+    };
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(part.seed);
     let start = Instant::now();
     // Breadth first: boxes are refined generation by generation, so a budget that runs
@@ -497,59 +598,289 @@ fn branch_and_bound(
     let mut witnesses: Vec<Witness> = Vec::new();
     let mut infeasible_witnesses: Vec<Witness> = Vec::new();
     let mut lipschitz: Option<Vec<f64>> = Some(vec![0.0; n]);
-    let mut enclosures: Vec<RowEnclosure> = Vec::with_capacity(model.barriers.len());
-    let mut margins = vec![0.0; model.barriers.len()];
     while let Some((lo, hi)) = queue.pop_front() {
         boxes += 1;
-        let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
-        enclosures.clear();
-        tape.enclose(&model.barriers, &x, |_, e| enclosures.push(e.clone()));
-        // Only a number below zero drops a box (the whole line proves nothing).
-        if enclosures
-            .iter()
-            .any(|e| e.union_set_margin_upper(w_box) < 0.0)
-        {
+        // A witness decides a small box; a large one is split further, so that the
+        // falsified volume is where the witnesses are, not the box they were found in.
+        let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
+        let budget_left = boxes + queue.len() + 2 <= part.max_boxes;
+        let deciding = small || !budget_left;
+        let Some(mut judged) = judge.judge_box(&lo, &hi, deciding, &mut rng) else {
             dropped += 1;
             continue;
+        };
+        let verdict = match judged.verdict {
+            Some(Verdict::Falsified) => {
+                witnesses.extend(judged.witness.take());
+                Verdict::Falsified
+            }
+            Some(v) => v,
+            None if budget_left => {
+                let i = widest_side(&lo, &hi, width);
+                let mid = 0.5 * (lo[i] + hi[i]);
+                let (mut hi_left, mut lo_right) = (hi.clone(), lo.clone());
+                hi_left[i] = mid;
+                lo_right[i] = mid;
+                queue.push_back((lo.clone(), hi_left));
+                queue.push_back((lo_right, hi.clone()));
+                continue;
+            }
+            None => {
+                infeasible_witnesses.extend(judged.infeasible.take());
+                Verdict::Undecided
+            }
+        };
+        if verdict != Verdict::Cleared {
+            let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
+            lipschitz = largest_each(lipschitz, mlp.gradient_bounds(&judge.features, &x));
+        }
+        leaves.push(Leaf {
+            lower: lo,
+            upper: hi,
+            verdict,
+            bound: judged.bound,
+            margin: judged.margin,
+            safe_share: judged.layer_share,
+            no_control_seen: judged.no_control_seen,
+            layer_shares: judged.layer_shares,
+            losses: judged.losses,
+            rows_verified: judged.rows_verified,
+        });
+    }
+    Ok(CertifyPart {
+        region_lower: Vec::new(),
+        region_upper: Vec::new(),
+        hold: held.map_or(0.0, |h| h.hold()),
+        boxes,
+        dropped_outside_union_set: dropped,
+        seconds: start.elapsed().as_secs_f64(),
+        leaves,
+        witnesses,
+        infeasible_witnesses,
+        lipschitz,
+        barriers: Vec::new(),
+        rate_bounded: false,
+    })
+}
+
+/// What judging one box needs, fixed for a part.
+struct Judge<'a> {
+    model: &'a Model,
+    mlp: &'a Mlp,
+    tape: &'a RowsTape,
+    held: Option<&'a HeldStep>,
+    features: crate::nn::FeatureBounds,
+    /// `U` as intervals (`None`: unbounded).
+    u_box: Option<Vec<Interval>>,
+    samples: usize,
+    everywhere: bool,
+}
+
+/// One box, judged: `verdict` `None` when it is to be split (or, with no budget,
+/// left undecided).
+struct Judged {
+    verdict: Option<Verdict>,
+    bound: f64,
+    margin: f64,
+    /// The share of the states drawn that lie in `K` and in some barrier's layer.
+    layer_share: f64,
+    layer_shares: Vec<f64>,
+    losses: Vec<Option<f64>>,
+    rows_verified: Vec<bool>,
+    no_control_seen: bool,
+    witness: Option<Witness>,
+    infeasible: Option<Witness>,
+}
+
+impl Judge<'_> {
+    /// `None`: the box lies outside the union set `K` (dropped). Otherwise which
+    /// barriers ask their row (the layers the box may meet), whether the network
+    /// meets those rows over the box with the held-step margin, whether no control
+    /// can, and a witness from the states drawn in it.
+    fn judge_box(
+        &self,
+        lo: &[f64],
+        hi: &[f64],
+        deciding: bool,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Option<Judged> {
+        let model = self.model;
+        let (n, m) = (model.system.n(), model.system.m());
+        let w_box = &model.system.w_box;
+        let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
+        let enclosures = self.enclose(&x);
+        let mut nan = enclosures.iter().any(RowEnclosure::may_be_nan);
+        // Only a number below zero drops a box (NaN proves nothing).
+        if !nan
+            && enclosures
+                .iter()
+                .any(|e| e.union_set_margin_upper(w_box) < 0.0)
+        {
+            return None;
         }
         let mut u = [Interval::point(0.0); MAX_INPUTS];
-        mlp.output_bounds(&features, &x, &mut u[..m]);
+        self.mlp.output_bounds(&self.features, &x, &mut u[..m]);
+        nan |= u[..m].iter().any(Interval::is_nan);
+        let losses = self.losses(&x, &enclosures, &u[..m], nan);
+        let asked: Vec<usize> = (0..enclosures.len())
+            .filter(|j| losses[*j].is_some())
+            .collect();
+        let barriers = enclosures.len();
+        if asked.is_empty() {
+            return Some(Judged {
+                verdict: Some(Verdict::Cleared),
+                bound: f64::INFINITY,
+                margin: 0.0,
+                layer_share: 0.0,
+                layer_shares: vec![0.0; barriers],
+                losses,
+                rows_verified: vec![true; barriers],
+                no_control_seen: false,
+                witness: None,
+                infeasible: None,
+            });
+        }
+        // The rows the layers ask, at the network's control.
         let rows: Vec<f64> = enclosures
             .iter()
             .map(|e| {
                 let b = e.row_lower(&u[..m], w_box);
-                if b.is_nan() {
+                if b.is_nan() || !e.structure_holds() {
                     f64::NEG_INFINITY
                 } else {
                     b
                 }
             })
             .collect();
-        let continuous = rows.iter().copied().fold(f64::INFINITY, f64::min);
+        let continuous = asked.iter().map(|j| rows[*j]).fold(f64::INFINITY, f64::min);
         // The held step's margin, only where the rows themselves hold.
-        margins.iter_mut().for_each(|v| *v = 0.0);
-        if let (Some(h), true) = (held, continuous >= 0.0) {
+        let mut margins = vec![0.0; barriers];
+        if let (Some(h), true) = (self.held, continuous >= 0.0) {
             h.margins(&x, &u[..m], &mut margins);
         }
-        let bound = rows
+        let mut rows_verified = vec![true; barriers];
+        let mut bound = f64::INFINITY;
+        for &j in &asked {
+            let b = Interval::point(rows[j]).sub(Interval::point(margins[j])).lo;
+            rows_verified[j] = !nan && b >= 0.0;
+            bound = bound.min(if nan { f64::NEG_INFINITY } else { b });
+        }
+        let margin = asked.iter().map(|j| margins[*j]).fold(0.0, f64::max);
+        let asked_rows: Vec<RowEnclosure> =
+            asked.iter().map(|j| enclosures[*j].clone()).collect();
+        let proven_infeasible = !nan
+            && bound < 0.0
+            && no_control_meets_the_rows(&asked_rows, model.system.u_box.as_ref(), w_box, m);
+        let drawn = self.draw(lo, hi, &losses, bound >= 0.0 || proven_infeasible, deciding, rng);
+        let verdict = if bound >= 0.0 {
+            Some(Verdict::Verified)
+        } else if proven_infeasible {
+            Some(Verdict::ProvenInfeasible)
+        } else if drawn.witness.is_some() && deciding {
+            Some(Verdict::Falsified)
+        } else {
+            None
+        };
+        Some(Judged {
+            verdict,
+            bound,
+            margin,
+            layer_share: drawn.layer_share,
+            layer_shares: drawn.layer_shares,
+            losses,
+            rows_verified,
+            no_control_seen: drawn.no_control_seen,
+            witness: drawn.witness,
+            infeasible: drawn.infeasible,
+        })
+    }
+
+    fn enclose(&self, x: &[Interval]) -> Vec<RowEnclosure> {
+        let mut out = Vec::with_capacity(self.model.barriers.len());
+        self.tape
+            .enclose(&self.model.barriers, x, |_, e| out.push(e.clone()));
+        out
+    }
+
+    /// Per barrier, `None` when the box is clear of its layer: from every state of
+    /// the box, `min_W psi_1` is at least what `psi_1` can lose in one hold under any
+    /// control in `U` (the network's bounds when `U` is unbounded), so `psi_1` stays
+    /// `>= 0` over the hold whatever its row does. Otherwise `Some(loss)`: that bound
+    /// of the loss (`0` for the continuous-time rows, infinite when the hold's
+    /// enclosure does not close), and the barrier asks its row in the box.
+    fn losses(
+        &self,
+        x: &[Interval],
+        enclosures: &[RowEnclosure],
+        network: &[Interval],
+        nan: bool,
+    ) -> Vec<Option<f64>> {
+        let w_box = &self.model.system.w_box;
+        if nan {
+            return vec![Some(f64::INFINITY); enclosures.len()];
+        }
+        let u = self.u_box.as_deref().unwrap_or(network);
+        // Over the states one hold can reach from the box.
+        let reach = match self.held {
+            None => None,
+            Some(h) => match h.enclosure(x, u) {
+                Some(e) => Some(self.enclose(&e)),
+                None => return vec![Some(f64::INFINITY); enclosures.len()],
+            },
+        };
+        enclosures
             .iter()
-            .zip(&margins)
-            .map(|(r, g)| (Interval::point(*r).sub(Interval::point(*g))).lo)
-            .fold(f64::INFINITY, f64::min);
-        let margin = margins.iter().copied().fold(0.0, f64::max);
-        let proven_infeasible =
-            bound < 0.0 && no_control_meets_the_rows(&enclosures, u_box, w_box, m);
-        // A witness decides a small box; a large one is split further, so that the
-        // falsified volume is where the witnesses are, not the box they were found in.
-        let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
-        let budget_left = boxes + queue.len() + 2 <= part.max_boxes;
-        let deciding = small || !budget_left;
-        // States drawn in the box: the share in K, and a witness if there is one.
-        let mut safe = 0usize;
+            .enumerate()
+            .map(|(j, e)| {
+                let least = e.psi_1(w_box).lo;
+                let loss = match (&reach, self.held) {
+                    (Some(r), Some(h)) => {
+                        if r[j].may_be_nan() {
+                            return Some(f64::INFINITY);
+                        }
+                        let rate = r[j].psi_1_rate_lower(u, w_box);
+                        Interval::point(h.hold())
+                            .mul(Interval::point((-rate).max(0.0)))
+                            .hi
+                    }
+                    _ => 0.0,
+                };
+                let clear = !self.everywhere
+                    && if loss == 0.0 {
+                        least > 0.0
+                    } else {
+                        least >= loss
+                    };
+                // A NaN loss or bound clears nothing.
+                (!clear).then_some(if loss.is_nan() { f64::INFINITY } else { loss })
+            })
+            .collect()
+    }
+
+    /// States drawn in the box (its centre first): the share in `K` and in some
+    /// asked barrier's layer (`min_W psi_1 <= loss` there), and, unless the box is
+    /// already decided, a witness: a state of a layer where the network's control
+    /// violates that barrier's row although some control in `U` meets every row.
+    fn draw(
+        &self,
+        lo: &[f64],
+        hi: &[f64],
+        losses: &[Option<f64>],
+        decided: bool,
+        deciding: bool,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Drawn {
+        let model = self.model;
+        let (n, m) = (model.system.n(), model.system.m());
+        let w_box = &model.system.w_box;
+        let u_box = model.system.u_box.as_ref();
+        let mut counts = vec![0usize; losses.len()];
+        let mut in_layers = 0usize;
         let mut no_control_seen = false;
         let mut witness = None;
         let mut infeasible = None;
-        for k in 0..settings.samples_per_box {
+        let mut minimum = vec![0.0; losses.len()];
+        for k in 0..self.samples {
             let s: Vec<f64> = (0..n)
                 .map(|i| {
                     if k == 0 {
@@ -566,20 +897,29 @@ fn branch_and_bound(
             if in_k.is_nan() || in_k < 0.0 {
                 continue;
             }
-            safe += 1;
-            if bound >= 0.0
-                || proven_infeasible
-                || (witness.is_some() && (no_control_seen || !deciding))
-            {
+            model.for_each_row(&s, |j, row| minimum[j] = row.min_psi_1(w_box));
+            let layer: Vec<bool> = losses
+                .iter()
+                .zip(&minimum)
+                .map(|(loss, v)| loss.is_some_and(|l| self.everywhere || !(*v > l)))
+                .collect();
+            if !layer.iter().any(|b| *b) {
+                continue;
+            }
+            in_layers += 1;
+            for (c, b) in counts.iter_mut().zip(&layer) {
+                *c += *b as usize;
+            }
+            if decided || (witness.is_some() && (no_control_seen || !deciding)) {
                 continue;
             }
             let mut control = vec![0.0; m];
-            mlp.forward(&s, &mut control);
+            self.mlp.forward(&s, &mut control);
             let rows = model.rows(&s, true);
             let violated = rows.rows().iter().enumerate().find_map(|(i, c)| {
                 let au: f64 = (0..m).map(|j| c.a[j] * control[j]).sum();
                 let value = au - c.b;
-                (value < -1e-9 * (1.0 + c.b.abs())).then_some((i, value))
+                (layer[i] && value < -1e-9 * (1.0 + c.b.abs())).then_some((i, value))
             });
             if let Some((i, row_value)) = violated {
                 let feasible = admits_control(&rows, u_box, m);
@@ -601,53 +941,24 @@ fn branch_and_bound(
                 }
             }
         }
-        let safe_share = safe as f64 / settings.samples_per_box.max(1) as f64;
-        let verdict = if bound >= 0.0 {
-            Verdict::Verified
-        } else if proven_infeasible {
-            Verdict::ProvenInfeasible
-        } else if let Some(w) = witness.take().filter(|_| deciding) {
-            witnesses.push(w);
-            Verdict::Falsified
-        } else if budget_left {
-            // Split along the widest side, relative to the region.
-            let i = widest_side(&lo, &hi, width);
-            let mid = 0.5 * (lo[i] + hi[i]);
-            let (mut hi_left, mut lo_right) = (hi.clone(), lo.clone());
-            hi_left[i] = mid;
-            lo_right[i] = mid;
-            queue.push_back((lo.clone(), hi_left));
-            queue.push_back((lo_right, hi.clone()));
-            continue;
-        } else {
-            if let Some(w) = infeasible.take() {
-                infeasible_witnesses.push(w);
-            }
-            Verdict::Undecided
-        };
-        lipschitz = largest_each(lipschitz, mlp.gradient_bounds(&features, &x));
-        leaves.push(Leaf {
-            lower: lo,
-            upper: hi,
-            verdict,
-            bound,
-            margin,
-            safe_share,
+        let total = self.samples.max(1) as f64;
+        Drawn {
+            layer_share: in_layers as f64 / total,
+            layer_shares: counts.iter().map(|c| *c as f64 / total).collect(),
             no_control_seen,
-        });
+            witness,
+            infeasible,
+        }
     }
-    Ok(CertifyPart {
-        region_lower: Vec::new(),
-        region_upper: Vec::new(),
-        hold: held.map_or(0.0, |h| h.hold()),
-        boxes,
-        dropped_outside_union_set: dropped,
-        seconds: start.elapsed().as_secs_f64(),
-        leaves,
-        witnesses,
-        infeasible_witnesses,
-        lipschitz,
-    })
+}
+
+/// What the states drawn in a box showed.
+struct Drawn {
+    layer_share: f64,
+    layer_shares: Vec<f64>,
+    no_control_seen: bool,
+    witness: Option<Witness>,
+    infeasible: Option<Witness>,
 }
 
 /// Whether an interval bound proves that no `u` in `U` meets every robust row at any

@@ -3,7 +3,7 @@
 
 use crate::error::{Error, Result};
 use crate::limits::MAX_DISTURBANCES;
-use crate::system::BoxSet;
+use crate::system::{BoxSet, System};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 use std::fmt;
@@ -16,10 +16,14 @@ pub enum DisturbanceSpec {
     None,
     /// `constant:<w>` or `constant:<w1>,<w2>,..`: the same value on every channel, or one each.
     Constant(Vec<f64>),
-    /// `random`: a smooth, bounded, Lipschitz signal (a sum of sinusoids), seeded.
+    /// `random`: a smooth, bounded, Lipschitz signal (a sum of sinusoids), seeded;
+    /// with `disturbance.rate_bound`, its frequencies are scaled so that
+    /// `|w_k'| <= L_k`.
     Random,
     /// `worst`: at each step the `w` in `W` that minimizes the smallest `psi_m` over
-    /// the barriers at the applied `u` ([`crate::model::Model::worst_disturbance`]).
+    /// the barriers at the applied `u` ([`crate::model::Model::worst_disturbance`]);
+    /// with `disturbance.rate_bound`, `w` turns toward it at the bound, `L_k` per
+    /// second, so the signal stays in the class the certificate covers.
     Worst,
     /// `knots:<period>:<w0>,<w1>,..[;<channel 2>..]`: piecewise linear through the
     /// values at `t = 0, period, 2 period, ..`, held after the last. The falsifier's
@@ -116,11 +120,26 @@ pub struct Disturbance {
     constant: [f64; MAX_DISTURBANCES],
     /// per channel: (amplitude, angular frequency, phase) of each sinusoid
     sines: [[(f64, f64, f64); SINES]; MAX_DISTURBANCES],
+    /// `L_k` of `|w_k'| <= L_k`; all zero: no bound declared.
+    rate_bound: [f64; MAX_DISTURBANCES],
+    /// `worst` under a rate bound: the last value and its time.
+    last: Option<(f64, [f64; MAX_DISTURBANCES])>,
 }
 
 impl Disturbance {
-    /// Checks the spec against `W` (a constant must lie in it) and seeds the random signal.
-    pub fn new(spec: &DisturbanceSpec, w_box: &BoxSet, seed: u64) -> Result<Self> {
+    /// Checks the spec against the system's `W` (a constant must lie in it), takes its
+    /// rate bound and seeds the random signal.
+    pub fn new(spec: &DisturbanceSpec, system: &System, seed: u64) -> Result<Self> {
+        Disturbance::with_bounds(spec, &system.w_box, &system.rate_bound, seed)
+    }
+
+    /// [`Disturbance::new`] from `W` and the rate bound `L` (all zero: none).
+    pub fn with_bounds(
+        spec: &DisturbanceSpec,
+        w_box: &BoxSet,
+        rate_bound: &[f64; MAX_DISTURBANCES],
+        seed: u64,
+    ) -> Result<Self> {
         let l = w_box.dim;
         let mut constant = [0.0; MAX_DISTURBANCES];
         if let DisturbanceSpec::Constant(v) = spec {
@@ -176,7 +195,7 @@ impl Disturbance {
         }
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         let mut sines = [[(0.0, 0.0, 0.0); SINES]; MAX_DISTURBANCES];
-        for ch in sines.iter_mut().take(l) {
+        for (k, ch) in sines.iter_mut().enumerate().take(l) {
             for s in ch.iter_mut() {
                 *s = (
                     rng.random_range(0.3..1.0),
@@ -184,18 +203,29 @@ impl Disturbance {
                     rng.random_range(0.0..std::f64::consts::TAU),
                 );
             }
+            // |w_k'| <= half the width * sum a w / sum a: slow the sines to the bound.
+            let total: f64 = ch.iter().map(|s| s.0).sum();
+            let slope = 0.5 * (w_box.upper[k] - w_box.lower[k]) * ch.iter().map(|s| s.0 * s.1).sum::<f64>()
+                / total;
+            if rate_bound[k] > 0.0 && slope > rate_bound[k] {
+                let scale = rate_bound[k] / slope;
+                ch.iter_mut().for_each(|s| s.1 *= scale);
+            }
         }
         Ok(Disturbance {
             spec: spec.clone(),
             w_box: w_box.clone(),
             constant,
             sines,
+            rate_bound: *rate_bound,
+            last: None,
         })
     }
 
-    /// `w(t)`. For `worst`, `worst_case` is called to get the state-dependent worst `w`.
+    /// `w(t)`, for `t` that does not decrease. For `worst`, `worst_case` is called
+    /// to get the state-dependent worst `w`.
     pub fn value(
-        &self,
+        &mut self,
         t: f64,
         worst_case: impl FnOnce() -> [f64; MAX_DISTURBANCES],
     ) -> [f64; MAX_DISTURBANCES] {
@@ -204,7 +234,19 @@ impl Disturbance {
         match self.spec {
             DisturbanceSpec::None => {}
             DisturbanceSpec::Constant(_) => w = self.constant,
-            DisturbanceSpec::Worst => w = worst_case(),
+            DisturbanceSpec::Worst => {
+                w = worst_case();
+                if let Some((t0, w0)) = self.last {
+                    let dt = (t - t0).max(0.0);
+                    for k in 0..l {
+                        let step = self.rate_bound[k] * dt;
+                        if self.rate_bound[k] > 0.0 {
+                            w[k] = w0[k] + (w[k] - w0[k]).clamp(-step, step);
+                        }
+                    }
+                }
+                self.last = Some((t, w));
+            }
             DisturbanceSpec::Knots { period, ref values } => {
                 let s = (t / period).max(0.0);
                 for (wk, ch) in w.iter_mut().zip(values) {
@@ -237,16 +279,54 @@ impl Disturbance {
 mod tests {
     use super::*;
 
+    const NO_RATE: [f64; MAX_DISTURBANCES] = [0.0; MAX_DISTURBANCES];
+
     fn w_box() -> BoxSet {
         BoxSet::new(&[-0.1], &[0.1])
+    }
+
+    // Under a rate bound `L`, `random` and `worst` change by at most `L dt` per step
+    // (the audit's counterexample jumps from +0.1 to -0.1 in one step), and without
+    // one `worst` jumps to the worst value at once.
+    #[test]
+    fn random_and_worst_honour_the_rate_bound() {
+        let dt = 0.01;
+        let mut rate = NO_RATE;
+        rate[0] = 0.5;
+        for seed in 0..50 {
+            let mut d = Disturbance::with_bounds(&DisturbanceSpec::Random, &w_box(), &rate, seed).unwrap();
+            let mut prev = d.value(0.0, || unreachable!())[0];
+            for k in 1..2000 {
+                let w = d.value(k as f64 * dt, || unreachable!())[0];
+                assert!((w - prev).abs() <= 0.5 * dt * (1.0 + 1e-9), "seed {seed} step {k}");
+                assert!(w_box().contains(&[w]));
+                prev = w;
+            }
+        }
+        let flip = |k: usize| if (k / 37) % 2 == 0 { 0.1 } else { -0.1 };
+        let mut worst = Disturbance::with_bounds(&DisturbanceSpec::Worst, &w_box(), &rate, 0).unwrap();
+        let mut prev = worst.value(0.0, || [flip(0); MAX_DISTURBANCES])[0];
+        assert_eq!(prev, 0.1);
+        let mut turned_at_the_bound = 0;
+        for k in 1..500 {
+            let w = worst.value(k as f64 * dt, || [flip(k); MAX_DISTURBANCES])[0];
+            let step = (w - prev).abs();
+            assert!(step <= 0.5 * dt * (1.0 + 1e-9) + 1e-15, "step {k}: {step}");
+            turned_at_the_bound += (step > 0.5 * dt * 0.999) as usize;
+            prev = w;
+        }
+        assert!(turned_at_the_bound > 100, "{turned_at_the_bound}");
+        let mut free = Disturbance::with_bounds(&DisturbanceSpec::Worst, &w_box(), &NO_RATE, 0).unwrap();
+        assert_eq!(free.value(0.0, || [0.1; MAX_DISTURBANCES])[0], 0.1);
+        assert_eq!(free.value(dt, || [-0.1; MAX_DISTURBANCES])[0], -0.1);
     }
 
     #[test]
     fn knots_interpolate_hold_and_replay_through_their_text() {
         let spec: DisturbanceSpec = "knots:0.5:0.1,-0.1,0.05".parse().unwrap();
         assert_eq!(spec.to_string().parse::<DisturbanceSpec>().unwrap(), spec);
-        let d = Disturbance::new(&spec, &w_box(), 0).unwrap();
-        let at = |t: f64| d.value(t, || unreachable!())[0];
+        let mut d = Disturbance::with_bounds(&spec, &w_box(), &NO_RATE, 0).unwrap();
+        let mut at = |t: f64| d.value(t, || unreachable!())[0];
         assert_eq!(at(0.0), 0.1);
         assert!((at(0.25) - 0.0).abs() < 1e-15);
         assert!((at(0.75) - -0.025).abs() < 1e-15);
@@ -267,12 +347,14 @@ mod tests {
             assert!(e.contains(why) && e.contains("disturbance"), "{text}: {e}");
         }
         let outside: DisturbanceSpec = "knots:0.5:0.1,0.2".parse().unwrap();
-        let e = Disturbance::new(&outside, &w_box(), 0)
+        let e = Disturbance::with_bounds(&outside, &w_box(), &NO_RATE, 0)
             .unwrap_err()
             .to_string();
         assert!(e.contains("outside W"), "{e}");
         let two: DisturbanceSpec = "knots:0.5:0.1;0.1".parse().unwrap();
-        let e = Disturbance::new(&two, &w_box(), 0).unwrap_err().to_string();
+        let e = Disturbance::with_bounds(&two, &w_box(), &NO_RATE, 0)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("2 channels"), "{e}");
     }
 }

@@ -358,7 +358,7 @@ pub fn evaluate_case(
     spec: &DisturbanceSpec,
 ) -> Result<Outcome> {
     let (n, m) = (sc.system.n(), sc.system.m());
-    let d = Disturbance::new(spec, &sc.system.w_box, 0)?;
+    let d = Disturbance::new(spec, &sc.system, 0)?;
     let (mut violations, mut worst) = (0usize, 0.0f64);
     let e = run_episode(sc, horizon, policy, d, x0, |r| {
         let v = sc.rows(&r.x[..n], true).violation(&r.u[..m]);

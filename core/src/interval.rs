@@ -10,11 +10,13 @@ use crate::expr::{Func1, Func2};
 use crate::symbolic::Scalar;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
-/// `[lo, hi]` with `lo <= hi`, never NaN. An operation that has no meaning at some
-/// point of its operands (`ln` or `sqrt` of a negative number, `inf - inf`, `0 / 0`)
-/// gives the whole line, [`Interval::ENTIRE`]: the value there is NaN, which no
-/// bound holds, so every test on it (`lo >= 0`, `hi < 0`) fails and nothing that
-/// reads it is proven.
+/// `[lo, hi]` with `lo <= hi`, or [`Interval::NAN`]: the value may be NaN. An
+/// operation that has no meaning at some point of its operands (`ln` or `sqrt` of a
+/// negative number, `inf - inf`, `0 / 0`, `sin` of an infinity) gives `NAN`, and
+/// every operation on `NAN` gives `NAN` again: a NaN is never absorbed into a
+/// finite interval (`tanh`, `exp`, `abs`, `clamp`, `min`, `x * 0` of a NaN are NaN in
+/// `f64` too). Both ends are NaN, so every test on it (`lo >= 0`, `hi < 0`) fails
+/// and nothing that reads it is verified, dropped or proven infeasible.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Interval {
     pub lo: f64,
@@ -23,6 +25,9 @@ pub struct Interval {
 
 /// Ulps a library function may be off (glibc's are within 1 or 2).
 const LIBM_ULPS: usize = 4;
+
+/// Beyond this magnitude `sin` and `cos` are bounded by `[-1, 1]` (see `sin_of`).
+pub const SIN_CREST_LIMIT: f64 = 8_388_608.0;
 
 fn down(v: f64, ulps: usize) -> f64 {
     let mut v = v;
@@ -46,29 +51,40 @@ impl Interval {
         hi: f64::INFINITY,
     };
 
+    /// The value may be NaN at some point: no bound holds.
+    pub const NAN: Interval = Interval {
+        lo: f64::NAN,
+        hi: f64::NAN,
+    };
+
+    /// Whether the value may be NaN at some point of the operands.
+    pub fn is_nan(&self) -> bool {
+        self.lo.is_nan() || self.hi.is_nan()
+    }
+
     /// `[lo, hi]`; a NaN end (or ends out of order, which only a NaN upstream can
-    /// make) gives the whole line.
+    /// make) gives [`Interval::NAN`].
     pub fn new(lo: f64, hi: f64) -> Interval {
         if lo <= hi {
             Interval { lo, hi }
         } else {
-            Interval::ENTIRE
+            Interval::NAN
         }
     }
 
-    /// The point `v`; NaN gives the whole line.
+    /// The point `v`; NaN gives [`Interval::NAN`].
     pub fn point(v: f64) -> Interval {
         Interval::new(v, v)
     }
 
-    /// The smallest interval holding every candidate; any NaN gives the whole line
+    /// The smallest interval holding every candidate; any NaN gives `NAN`
     /// (`f64::min` and `f64::max` would drop it).
     fn hull_of(candidates: &[f64]) -> Interval {
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;
         for c in candidates {
             if c.is_nan() {
-                return Interval::ENTIRE;
+                return Interval::NAN;
             }
             lo = lo.min(*c);
             hi = hi.max(*c);
@@ -95,7 +111,7 @@ impl Interval {
 
     fn outward(lo: f64, hi: f64, ulps: usize) -> Interval {
         if lo.is_nan() || hi.is_nan() || lo > hi {
-            return Interval::ENTIRE;
+            return Interval::NAN;
         }
         Interval {
             lo: down(lo, ulps),
@@ -113,7 +129,9 @@ impl Interval {
     }
 
     pub fn abs(&self) -> Interval {
-        if self.lo >= 0.0 {
+        if self.is_nan() {
+            Interval::NAN
+        } else if self.lo >= 0.0 {
             *self
         } else if self.hi <= 0.0 {
             Interval::new(-self.hi, -self.lo)
@@ -136,8 +154,9 @@ impl Interval {
 
     /// Clamped into `[lo, hi]` (`lo <= hi`, not NaN).
     pub fn clamp(&self, lo: f64, hi: f64) -> Interval {
-        if lo.is_nan() || hi.is_nan() || lo > hi {
-            return Interval::ENTIRE;
+        // `f64::clamp` of a NaN is NaN: so is this.
+        if self.is_nan() || lo.is_nan() || hi.is_nan() || lo > hi {
+            return Interval::NAN;
         }
         Interval::new(self.lo.clamp(lo, hi), self.hi.clamp(lo, hi))
     }
@@ -156,12 +175,20 @@ impl Interval {
     }
 
     /// `sin` over the interval: the ends, and +-1 where a crest or trough lies inside.
+    ///
+    /// The crest test computes `phase + k TAU` in `f64`, which is off the true crest
+    /// by at most `|k| |TAU - 2 pi| + 2 ulp(|x|)` (and `k` may come out one too high
+    /// when the crest is within that distance of `lo`). A crest missed by `d` leaves
+    /// the end value `>= 1 - d^2 / 2`, inside the absolute slack of `1e-15` as long as
+    /// `d < 4.4e-8`. Below `|x| = 2^23` the position error is at most
+    /// `1.4e6 * 4.5e-16 + 2 * 2^-29 < 4.4e-9`, so no crest is lost; beyond it the
+    /// bound is `[-1, 1]`.
     fn sin_of(&self) -> Interval {
-        // sin of an infinity is NaN.
+        // sin of an infinity (or of a NaN) is NaN.
         if !(self.lo.is_finite() && self.hi.is_finite()) {
-            return Interval::ENTIRE;
+            return Interval::NAN;
         }
-        if self.width() >= TAU {
+        if self.width() >= TAU || self.mag() >= SIN_CREST_LIMIT {
             return Interval::new(-1.0, 1.0);
         }
         let (a, b) = (self.lo.sin(), self.hi.sin());
@@ -199,6 +226,10 @@ impl Scalar for Interval {
     }
     fn mul(self, b: Self) -> Self {
         // 0 * inf is taken as 0: the exact product of a zero and any finite number.
+        // A NaN factor stays NaN, also against 0 (as `f64` computes it).
+        if self.is_nan() || b.is_nan() {
+            return Interval::NAN;
+        }
         let p = |x: f64, y: f64| if x == 0.0 || y == 0.0 { 0.0 } else { x * y };
         let c = Interval::hull_of(&[
             p(self.lo, b.lo),
@@ -209,8 +240,17 @@ impl Scalar for Interval {
         Interval::outward(c.lo, c.hi, 1)
     }
     fn div(self, b: Self) -> Self {
+        if self.is_nan() || b.is_nan() {
+            return Interval::NAN;
+        }
         if b.lo <= 0.0 && b.hi >= 0.0 {
-            return Interval::ENTIRE;
+            // `0 / 0` is NaN; any other quotient by a divisor around 0 is some number
+            // or an infinity.
+            return if self.contains(0.0) {
+                Interval::NAN
+            } else {
+                Interval::ENTIRE
+            };
         }
         // `inf / inf` is NaN: the whole line.
         let c = Interval::hull_of(&[
@@ -235,25 +275,28 @@ impl Scalar for Interval {
         for _ in 1..n {
             acc = acc.mul(base);
         }
-        if n % 2 == 0 {
+        if n % 2 == 0 && !acc.is_nan() {
             acc.lo = acc.lo.max(0.0);
         }
         acc
     }
     fn powf(self, c: f64) -> Self {
         // a^c = exp(c ln a), defined for a > 0 (and at 0 for c > 0).
+        if self.is_nan() {
+            return Interval::NAN;
+        }
         if self.lo <= 0.0 {
             if c > 0.0 && self.lo == 0.0 {
                 let hi = Interval::point(self.hi).ln().mul(Interval::point(c)).exp();
                 return Interval::new(0.0, hi.hi);
             }
-            return Interval::ENTIRE;
+            return Interval::NAN;
         }
         self.ln().mul(Interval::point(c)).exp()
     }
     fn pow(self, b: Self) -> Self {
-        if self.lo <= 0.0 {
-            return Interval::ENTIRE;
+        if self.is_nan() || b.is_nan() || self.lo <= 0.0 {
+            return Interval::NAN;
         }
         self.ln().mul(b).exp()
     }
@@ -264,7 +307,9 @@ impl Scalar for Interval {
             Func1::Tan => {
                 // Continuous between poles at pi/2 + k pi.
                 let k = ((self.lo - FRAC_PI_2) / PI).ceil();
-                if FRAC_PI_2 + k * PI <= self.hi || !self.width().is_finite() {
+                if !(self.lo.is_finite() && self.hi.is_finite()) {
+                    Interval::NAN
+                } else if self.mag() >= SIN_CREST_LIMIT || FRAC_PI_2 + k * PI <= self.hi {
                     Interval::ENTIRE
                 } else {
                     self.monotone(f64::tan, true)
@@ -272,12 +317,16 @@ impl Scalar for Interval {
             }
             Func1::Exp => {
                 let r = self.monotone(f64::exp, true);
-                Interval::new(r.lo.max(0.0), r.hi)
+                if r.is_nan() {
+                    r
+                } else {
+                    Interval::new(r.lo.max(0.0), r.hi)
+                }
             }
             // ln 0 = -inf; below 0 the value is NaN, so the whole line.
             Func1::Ln => {
                 if !self.defined_from(0.0) {
-                    Interval::ENTIRE
+                    Interval::NAN
                 } else if self.lo == 0.0 {
                     Interval::new(f64::NEG_INFINITY, self.monotone(f64::ln, true).hi)
                 } else {
@@ -286,7 +335,7 @@ impl Scalar for Interval {
             }
             Func1::Sqrt => {
                 if !self.defined_from(0.0) {
-                    return Interval::ENTIRE;
+                    return Interval::NAN;
                 }
                 let r = self.monotone(f64::sqrt, true);
                 Interval::new(r.lo.max(0.0), r.hi)
@@ -295,7 +344,10 @@ impl Scalar for Interval {
             Func1::Abs => self.abs(),
             // Into (-pi, pi]; the identity when the whole interval is already there.
             Func1::Wrap => {
-                if self.lo > -PI && self.hi <= PI {
+                if !(self.lo.is_finite() && self.hi.is_finite()) {
+                    // The wrap of an infinity (or a NaN) is NaN.
+                    Interval::NAN
+                } else if self.lo > -PI && self.hi <= PI {
                     self
                 } else {
                     Interval::new(-PI, PI).widen(1e-15)
@@ -309,7 +361,9 @@ impl Scalar for Interval {
             Func2::Max => self.max(&b),
             Func2::Atan2 => {
                 // atan2(y, x) with x > 0 is atan(y / x), monotone in y / x.
-                if b.lo > 0.0 {
+                if self.is_nan() || b.is_nan() {
+                    Interval::NAN
+                } else if b.lo > 0.0 {
                     self.div(b).monotone(f64::atan, true)
                 } else {
                     Interval::new(-PI, PI).widen(1e-15)
@@ -409,6 +463,11 @@ mod tests {
                 let (a, pa) = sample(&mut rng, lo, 10.0);
                 let (b, pb) = sample(&mut rng, -3.0, 3.0);
                 let r = f(a, b);
+                if r.is_nan() {
+                    // Only `0 / 0` is NaN among these.
+                    assert!(name == "div" && a.contains(0.0) && b.contains(0.0), "{name}({a:?}, {b:?})");
+                    continue;
+                }
                 for (x, y) in pa.iter().zip(pb.iter()) {
                     let v = g(*x, *y);
                     if v.is_finite() {
@@ -419,64 +478,117 @@ mod tests {
         }
     }
 
-    // A value that is NaN at some point of the operands gives the whole line, never an
-    // inverted or NaN interval that a `lo >= 0` or `hi < 0` test could read as proven.
+    // A value that is NaN at some point of the operands gives `NAN`, never an
+    // inverted, whole-line or finite interval that a `lo >= 0` or `hi < 0` test could
+    // read as proven; and every operation on `NAN` is `NAN` again (the audit's list:
+    // tanh, exp, abs, even powers, clamp, min, max, atan2, x * 0).
     #[test]
-    fn an_operation_that_is_nan_somewhere_gives_the_whole_line() {
-        let e = Interval::ENTIRE;
+    fn an_operation_that_is_nan_somewhere_gives_nan_and_keeps_it() {
         let cases = [
             ("ln of [-1, 2]", Interval::new(-1.0, 2.0).call1(Func1::Ln)),
             ("ln of [-2, -1]", Interval::new(-2.0, -1.0).call1(Func1::Ln)),
-            (
-                "sqrt of [-1, 4]",
-                Interval::new(-1.0, 4.0).call1(Func1::Sqrt),
-            ),
-            (
-                "sqrt of [-4, -1]",
-                Interval::new(-4.0, -1.0).call1(Func1::Sqrt),
-            ),
+            ("sqrt of [-1, 4]", Interval::new(-1.0, 4.0).call1(Func1::Sqrt)),
+            ("sqrt of [-4, -1]", Interval::new(-4.0, -1.0).call1(Func1::Sqrt)),
             ("x^0.5 of [-1, 4]", Interval::new(-1.0, 4.0).powf(0.5)),
             (
                 "[1, inf] / [1, inf]",
                 Interval::new(1.0, f64::INFINITY).div(Interval::new(1.0, f64::INFINITY)),
             ),
+            ("[-1, 1] / [-1, 1]", Interval::new(-1.0, 1.0).div(Interval::new(-1.0, 1.0))),
             (
                 "inf - inf",
                 Interval::point(f64::INFINITY).sub(Interval::point(f64::INFINITY)),
             ),
             ("the point NaN", Interval::point(f64::NAN)),
-            (
-                "NaN + 1",
-                Interval::point(f64::NAN).add(Interval::point(1.0)),
-            ),
-            (
-                "hull with NaN",
-                Interval::new(0.0, 1.0).hull(&Interval::point(f64::NAN)),
-            ),
-            (
-                "ln(sqrt([-1, 1]))",
-                Interval::new(-1.0, 1.0).call1(Func1::Sqrt).ln(),
-            ),
+            ("NaN + 1", Interval::point(f64::NAN).add(Interval::point(1.0))),
+            ("hull with NaN", Interval::new(0.0, 1.0).hull(&Interval::point(f64::NAN))),
+            ("ln(sqrt([-1, 1]))", Interval::new(-1.0, 1.0).call1(Func1::Sqrt).ln()),
             ("sin of NaN", Interval::point(f64::NAN).call1(Func1::Sin)),
+            ("sin of [0, inf]", Interval::new(0.0, f64::INFINITY).call1(Func1::Sin)),
         ];
         for (name, r) in cases {
-            assert_eq!(r, e, "{name}");
+            assert!(r.is_nan(), "{name}: {r:?}");
         }
-        // The whole line is any value: its min and max with [0, 1] are half-lines.
-        let nan = Interval::point(f64::NAN);
+        let nan = Interval::new(-1.0, 1.0).call1(Func1::Sqrt);
+        let one = Interval::new(0.0, 1.0);
+        let kept = [
+            ("tanh", nan.call1(Func1::Tanh)),
+            ("exp", nan.call1(Func1::Exp)),
+            ("abs", nan.call1(Func1::Abs)),
+            ("sin", nan.call1(Func1::Sin)),
+            ("cos", nan.call1(Func1::Cos)),
+            ("tan", nan.call1(Func1::Tan)),
+            ("wrap", nan.call1(Func1::Wrap)),
+            ("x^2", nan.powi(2)),
+            ("x^4", nan.powi(4)),
+            ("x^-2", nan.powi(-2)),
+            ("x^1.5", nan.powf(1.5)),
+            ("clamp", nan.clamp(-1.0, 1.0)),
+            ("min", one.min(&nan)),
+            ("max", nan.max(&one)),
+            ("atan2(nan, 1)", nan.call2(Func2::Atan2, one)),
+            ("atan2(1, nan)", one.call2(Func2::Atan2, nan)),
+            ("nan * 0", nan.mul(Interval::point(0.0))),
+            ("0 * nan", Interval::point(0.0).mul(nan)),
+            ("nan / 2", nan.div(Interval::point(2.0))),
+            ("2 / nan", Interval::point(2.0).div(nan)),
+            ("-nan", nan.neg()),
+            ("nan - nan", nan.sub(nan)),
+            ("widen", nan.widen(1.0)),
+            ("pow", one.pow(nan)),
+        ];
+        for (name, r) in kept {
+            assert!(r.is_nan(), "{name} of NaN: {r:?}");
+            assert!(!(r.lo >= 0.0) && !(r.hi < 0.0), "{name}: a test passes on {r:?}");
+        }
+        // A quotient by an interval around 0 that is never 0 / 0 is some number or an
+        // infinity: the whole line, not NaN.
         assert_eq!(
-            Interval::new(0.0, 1.0).min(&nan),
-            Interval::new(f64::NEG_INFINITY, 1.0)
-        );
-        assert_eq!(
-            Interval::new(0.0, 1.0).max(&nan),
-            Interval::new(0.0, f64::INFINITY)
+            Interval::new(1.0, 2.0).div(Interval::new(-1.0, 1.0)),
+            Interval::ENTIRE
         );
         // At the edge of the domain, and inside it, the values are finite and held.
         let r = Interval::new(0.0, 4.0).call1(Func1::Sqrt);
         assert!(r.contains(0.0) && r.contains(2.0) && r.lo >= 0.0);
         let r = Interval::new(0.0, 1.0).call1(Func1::Ln);
         assert!(r.lo == f64::NEG_INFINITY && r.contains(0.0));
+    }
+
+    // The audit's crest: the adjacent floats around 36204801719.057813 hold a crest of
+    // `sin`, which the crest test, rounding `k` one too high, missed (upper end
+    // 0.99999999999952). Beyond `SIN_CREST_LIMIT` the bound is [-1, 1]; below it, at
+    // 20 000 intervals of a few floats around computed crests and troughs at every
+    // magnitude up to the limit, the bound holds `sin` of every float inside.
+    #[test]
+    fn sin_and_cos_keep_their_crests_at_large_arguments() {
+        let a = 36204801719.05781f64;
+        let r = Interval::new(a, a.next_up()).call1(Func1::Sin);
+        assert!(r.hi >= 1.0 && r.lo <= a.sin().min(a.next_up().sin()), "{r:?}");
+        let c = Interval::new(a, a.next_up()).call1(Func1::Cos);
+        assert!(c.lo <= -1.0 && c.hi >= 1.0, "{c:?}");
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
+        for i in 0..20_000 {
+            let magnitude = 10f64.powf(rng.random_range(0.0..6.9));
+            let k = (magnitude / TAU).floor() * if i % 2 == 0 { 1.0 } else { -1.0 };
+            let phase = if i % 4 < 2 { FRAC_PI_2 } else { -FRAC_PI_2 };
+            let centre = phase + k * TAU;
+            let (mut lo, mut hi) = (centre, centre);
+            for _ in 0..rng.random_range(0..8) {
+                lo = lo.next_down();
+            }
+            for _ in 0..rng.random_range(0..8) {
+                hi = hi.next_up();
+            }
+            assert!(hi.abs() < SIN_CREST_LIMIT);
+            let iv = Interval::new(lo, hi);
+            let (s, c) = (iv.call1(Func1::Sin), iv.call1(Func1::Cos));
+            let mut x = lo;
+            while x <= hi {
+                assert!(s.contains(x.sin()), "sin {iv:?} = {s:?} misses sin({x}) = {}", x.sin());
+                assert!(c.contains(x.cos()), "cos {iv:?} = {c:?} misses cos({x}) = {}", x.cos());
+                x = x.next_up();
+            }
+        }
     }
 
     #[test]

@@ -764,7 +764,7 @@ impl Mlp {
             } else {
                 z.iter()
                     .map(|y| match self.activation {
-                        Activation::Relu => Interval::new(y.lo.max(0.0), y.hi.max(0.0)),
+                        Activation::Relu => relu_interval(y),
                         Activation::Tanh => {
                             widen_f32(y.call1(crate::expr::Func1::Tanh), 4.0 * F32_U)
                         }
@@ -779,7 +779,8 @@ impl Mlp {
                 let lower = self.linear_bound(j, 1.0, &input, &pre, &rounding);
                 let upper = -self.linear_bound(j, -1.0, &input, &pre, &rounding);
                 let tight = Interval::new(aj.lo.max(lower), aj.hi.min(upper));
-                if tight.lo <= tight.hi {
+                // A NaN stays NaN: `f64::max` would drop it.
+                if !aj.is_nan() && tight.lo <= tight.hi {
                     *aj = tight;
                 }
             }
@@ -947,8 +948,19 @@ impl Mlp {
 /// The activation over a pre-activation interval `y` (exact arithmetic).
 fn activate_interval(a: Activation, y: &Interval) -> Interval {
     match a {
-        Activation::Relu => Interval::new(y.lo.max(0.0), y.hi.max(0.0)),
+        Activation::Relu => relu_interval(y),
         Activation::Tanh => y.call1(crate::expr::Func1::Tanh),
+    }
+}
+
+/// `max(y, 0)` over `y`; a value that may be NaN stays so (the kernel's `f32::max`
+/// would give 0 for a NaN, but the NaN came from a feature the kernel computes as NaN
+/// too, and no bound is claimed for it).
+fn relu_interval(y: &Interval) -> Interval {
+    if y.is_nan() {
+        Interval::NAN
+    } else {
+        Interval::new(y.lo.max(0.0), y.hi.max(0.0))
     }
 }
 

@@ -9,7 +9,10 @@ use crate::error::{Error, Result};
 use crate::limits::MAX_INPUTS;
 use crate::model::Model;
 use crate::nn::Mlp;
+use crate::held_step::HeldStep;
+use crate::interval::Interval;
 use crate::qp::{solve_exact, solve_exact_inputs, ClarabelQp, QpStatus};
+use crate::symbolic::Scalar;
 use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
@@ -223,6 +226,10 @@ pub struct ShieldedPolicy {
     /// The exact expert, asked with `u_ref = u_nn` where the network violates.
     expert: ExpertPolicy,
     certificate: Option<Arc<Certificate>>,
+    /// With a certificate: the held step of its hold, whose margin the rows get
+    /// outside the proven cells (the sampled-data rows), and `U` as intervals
+    /// (`None`: unbounded).
+    held: Option<(HeldStep, Option<Vec<Interval>>)>,
 }
 
 impl ShieldedPolicy {
@@ -235,14 +242,43 @@ impl ShieldedPolicy {
                 clarabel: ClarabelQp::new(),
             },
             certificate: None,
+            held: None,
         }
     }
 
-    /// The shield that trusts the network where `certificate` proves it meets every
-    /// robust row (no rows are built there), and checks it everywhere else.
-    pub fn with_certificate(mut self, certificate: Arc<Certificate>) -> Self {
+    /// The shield that trusts the network where `certificate` proves it (verified or
+    /// cleared cells: no rows are built there), and elsewhere checks it against the
+    /// *sampled-data* rows, each grown by the held-step margin of the certificate's
+    /// hold at the state, over every control the answer can take, and solves its
+    /// expert over them (docs/math.md, the certified shield). That is `U`; without a
+    /// bounded `U`, a box around the network's control and the continuous-time
+    /// expert's, and an answer outside that box is `Relaxed` (the margin does not
+    /// cover it).
+    pub fn with_certificate(mut self, certificate: Arc<Certificate>) -> Result<Self> {
+        let model = &self.expert.model;
+        if certificate.hold() > 0.0 {
+            let step = HeldStep::new(&model.system, &model.barriers, certificate.hold())
+                .map_err(|e| Error::argument("certificate", format!("the held step: {e}")))?;
+            let m = model.system.m();
+            let u = model.system.u_box.as_ref().map(|b| {
+                (0..m)
+                    .map(|j| Interval::new(b.lower[j], b.upper[j]))
+                    .collect()
+            });
+            self.held = Some((step, u));
+        }
         self.certificate = Some(certificate);
-        self
+        Ok(self)
+    }
+
+    /// Grows each of `rows` by the held-step margin at `x` over the controls `cover`.
+    fn add_margins(step: &HeldStep, x: &[f64], cover: &[Interval], rows: &mut RowSet) {
+        let b: Vec<Interval> = x.iter().map(|v| Interval::point(*v)).collect();
+        let mut margins = [0.0; crate::limits::MAX_BARRIERS];
+        step.margins(&b, cover, &mut margins[..rows.len]);
+        for (row, g) in rows.rows[..rows.len].iter_mut().zip(margins) {
+            row.b = Interval::point(row.b).add(Interval::point(g)).hi;
+        }
     }
 }
 
@@ -259,18 +295,49 @@ impl Policy for ShieldedPolicy {
             u[..m].copy_from_slice(&proposed[..m]);
             return Control::default();
         }
-        let rows = sc.rows(x, true);
+        let mut rows = sc.rows(x, true);
+        // Without a bounded `U`: the controls the margin covers.
+        let mut cover: Option<Vec<Interval>> = None;
+        if let Some((step, u_box)) = &self.held {
+            let around = match u_box {
+                Some(b) => b.clone(),
+                None => {
+                    let mut expert = [0.0; MAX_INPUTS];
+                    self.expert
+                        .solve_rows(&rows, &proposed[..m], &mut expert[..m]);
+                    let c: Vec<Interval> = (0..m)
+                        .map(|j| {
+                            let hull =
+                                Interval::point(proposed[j]).hull(&Interval::point(expert[j]));
+                            hull.widen(1.0 + 0.5 * hull.width() + 0.1 * hull.mag())
+                        })
+                        .collect();
+                    cover = Some(c.clone());
+                    c
+                }
+            };
+            ShieldedPolicy::add_margins(step, x, &around, &mut rows);
+        }
+        let covered = |u: &[f64]| {
+            cover
+                .as_ref()
+                .is_none_or(|c| c.iter().zip(u).all(|(c, v)| c.contains(*v)))
+        };
         let in_box = sc
             .system
             .u_box
             .as_ref()
             .is_none_or(|b| b.contains(&proposed[..m]));
-        if rows.violation(&proposed[..m]) <= SHIELD_TOL && in_box {
+        if rows.violation(&proposed[..m]) <= SHIELD_TOL && in_box && covered(&proposed[..m]) {
             u[..m].copy_from_slice(&proposed[..m]);
             return Control::default();
         }
+        let mut status = self.expert.solve_rows(&rows, &proposed[..m], u);
+        if status == QpStatus::Solved && !covered(&u[..m]) {
+            status = QpStatus::Relaxed;
+        }
         Control {
-            status: self.expert.solve_rows(&rows, &proposed[..m], u),
+            status,
             intervened: true,
             filtered: true,
         }
@@ -361,7 +428,9 @@ pub fn build_policy(
                 )
             })?;
             certificate.check_against(&model, &mlp)?;
-            Box::new(ShieldedPolicy::new(mlp, model).with_certificate(certificate))
+            // The plant samples every `dt`.
+            certificate.check_period(model.dt)?;
+            Box::new(ShieldedPolicy::new(mlp, model).with_certificate(certificate)?)
         }
         PolicyKind::Mix => Box::new(MixPolicy::new(
             Arc::new(model.with_label_margin(label_margin)),

@@ -436,14 +436,14 @@ pub fn simulate_shard<P: Policy>(
         .filter(|(i, _)| shard.holds(*i))
         .collect();
     // Validate the disturbance once, up front, so workers cannot fail on it.
-    Disturbance::new(spec, &model.system.w_box, 0)?;
+    Disturbance::new(spec, &model.system, 0)?;
     make_policy()?;
     let eps: Vec<EpisodeSummary> = x0s
         .par_iter()
         .map_init(
             || make_policy().expect("validated above"),
             |policy, (i, x0)| {
-                let d = Disturbance::new(spec, &model.system.w_box, episode_seed(seed, *i))
+                let d = Disturbance::new(spec, &model.system, episode_seed(seed, *i))
                     .expect("validated above");
                 run_episode(model, horizon, policy, d, x0, |_| {})
             },

@@ -136,6 +136,7 @@ fn a_constant_network_on_the_example_is_certified_by_hand() {
     // The continuous-time rows, which the hand computation bounds.
     let continuous = CertifySettings {
         hold: Some(0.0),
+        everywhere: true,
         ..Default::default()
     };
     let r = certify(&sc, &mlp, &region, &continuous).unwrap();
@@ -149,7 +150,11 @@ fn a_constant_network_on_the_example_is_certified_by_hand() {
     assert!(bound <= 6.22);
     // Held for the scenario's `dt`, the bound drops by the sampled-data margin, which
     // is positive and still leaves the box verified.
-    let held = certify(&sc, &mlp, &region, &CertifySettings::default()).unwrap();
+    let everywhere = CertifySettings {
+        everywhere: true,
+        ..Default::default()
+    };
+    let held = certify(&sc, &mlp, &region, &everywhere).unwrap();
     assert_eq!((held.boxes, held.verified, held.hold), (1, 1.0, sc.dt));
     let margin = held.largest_margin.unwrap();
     assert!(margin > 0.0, "{held:?}");
@@ -355,29 +360,50 @@ fn the_lookup_proves_only_states_of_verified_boxes() {
     let model = Arc::new(sc.clone());
     let mlp = Arc::new(mlp);
     let mut plain = ShieldedPolicy::new(mlp.clone(), model.clone());
-    let mut certified = ShieldedPolicy::new(mlp.clone(), model).with_certificate(cert.clone());
+    let mut certified = ShieldedPolicy::new(mlp.clone(), model)
+        .with_certificate(cert.clone())
+        .unwrap();
+    let step = cbfd_core::held_step::HeldStep::new(&sc.system, &sc.barriers, cert.hold()).unwrap();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(31);
-    let mut proven = 0;
+    let (mut proven, mut solved) = (0, 0);
     for _ in 0..20_000 {
         let x = [rng.random_range(0.5..4.5), rng.random_range(-2.5..2.5)];
         let (mut a, mut b) = ([0.0], [0.0]);
         let (ca, cb) = (plain.control(&x, &mut a), certified.control(&x, &mut b));
         if !cert.verified(&x) {
-            assert_eq!((a, ca.intervened), (b, cb.intervened), "{x:?}");
+            // Elsewhere the certified shield answers over the sampled-data rows: its
+            // control, when solved, meets each row grown by the held-step margin at
+            // that control (the margin of a box holding it is at least that).
+            if cb.status == QpStatus::Solved {
+                let mut rows = sc.rows(&x, true);
+                let point: Vec<Interval> = x.iter().map(|v| Interval::point(*v)).collect();
+                let mut g = [0.0];
+                step.margins(&point, &[Interval::point(b[0])], &mut g);
+                rows.rows[0].b += g[0];
+                assert!(rows.violation(&b) <= 1e-7, "{x:?}: {b:?} {g:?}");
+                solved += 1;
+            }
+            let _ = ca;
             continue;
         }
         proven += 1;
-        let inside = report.leaves.iter().any(|l| {
-            l.verdict == Verdict::Verified
-                && (0..2).all(|i| l.lower[i] <= x[i] && x[i] <= l.upper[i])
-        });
-        assert!(inside, "{x:?} proven outside every verified box");
-        let c = sc.rows(&x, true).rows()[0];
-        assert!(c.a[0] * b[0] - c.b >= -1e-9, "{x:?}");
-        assert!(!cb.intervened && !ca.intervened, "{x:?}");
-        assert_eq!(a, b);
+        let in_a = |v: Verdict| {
+            report.leaves.iter().any(|l| {
+                l.verdict == v && (0..2).all(|i| l.lower[i] <= x[i] && x[i] <= l.upper[i])
+            })
+        };
+        let (verified, cleared) = (in_a(Verdict::Verified), in_a(Verdict::Cleared));
+        assert!(verified || cleared, "{x:?} proven outside every verified or cleared box");
+        // The network's own control, unchecked.
+        let mut nn = [0.0];
+        mlp.forward(&x, &mut nn);
+        assert!(!cb.intervened && b == nn, "{x:?}");
+        if verified && !cleared {
+            let c = sc.rows(&x, true).rows()[0];
+            assert!(c.a[0] * b[0] - c.b >= -1e-9, "{x:?}");
+        }
     }
-    assert!(proven > 1000, "{proven}");
+    assert!(proven > 1000 && solved > 1000, "{proven} {solved}");
     // Outside the region, or NaN: never proven.
     assert!(!cert.verified(&[10.0, 0.0]) && !cert.verified(&[f64::NAN, 0.0]));
 }
@@ -400,7 +426,7 @@ fn the_lookup_proves_nothing_across_a_box_edge() {
     let verified: Vec<_> = report
         .leaves
         .iter()
-        .filter(|l| l.verdict == Verdict::Verified)
+        .filter(|l| matches!(l.verdict, Verdict::Verified | Verdict::Cleared))
         .collect();
     let inside_some = |x: &[f64]| {
         verified
@@ -508,7 +534,7 @@ fn the_switching_inputs_are_the_signs_of_the_rows_turn_coefficients() {
     assert!(decided > 45_000, "{decided}");
 }
 
-/// The obstruction of docs/certify.md: on the line `x1 = 8, x2 = 5.95` of `X0`, heading
+/// The obstruction of docs/certify.md: on the line `x1 = 8, x2 = 6` of `X0`, heading
 /// almost at obstacle 3's centre, the states a little to the right of it need a hard
 /// right turn and those a little to the left a hard left turn, with states between
 /// where no control in `U` meets obstacle 3's row. A continuous controller cannot jump
@@ -518,14 +544,14 @@ fn next_to_heading_at_an_obstacle_the_safe_turn_changes_sign() {
     use cbfd_core::qp::safe_window;
     let sc = model("water_vehicle_turn_limited.toml");
     let window = |theta: f64| {
-        let x = [8.0, 5.95, theta];
+        let x = [8.0, 6.0, theta];
         assert!(sc.safe_set_margin(&x) > 0.0, "{x:?} outside the safe set");
         safe_window(&sc.rows(&x, true), sc.system.u_box.as_ref())
     };
-    let (_, right_hi) = window(-2.30).expect("a control meets the rows");
-    let (left_lo, _) = window(-2.22).expect("a control meets the rows");
-    assert!(right_hi < -3.0 && left_lo > 2.5, "{right_hi} {left_lo}");
-    assert!(window(-2.27).is_none());
+    let (_, right_hi) = window(-2.29).expect("a control meets the rows");
+    let (left_lo, _) = window(-2.21).expect("a control meets the rows");
+    assert!(right_hi < -1.0 && left_lo > 1.5, "{right_hi} {left_lo}");
+    assert!(window(-2.25).is_none());
 }
 
 /// The lookup as a file: it reads back equal, it is refused for another network or
@@ -594,6 +620,9 @@ fn falsified_apart_counts_the_boxes_that_touch_no_proven_infeasible_box() {
         margin: 0.0,
         safe_share: 1.0,
         no_control_seen,
+        layer_shares: vec![1.0],
+        losses: vec![Some(0.25 * lo)],
+        rows_verified: vec![verdict == Verdict::Verified],
     };
     let part = |leaves: Vec<Leaf>| CertifyPart {
         region_lower: vec![0.0],
@@ -606,6 +635,8 @@ fn falsified_apart_counts_the_boxes_that_touch_no_proven_infeasible_box() {
         witnesses: Vec::new(),
         infeasible_witnesses: Vec::new(),
         lipschitz: None,
+        barriers: vec!["disc".to_string()],
+        rate_bounded: false,
     };
     use Verdict::*;
     let report = |middle: Verdict| {
@@ -634,6 +665,12 @@ fn falsified_apart_counts_the_boxes_that_touch_no_proven_infeasible_box() {
     };
     let near = |a: f64, b: f64| (a - b).abs() < 1e-12;
     let r = report(Verified);
+    // One barrier, in every leaf's layer: its shares are the report's, and its
+    // epsilon the largest loss among the leaves (that of [5, 6]).
+    let b = &r.barriers[0];
+    assert_eq!(b.barrier, "disc");
+    assert!(near(b.volume, 1.0) && near(b.verified, r.verified) && near(b.falsified, r.falsified));
+    assert!(near(b.proven_infeasible, r.proven_infeasible) && b.epsilon == Some(1.25));
     assert!(
         near(r.falsified, 0.5) && near(r.falsified_apart, 2.0 / 6.0),
         "{r:?}"
@@ -754,12 +791,16 @@ class_k = [1.0]
     let settings = CertifySettings {
         max_boxes: 4000,
         hold: Some(0.0),
+        everywhere: true,
         ..Default::default()
     };
     let r = certify(&sc, &mlp, &region, &settings).unwrap();
-    assert!(r.verified > 0.5, "{r:?}");
+    assert!(r.verified > 0.5, "{}", r.verified);
     for l in &r.leaves {
-        if matches!(l.verdict, Verdict::Verified | Verdict::ProvenInfeasible) {
+        if matches!(
+            l.verdict,
+            Verdict::Verified | Verdict::ProvenInfeasible | Verdict::Cleared
+        ) {
             assert!(
                 l.lower[0] >= 0.0 && l.lower[1] >= 0.0,
                 "{:?} proven where the rows are NaN: {l:?}",
@@ -819,4 +860,247 @@ fn the_output_bounds_cover_the_denormalization_under_cancellation() {
     }
     // A case that the allowance `3u |o s + m|` misses.
     assert!(beyond_old > 100, "{beyond_old}");
+}
+
+/// The audit's NaN case, end to end: a tanh network whose first feature is
+/// `sqrt(x1 - 8.5)`, over `x1` in `[8, 9]`. The kernel returns NaN left of 8.5
+/// (`tanhf(NaN)`, then `f32::clamp(NaN)`), so its output bound there is NaN (not a
+/// finite interval inside `U`), and no box that reaches left of 8.5 is verified,
+/// cleared, dropped or proven infeasible; boxes right of it can be.
+#[test]
+fn a_network_that_may_be_nan_proves_nothing() {
+    let sc = model("water_vehicle_turn_limited.toml");
+    let features = FeatureMap::configured(
+        &sc,
+        Some(&[
+            "sqrt(x1 - 8.5)".to_string(),
+            "x2".to_string(),
+            "sin(x3)".to_string(),
+            "cos(x3)".to_string(),
+        ]),
+    )
+    .unwrap();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(30);
+    let mlp = network(
+        &sc,
+        features,
+        vec![
+            random_layer(&mut rng, 4, 16, 0.5),
+            random_layer(&mut rng, 16, 1, 0.5),
+        ],
+        Activation::Tanh,
+    );
+    let mut u = [0.0];
+    mlp.forward(&[8.2, 5.5, 0.3], &mut u);
+    assert!(u[0].is_nan(), "the kernel at x1 = 8.2: {u:?}");
+    let fb = mlp.features.bounds().unwrap();
+    let x = [
+        Interval::new(8.0, 9.0),
+        Interval::new(5.0, 6.0),
+        Interval::new(0.0, 1.0),
+    ];
+    let mut bound = [Interval::point(0.0)];
+    mlp.output_bounds(&fb, &x, &mut bound);
+    assert!(bound[0].is_nan(), "{bound:?}");
+    // Next to obstacle 3 (centre (7, 4.75)), where its layer is.
+    let region = BoxSet::new(&[8.0, 4.0, -3.2], &[9.0, 5.5, 3.2]);
+    let settings = CertifySettings {
+        max_boxes: 3000,
+        ..Default::default()
+    };
+    let r = certify(&sc, &mlp, &region, &settings).unwrap();
+    let mut proven_right = 0;
+    for l in &r.leaves {
+        let proven = matches!(
+            l.verdict,
+            Verdict::Verified | Verdict::Cleared | Verdict::ProvenInfeasible
+        );
+        if l.lower[0] < 8.5 {
+            assert!(!proven, "{:?} where the network may be NaN: {l:?}", l.verdict);
+        } else {
+            proven_right += proven as usize;
+        }
+    }
+    assert!(proven_right > 0, "{r:?}");
+    // No box that reaches left of 8.5 was dropped either: the leaves cover it.
+    for _ in 0..2000 {
+        let s = [
+            rng.random_range(8.0..8.5),
+            rng.random_range(4.0..5.5),
+            rng.random_range(-3.2..3.2),
+        ];
+        if sc.union_set_margin(&s) >= 0.0 {
+            assert!(
+                r.leaves
+                    .iter()
+                    .any(|l| (0..3).all(|i| l.lower[i] <= s[i] && s[i] <= l.upper[i])),
+                "{s:?} dropped"
+            );
+        }
+    }
+}
+
+/// The structural hypotheses are proven per box, not sampled: a barrier whose `h` has
+/// a term `1e-12 x3` passes the loader's check at sampled states (its `Lg h` is
+/// 1e-12), but its `Lg h` is not `{0}` over any box, so no box asking its row is
+/// verified. Without the term the same network has verified boxes.
+#[test]
+fn a_row_whose_structure_is_not_proven_over_the_box_is_not_verified() {
+    let text = |extra: &str| {
+        format!(
+            r#"
+name = "structure"
+dt = 0.01
+horizon_s = 1.0
+
+[system]
+kind = "expr"
+states = ["x1", "x2", "x3"]
+inputs = ["u"]
+f = ["cos(x3)", "sin(x3)", "0"]
+g = [["0"], ["0"], ["1"]]
+
+[disturbance]
+matrix = [[1.0], [1.0], [0.0]]
+lower = [-0.1]
+upper = [0.1]
+
+[input]
+lower = [-5.0]
+upper = [5.0]
+
+[reference]
+kind = "expr"
+u = ["0"]
+
+[initial]
+lower = [8.0, 5.0, -3.14]
+upper = [9.0, 6.0, 3.14]
+
+[[barrier]]
+name = "disc"
+kind = "expr"
+h = "(x1 - 7)^2 + (x2 - 4.75)^2 - 0.4{extra}"
+relative_degree = 2
+class_k = [2.0, 8.0]
+"#
+        )
+    };
+    let certify_with = |extra: &str| {
+        let sc = (*Scenario::from_toml(&text(extra)).expect("loads").model).clone();
+        // A network that turns away hard: the row holds on much of the layer.
+        let mlp = network(
+            &sc,
+            FeatureMap::for_model(&sc),
+            vec![
+                Layer::new(3, 1, vec![0.0, 0.0, 0.0], vec![0.0]),
+                Layer::new(1, 1, vec![0.0], vec![5.0]),
+            ],
+            Activation::Relu,
+        );
+        let region = BoxSet::new(&[6.0, 3.5, -3.2], &[8.0, 6.0, 3.2]);
+        let settings = CertifySettings {
+            max_boxes: 4000,
+            ..Default::default()
+        };
+        certify(&sc, &mlp, &region, &settings).unwrap()
+    };
+    let exact = certify_with("");
+    assert!(exact.verified > 0.0, "{exact:?}");
+    let tilted = certify_with(" + 1e-12 * x3");
+    assert_eq!(tilted.verified, 0.0);
+    assert!(tilted
+        .leaves
+        .iter()
+        .all(|l| l.verdict != Verdict::Verified));
+}
+
+/// The hold is bound to the certificate: it reads back from the file, and a
+/// certificate proven for a hold shorter than the plant's `dt` (the continuous-time
+/// rows, `--hold 0`) is refused by the `certified` policy with both numbers named.
+#[test]
+fn a_certificate_for_a_shorter_hold_than_the_period_is_refused() {
+    use cbfd_core::certificate::Certificate;
+    use cbfd_core::policy::{build_policy, PolicyKind};
+    let (sc, mlp, _) = planted();
+    let region = BoxSet::new(&[1.0, -2.0], &[4.0, 2.0]);
+    for (hold, accepted) in [(0.0, false), (0.005, false), (sc.dt, true), (0.02, true)] {
+        let settings = CertifySettings {
+            max_boxes: 500,
+            hold: Some(hold),
+            ..Default::default()
+        };
+        let report = certify(&sc, &mlp, &region, &settings).unwrap();
+        let cert = Certificate::new(&report, &sc, &mlp, 16);
+        let back = Certificate::from_safetensors(&cert.to_safetensors().unwrap()).unwrap();
+        assert_eq!(back.hold(), hold);
+        let built = build_policy(
+            PolicyKind::Certified,
+            std::sync::Arc::new(sc.clone()),
+            Some(std::sync::Arc::new(mlp.clone())),
+            Some(std::sync::Arc::new(back)),
+            1.0,
+            0.0,
+        );
+        match (built, accepted) {
+            (Ok(_), true) => {}
+            (Err(e), false) => {
+                let e = e.to_string();
+                assert!(
+                    e.contains(&format!("{hold} s")) && e.contains(&format!("{} s", sc.dt)),
+                    "{e}"
+                );
+            }
+            (Ok(_), false) => panic!("a certificate for a hold of {hold} s was accepted"),
+            (Err(e), true) => panic!("hold {hold}: {e}"),
+        }
+    }
+}
+
+/// The audit's counterexample: at `x0 = (7.4528, 5.2028, 2.5139)`, next to obstacle 3
+/// with `h = 0.01` and `psi_1(x0, +0.1) = 0`, the exact expert meets every robust row
+/// at every sample. With `w` held at `+0.1` the vehicle keeps `h >= 0`; with `w`
+/// jumping to `-0.1` (outside every rate-bounded class) `psi_1` falls below zero at
+/// once and `h` goes negative: a collision. With `w` turning from `+0.1` toward `-0.1`
+/// at the file's rate bound, `h` stays `>= 0`, as the theorem says.
+#[test]
+fn a_jump_of_w_collides_where_a_rate_bounded_turn_does_not() {
+    use cbfd_core::policy::{ExpertPolicy, Policy, PolicyKind};
+    use cbfd_core::simulate::Stepper;
+    let sc = std::sync::Arc::new(model("water_vehicle_turn_limited.toml"));
+    let x0 = [7.4528, 5.2028, 2.5139];
+    let row = sc.row(2, &x0);
+    assert!((row.h - 0.01).abs() < 2e-4, "h = {}", row.h);
+    let psi_1 = |w: f64| row.psi_series(&[w, 0.0, 0.0, 0.0])[1];
+    assert!(psi_1(0.1).abs() < 2e-3 && psi_1(-0.1) < -0.3, "{} {}", psi_1(0.1), psi_1(-0.1));
+    let rate = sc.system.rate_bound[0];
+    assert!(rate > 0.0, "the file declares the rate bound");
+    let fly = |w_at: &dyn Fn(usize, f64) -> f64| {
+        let mut expert = ExpertPolicy::new(sc.clone(), PolicyKind::Exact).unwrap();
+        let disturbance = cbfd_core::disturbance::Disturbance::new(
+            &cbfd_core::disturbance::DisturbanceSpec::None,
+            &sc.system,
+            0,
+        )
+        .unwrap();
+        let mut stepper = Stepper::new(&sc, 300, disturbance, &x0);
+        let mut w = 0.1;
+        let mut least = f64::INFINITY;
+        for k in 0..300 {
+            w = w_at(k, w);
+            let mut u = [0.0];
+            expert.control(stepper.state(), &mut u);
+            let mut ww = [0.0; MAX_DISTURBANCES];
+            ww[0] = w;
+            stepper.advance(&u, Some(&ww));
+            least = least.min(sc.min_h(stepper.state()).0);
+        }
+        least
+    };
+    let held = fly(&|_, _| 0.1);
+    let jump = fly(&|k, _| if k == 0 { 0.1 } else { -0.1 });
+    let turn = fly(&|k, w: f64| if k == 0 { 0.1 } else { (w - rate * sc.dt).max(-0.1) });
+    assert!(held >= 0.0, "held at +0.1: min h {held}");
+    assert!(jump < 0.0, "a jump to -0.1: min h {jump}");
+    assert!(turn >= 0.0, "a turn at the rate bound: min h {turn}");
 }

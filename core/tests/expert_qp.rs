@@ -194,7 +194,7 @@ fn double_integrator_stays_out_of_the_unit_interval() {
     for d in ["worst", "random", "constant:0.1", "constant:-0.1"] {
         let mut policy = ExpertPolicy::new(sc.clone(), PolicyKind::Exact).unwrap();
         for (i, x0) in sc.sample_initial_states(20, 4).iter().enumerate() {
-            let dist = Disturbance::new(&d.parse().unwrap(), &sc.system.w_box, i as u64).unwrap();
+            let dist = Disturbance::new(&d.parse().unwrap(), &sc.system, i as u64).unwrap();
             let mut min_x1 = f64::INFINITY;
             let e = run_episode(&sc, run.horizon, &mut policy, dist, x0, |r| {
                 min_x1 = min_x1.min(r.x[0])

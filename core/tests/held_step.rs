@@ -201,9 +201,11 @@ fn a_network_certified_for_its_hold_keeps_its_rows_along_every_step() {
     );
     let hold = 0.1;
     let region = BoxSet::new(&[1.0, -4.0], &[4.0, 2.0]);
+    // The rows on all of K (not only the layers): every verified box asks them.
     let settings = |hold: f64| CertifySettings {
         max_boxes: 20_000,
         hold: Some(hold),
+        everywhere: true,
         ..Default::default()
     };
     let held = certify(&sc, &mlp, &region, &settings(hold)).unwrap();

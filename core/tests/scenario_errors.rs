@@ -331,8 +331,11 @@ fn the_certify_region_is_read_and_a_bad_one_names_its_key() {
         .expect("shipped");
     let base = [&lines[..at], &lines[at + 3..]].concat().join("\n");
     let shipped = Scenario::from_toml(WATER).unwrap();
+    // The shipped region is the workspace: it holds X0 and every obstacle.
     let region = shipped.run.certify_region.expect("the shipped region");
-    assert_eq!(region.lower()[..3], shipped.model.initial.lower()[..3]);
+    let x0 = &shipped.model.initial;
+    assert!((0..3).all(|i| region.lower()[i] <= x0.lower()[i] && x0.upper()[i] <= region.upper()[i]));
+    assert_eq!(region.lower()[..2], [0.0, 0.0]);
     assert!(Scenario::from_toml(&base)
         .unwrap()
         .run

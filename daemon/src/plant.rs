@@ -196,7 +196,7 @@ pub fn check_run(
     if strict && clock != Clock::Lockstep {
         return invalid("strict", "needs the lockstep clock".into());
     }
-    Disturbance::new(disturbance, &model.system.w_box, 0)?;
+    Disturbance::new(disturbance, &model.system, 0)?;
     Ok(())
 }
 
@@ -311,7 +311,7 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
                 }
                 let d = Disturbance::new(
                     &opts.disturbance,
-                    &sc.system.w_box,
+                    &sc.system,
                     episode_seed(opts.seed, i),
                 )?;
                 let (s, e) = ctx.episode(i as u64 + 1, x0, d, horizon, opts.strict)?;

@@ -349,7 +349,7 @@ impl PlantCommand {
             disturbance_code::DEFAULT => default.clone(),
             c => return Err(format!("unknown disturbance code {c}")),
         };
-        let d = Disturbance::new(&spec, &sc.system.w_box, self.seed).map_err(|e| e.to_string())?;
+        let d = Disturbance::new(&spec, &sc.system, self.seed).map_err(|e| e.to_string())?;
         Ok((x0, d))
     }
 }

@@ -71,7 +71,7 @@ pub struct Rollouts {
 impl Rollouts {
     pub fn new(sc: &Scenario) -> Result<Self> {
         let cfg = &sc.run.dagger;
-        Disturbance::new(&cfg.disturbance, &sc.model.system.w_box, 0)?;
+        Disturbance::new(&cfg.disturbance, &sc.model.system, 0)?;
         Ok(Rollouts {
             teacher: Arc::new(sc.model.with_label_margin(cfg.label_margin)),
             model: sc.model.clone(),
@@ -91,7 +91,7 @@ impl Rollouts {
     pub fn disturbance(&self, iteration: usize, index: usize) -> Disturbance {
         Disturbance::new(
             &self.disturbance,
-            &self.model.system.w_box,
+            &self.model.system,
             self.episode_seed(iteration, index),
         )
         .expect("validated in Rollouts::new")
@@ -219,14 +219,14 @@ pub fn validate(
 ) -> Result<Validation> {
     let m = sc.system.m();
     let kind = PolicyKind::Exact;
-    Disturbance::new(disturbance, &sc.system.w_box, 0)?;
+    Disturbance::new(disturbance, &sc.system, 0)?;
     let per: Vec<(EpisodeEnd, f64, f64, usize)> = x0s
         .par_iter()
         .enumerate()
         .map(|(i, x0)| {
             let mut p = NnPolicy { mlp: mlp.clone() };
             let mut expert = ExpertPolicy::new(sc.clone(), kind).expect("an expert for the model");
-            let d = Disturbance::new(disturbance, &sc.system.w_box, episode_seed(seed, i))
+            let d = Disturbance::new(disturbance, &sc.system, episode_seed(seed, i))
                 .expect("validated");
             let (mut se, mut k) = (0.0, 0usize);
             let e = run_episode(sc, horizon, &mut p, d, x0, |r| {
@@ -525,7 +525,7 @@ fn counterexamples(sc: &Scenario, mlp: &Arc<Mlp>, seed: u64) -> Result<Vec<(Find
         .into_par_iter()
         .map(|f| {
             let spec: DisturbanceSpec = f.disturbance.parse()?;
-            let d = Disturbance::new(&spec, &sc.model.system.w_box, 0)?;
+            let d = Disturbance::new(&spec, &sc.model.system, 0)?;
             // beta = 0: the network flies, the teacher labels, over the same
             // horizon the falsifier searched.
             let mut p = MixPolicy::new(rollouts.teacher.clone(), Some(mlp.clone()), 0.0)?;

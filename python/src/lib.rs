@@ -617,7 +617,7 @@ impl Episode {
                 return Err(value_error("argument `x0`: one state"));
             }
             let spec = disturbance_spec(disturbance)?;
-            let d = Disturbance::new(&spec, &model.system.w_box, seed)
+            let d = Disturbance::new(&spec, &model.system, seed)
                 .map_err(|e| argument_error("disturbance", e))?;
             let expert =
                 ExpertPolicy::new(model.clone(), PolicyKind::Exact).map_err(value_error)?;

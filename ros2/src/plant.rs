@@ -125,7 +125,7 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
         }
         let d = Disturbance::new(
             &opts.disturbance,
-            &model.system.w_box,
+            &model.system,
             episode_seed(opts.seed, i),
         )?;
         let mut remote = DdsPolicy {
