@@ -98,17 +98,26 @@ fn simulate_json_has_the_interface_fields() {
     ]);
     assert_eq!(code, 0, "{err}");
     let v: Value = serde_json::from_str(&out).unwrap();
+    // Every field docs/interfaces.md lists for `cbfd simulate --json`.
     for k in [
         "episodes",
         "reached",
         "collisions",
+        "timeouts",
         "min_h",
         "infeasible_steps",
         "relaxed_steps",
         "mean_time_to_goal",
+        "policy",
+        "disturbance",
+        "seed",
+        "steps",
+        "interventions",
+        "filtered_steps",
     ] {
         assert!(v.get(k).is_some(), "missing {k}: {v}");
     }
+    assert_eq!((v["policy"].as_str(), v["disturbance"].as_str()), (Some("exact"), Some("worst")));
     assert_eq!(v["episodes"], 4);
     assert_eq!(v["collisions"], 0);
 }
@@ -414,7 +423,7 @@ fn falsify_and_evaluate_print_the_same_json_on_one_thread_and_on_two() {
 }
 
 #[test]
-fn simulate_counts_the_steps_the_safety_filter_changed_for_every_policy() {
+fn simulate_counts_the_steps_the_safety_filter_changed_for_every_expert() {
     let run = |policy: &str| -> Value {
         let (code, out, err) = cbfd(&[
             "simulate",

@@ -155,10 +155,11 @@ fn the_slurm_scripts_run_and_merge() {
     let _ = std::fs::remove_dir_all(&results);
 }
 
-/// The image holds what the jobs name: the binary on the PATH and the configs where
-/// the Kubernetes commands look for them.
+/// The Dockerfile's text names what the jobs use: the binary on the PATH and the
+/// configs where the Kubernetes commands look for them. No image is built here: its
+/// base image comes from a container registry, which this machine does not reach.
 #[test]
-fn the_dockerfile_ships_what_the_jobs_use() {
+fn the_dockerfile_copies_what_the_jobs_name() {
     let docker = std::fs::read_to_string(root().join("Dockerfile")).unwrap();
     assert!(docker.contains("COPY config /opt/cbfd/config"));
     assert!(docker.contains("/usr/local/bin/cbfd"));

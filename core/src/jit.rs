@@ -111,6 +111,9 @@ impl CompiledTape {
 
     fn run<R, const N: usize>(&self, vars: &[f64], read: impl FnOnce(&[f64]) -> R) -> R {
         let outputs = self.tape.outputs();
+        // The code writes every output into `out`: never more than it holds
+        // (`Graph::tape` refuses more than `MAX_OUTPUTS`).
+        assert!(outputs <= N, "a tape of {outputs} outputs, a buffer of {N}");
         let mut out = [MaybeUninit::<f64>::uninit(); N];
         match &self.native {
             Some(native) => {
@@ -295,6 +298,27 @@ mod tests {
     use crate::symbolic::Graph;
     use rand::rngs::Xoshiro256PlusPlus;
     use rand::{RngExt, SeedableRng};
+
+    // Several outputs may name one register, so a tape of few registers could ask for
+    // more outputs than the stack buffer holds: `Graph::tape` refuses them, and the
+    // largest tape it accepts runs, its outputs all equal.
+    #[test]
+    fn a_tape_with_more_outputs_than_the_buffer_is_refused() {
+        use crate::symbolic::{SymbolicError, MAX_TAPE};
+        let mut g = Graph::new();
+        let x = g.var(0);
+        let one = g.constant(1.0);
+        let y = g.add(x, one);
+        assert_eq!(
+            g.tape(&vec![y; 3000]).unwrap_err(),
+            SymbolicError::TooManyOutputs(3000)
+        );
+        let tape = g.tape(&vec![y; MAX_TAPE]).unwrap();
+        let code = CompiledTape::new(tape);
+        assert!(code.is_native());
+        let all_equal = code.with_outputs(&[2.0], |o| o.len() == MAX_TAPE && o.iter().all(|v| *v == 3.0));
+        assert!(all_equal);
+    }
 
     // Every operation and function, with their derivatives, equal bit for bit to the
     // interpreter at random points (and at points where they are not finite).

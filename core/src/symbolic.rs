@@ -69,6 +69,10 @@ pub enum SymbolicError {
     NotDifferentiable(&'static str),
     /// The compiled values need more than [`MAX_TAPE`] instructions.
     TooLarge(usize),
+    /// More than [`MAX_TAPE`] outputs: the compiled code writes each into a buffer of
+    /// at most that many (several outputs may name one register, so registers alone
+    /// do not bound them).
+    TooManyOutputs(usize),
 }
 
 impl fmt::Display for SymbolicError {
@@ -81,6 +85,9 @@ impl fmt::Display for SymbolicError {
                 f,
                 "its derivatives need {n} instructions, at most {MAX_TAPE}"
             ),
+            SymbolicError::TooManyOutputs(n) => {
+                write!(f, "a tape of {n} outputs, at most {MAX_TAPE}")
+            }
         }
     }
 }
@@ -385,6 +392,9 @@ impl Graph {
 
     /// The tape that computes `outputs`, in that order.
     pub fn tape(&self, outputs: &[NodeId]) -> Result<Tape, SymbolicError> {
+        if outputs.len() > MAX_TAPE {
+            return Err(SymbolicError::TooManyOutputs(outputs.len()));
+        }
         // Nodes only refer to earlier ones, so marking back from the outputs and then
         // emitting in id order is a topological order. `uses` counts the needed
         // parents of each node (and the outputs): a product read once, by a sum, is

@@ -17,9 +17,20 @@ fn replaced(from: &str, to: &str) -> String {
 }
 
 #[test]
-fn shipped_scenarios_load() {
-    Scenario::from_toml(WATER).unwrap();
-    Scenario::from_toml(include_str!("../../config/double_integrator.toml")).unwrap();
+fn every_shipped_scenario_in_config_loads() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");
+    let mut loaded = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let text = std::fs::read_to_string(&path).unwrap();
+            if let Err(e) = Scenario::from_toml(&text) {
+                panic!("{}: {e}", path.display());
+            }
+            loaded += 1;
+        }
+    }
+    assert!(loaded >= 8, "{loaded} scenario files in {}", dir.display());
 }
 
 #[test]
