@@ -536,6 +536,27 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
         "2,0..3,1",
         "--out",
         out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    // The box lies outside the obstacle's layer (psi_1 cannot reach 0 within one
+    // hold from it): cleared, with no layer volume to share.
+    let v: Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!((v["cleared"].as_u64(), v["boxes"].as_u64()), (Some(1), Some(1)), "{v}");
+    assert_eq!(v["barriers"][0]["volume"], 0.0, "{v}");
+    assert_eq!(v["rate_bounded"], false, "{v}");
+    // `--everywhere` asks the row there too.
+    let (code, stdout, err) = cbfd(&[
+        "certify",
+        "--config",
+        "config/double_integrator.toml",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--region",
+        "2,0..3,1",
+        "--everywhere",
+        "--out",
+        out.to_str().unwrap(),
         "--record",
         rrd.to_str().unwrap(),
         "--json",
@@ -579,6 +600,7 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
         with_region.to_str().unwrap(),
         "--weights",
         weights.to_str().unwrap(),
+        "--everywhere",
         "--out",
         out.to_str().unwrap(),
         "--json",

@@ -416,6 +416,9 @@ fn certify_parts_sharded_merge_to_the_unsharded_certificate_bit_for_bit() {
         "900",
         "--seed",
         "2",
+        // Next to obstacle 3, so that its layer has boxes of several verdicts.
+        "--region",
+        "6,3.5,-3.2..9,6.5,3.2",
     ];
     three_shards(&base, &dir.join("shards"));
     let merged_out = dir.join("merged");
@@ -454,8 +457,10 @@ fn certify_parts_sharded_merge_to_the_unsharded_certificate_bit_for_bit() {
     let boxes = whole["boxes"].as_u64().unwrap();
     assert!((300..=900).contains(&boxes), "{boxes} boxes");
     // Boxes of several verdicts, from every part.
-    assert!(whole["verified"].as_f64().unwrap() > 0.1);
-    assert!(whole["falsified"].as_f64().unwrap() > 0.01);
+    assert!(whole["worst_certified_bound"].is_number(), "some box verified: {whole}");
+    assert!(whole["falsified"].as_f64().unwrap() > 0.01, "{whole}");
+    assert!(whole["undecided"].as_f64().unwrap() > 0.01, "{whole}");
+    assert!(whole["cleared"].as_u64().unwrap() > 10, "{whole}");
     let file = |d: &Path| {
         untimed(json(
             &std::fs::read_to_string(d.join("certify.json")).unwrap(),

@@ -61,10 +61,11 @@ pub struct Leaf {
     pub upper: Vec<f64>,
     pub verdict: Verdict,
     /// The smallest certified lower bound over the barriers, less its held-step
-    /// margin where that was computed (verified boxes: `>= 0`).
+    /// margin where that was computed (verified boxes: `>= 0`; cleared: infinite).
+    #[serde(with = "extended")]
     pub bound: f64,
     /// The largest held-step margin over the barriers (0: not computed).
-    #[serde(default)]
+    #[serde(default, with = "extended")]
     pub margin: f64,
     /// The estimated share of the box in the union set `K`.
     pub safe_share: f64,
@@ -76,8 +77,9 @@ pub struct Leaf {
     #[serde(default)]
     pub layer_shares: Vec<f64>,
     /// Per barrier: `None` when the box is clear of its layer, else the bound of what
-    /// `psi_1` can lose in one hold from the box (the barrier asks its row there).
-    #[serde(default)]
+    /// `psi_1` can lose in one hold from the box (the barrier asks its row there;
+    /// infinite where it has no bound).
+    #[serde(default, with = "extended_options")]
     pub losses: Vec<Option<f64>>,
     /// Per barrier: its row is proven over the box (or not asked).
     #[serde(default)]
@@ -89,7 +91,8 @@ pub struct Leaf {
 pub struct BarrierShares {
     pub barrier: String,
     /// `epsilon_j`: the largest bound of what `psi_1` can lose in one hold among the
-    /// boxes where the barrier asked its row. Every box where the barrier's
+    /// boxes where the barrier asked its row (of the finite ones: a box whose hold's
+    /// enclosure does not close, or whose values may be NaN, asks every row). Every box where the barrier's
     /// `min_W psi_1` is provably at least its loss was cleared, so the layer lies
     /// within `{min_W psi_1 < epsilon_j}` up to the boxes' width.
     pub epsilon: Option<f64>,
@@ -116,6 +119,70 @@ pub struct Witness {
     /// how far the network's control lies from it, says why the network fails there.
     #[serde(default, with = "window_json")]
     pub safe_controls: Option<(f64, f64)>,
+}
+
+/// An `f64` that may be infinite or NaN, which JSON has no number for: those as the
+/// strings `"inf"`, `"-inf"` and `"nan"`, so that a shard's leaves read back bit for
+/// bit through `cbfd merge`.
+mod extended {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize, Deserialize)]
+    #[serde(untagged)]
+    pub(super) enum Number {
+        Finite(f64),
+        Named(String),
+    }
+
+    pub(super) fn to_number(v: f64) -> Number {
+        if v.is_finite() {
+            Number::Finite(v)
+        } else if v.is_nan() {
+            Number::Named("nan".into())
+        } else if v > 0.0 {
+            Number::Named("inf".into())
+        } else {
+            Number::Named("-inf".into())
+        }
+    }
+
+    pub(super) fn from_number<E: serde::de::Error>(n: Number) -> Result<f64, E> {
+        match n {
+            Number::Finite(v) => Ok(v),
+            Number::Named(s) => match s.as_str() {
+                "inf" => Ok(f64::INFINITY),
+                "-inf" => Ok(f64::NEG_INFINITY),
+                "nan" => Ok(f64::NAN),
+                other => Err(E::custom(format!("`{other}` is not a number"))),
+            },
+        }
+    }
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        to_number(*v).serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        from_number(Number::deserialize(d)?)
+    }
+}
+
+/// [`extended`] for a list of optional numbers (`null`: none).
+mod extended_options {
+    use super::extended::{from_number, to_number, Number};
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[Option<f64>], s: S) -> Result<S::Ok, S::Error> {
+        let v: Vec<Option<Number>> = v.iter().map(|o| o.map(to_number)).collect();
+        v.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Option<f64>>, D::Error> {
+        let v: Vec<Option<Number>> = Vec::deserialize(d)?;
+        v.into_iter()
+            .map(|o| o.map(from_number).transpose())
+            .collect()
+    }
 }
 
 /// A window's infinite side is `null` in JSON (which has no infinity), and reads back
@@ -512,6 +579,7 @@ impl CertifyReport {
                     epsilon: leaves
                         .iter()
                         .filter_map(|l| l.losses.get(j).copied().flatten())
+                        .filter(|v| v.is_finite())
                         .reduce(f64::max),
                     volume: if total > 0.0 { layer / total } else { 0.0 },
                     verified: part(&|l| row_ok(l)),

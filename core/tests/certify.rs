@@ -1104,3 +1104,96 @@ fn a_jump_of_w_collides_where_a_rate_bounded_turn_does_not() {
     assert!(jump < 0.0, "a jump to -0.1: min h {jump}");
     assert!(turn >= 0.0, "a turn at the rate bound: min h {turn}");
 }
+
+/// The certified shield's theorem, flown: a network (small and random, so that the
+/// shield both passes it through and falls back), its certificate over the
+/// workspace, and 10 000 episodes of `certified` at the certificate's hold from states
+/// of the robust safe set drawn in the layers (some barrier's `min_W psi_1 <= 1`),
+/// 5 000 under the worst rate-bounded `w` and 5 000 under random rate-bounded `w`.
+/// No episode collides unless the shield's sampled-data QP relaxed at some step
+/// before (no control of `U` met the rows grown by the margin); those are counted.
+/// The bare network, from the same states, collides: the states are not harmless.
+#[test]
+fn the_certified_shield_never_collides_from_the_robust_safe_set() {
+    use cbfd_core::certificate::Certificate;
+    use cbfd_core::policy::ShieldedPolicy;
+    use cbfd_core::simulate::{run_episode, EpisodeEnd};
+    use rayon::prelude::*;
+    use std::sync::Arc;
+    let sc = Arc::new(model("water_vehicle_turn_limited.toml"));
+    assert!(sc.system.rate_bound[0] > 0.0);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(40);
+    let features = FeatureMap::for_model(&sc);
+    let mlp = Arc::new(network(
+        &sc,
+        features,
+        vec![
+            random_layer(&mut rng, 4, 16, 1.0),
+            random_layer(&mut rng, 16, 1, 1.0),
+        ],
+        Activation::Relu,
+    ));
+    let region = BoxSet::new(&[0.0, 0.0, -std::f64::consts::PI], &[10.0, 12.0, std::f64::consts::PI]);
+    let settings = CertifySettings {
+        max_boxes: 20_000,
+        parts: 2,
+        ..Default::default()
+    };
+    let report = certify(&sc, &mlp, &region, &settings).unwrap();
+    let cert = Arc::new(Certificate::new(&report, &sc, &mlp, 22));
+    assert!(cert.proven_share() > 0.1, "{}", cert.proven_share());
+    let w_box = sc.system.w_box.clone();
+    let mut starts = Vec::new();
+    while starts.len() < 10_000 {
+        let x: Vec<f64> = (0..3)
+            .map(|i| rng.random_range(region.lower[i]..region.upper[i]))
+            .collect();
+        let mut in_layer = false;
+        sc.for_each_row(&x, |_, row| in_layer |= row.min_psi_1(&w_box) <= 1.0);
+        if sc.safe_set_margin(&x) >= 0.0 && in_layer {
+            starts.push(x);
+        }
+    }
+    let tally: Vec<(bool, bool, bool, bool)> = starts
+        .par_iter()
+        .enumerate()
+        .map(|(i, x0)| {
+            let spec = if i % 2 == 0 {
+                DisturbanceSpec::Worst
+            } else {
+                DisturbanceSpec::Random
+            };
+            let d = Disturbance::new(&spec, &sc.system, i as u64).unwrap();
+            let mut shield = ShieldedPolicy::new(mlp.clone(), sc.clone())
+                .with_certificate(cert.clone())
+                .unwrap();
+            let mut relaxed_before_end = false;
+            let mut passed_through = false;
+            let e = run_episode(&sc, 150, &mut shield, d.clone(), x0, |r| {
+                relaxed_before_end |= r.control.status != QpStatus::Solved;
+                passed_through |= !r.control.intervened;
+            });
+            let mut bare = cbfd_core::policy::NnPolicy { mlp: mlp.clone() };
+            let alone = run_episode(&sc, 150, &mut bare, d, x0, |_| {});
+            (
+                e.end == EpisodeEnd::Collision,
+                relaxed_before_end,
+                passed_through,
+                alone.end == EpisodeEnd::Collision,
+            )
+        })
+        .collect();
+    let bare_collisions = tally.iter().filter(|t| t.3).count();
+    let collided = tally.iter().filter(|t| t.0).count();
+    let unexplained = tally.iter().filter(|t| t.0 && !t.1).count();
+    let relaxed = tally.iter().filter(|t| t.1).count();
+    let network_steps = tally.iter().filter(|t| t.2).count();
+    eprintln!(
+        "10 000 episodes of `certified`: {collided} collided, {unexplained} of them without a \
+         relaxed step; {relaxed} episodes had a relaxed step; the network flew in {network_steps}; \
+         the bare network collided in {bare_collisions}"
+    );
+    assert_eq!(unexplained, 0, "{collided} collisions, {relaxed} relaxed");
+    assert!(network_steps > 1000, "{network_steps}");
+    assert!(bare_collisions > 1000, "{bare_collisions}");
+}
