@@ -243,6 +243,9 @@ pub fn print(
 ) -> anyhow::Result<()> {
     if json {
         println!("{}", serde_json::to_string_pretty(v)?);
+        if !report.rate_bounded {
+            eprintln!("{}", disturbance_line(report));
+        }
     } else {
         print!("{}", summary(config, report));
         let lookup = if wrote_lookup {
