@@ -106,7 +106,9 @@ pub struct Ros2ControllerArgs {
 pub struct Ros2PlantArgs {
     #[command(flatten)]
     pub common: Ros2Common,
-    #[arg(long, value_enum, default_value = "realtime")]
+    /// realtime (an absolute-time grid at dt) or lockstep (each step as soon as its
+    /// control arrives).
+    #[arg(long, default_value = "realtime")]
     pub clock: Clock,
     #[arg(long, default_value_t = 1)]
     pub episodes: usize,
@@ -204,7 +206,9 @@ pub struct NetworkArgs {
 /// What the plant runs; `up` forwards it to the plant it starts.
 #[derive(clap::Args, Clone)]
 pub struct PlantRun {
-    #[arg(long, value_enum, default_value = "realtime")]
+    /// realtime (an absolute-time grid at dt) or lockstep (each step as soon as its
+    /// control arrives).
+    #[arg(long, default_value = "realtime")]
     pub clock: Clock,
     /// Run N episodes from X0 samples, print the summary and exit (else serve commands).
     #[arg(long)]

@@ -7,12 +7,9 @@ use cbfd_core::Model;
 use std::path::Path;
 use std::sync::Arc;
 
-/// Loads a weights file and checks it against the model.
+/// Loads a weights file (the daemon's reader) and checks it against the model.
 pub fn load(path: &Path, sc: &Model) -> anyhow::Result<Arc<Mlp>> {
-    let bytes =
-        std::fs::read(path).with_context(|| format!("reading weights {}", path.display()))?;
-    let mlp =
-        Mlp::from_safetensors(&bytes).with_context(|| format!("weights {}", path.display()))?;
+    let mlp = cbfd_daemon::policies::read_weights(path)?;
     mlp.check_against(sc)
         .with_context(|| format!("weights {}", path.display()))?;
     Ok(Arc::new(mlp))

@@ -38,12 +38,19 @@ pub enum QpStatus {
 }
 
 impl QpStatus {
+    pub const ALL: [QpStatus; 3] = [QpStatus::Solved, QpStatus::Relaxed, QpStatus::Infeasible];
+
     pub fn as_str(&self) -> &'static str {
         match self {
             QpStatus::Solved => "solved",
             QpStatus::Relaxed => "relaxed",
             QpStatus::Infeasible => "infeasible",
         }
+    }
+
+    /// The status [`QpStatus::as_str`] names (`None`: no status has that name).
+    pub fn from_name(name: &str) -> Option<QpStatus> {
+        QpStatus::ALL.into_iter().find(|s| s.as_str() == name)
     }
 }
 

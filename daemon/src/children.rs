@@ -162,11 +162,7 @@ impl RtOptions {
 
 impl PlantRunSpec {
     fn render(&self, v: &mut Vec<OsString>) {
-        let clock = match self.clock {
-            Clock::Realtime => "realtime",
-            Clock::Lockstep => "lockstep",
-        };
-        push(v, "--clock", clock);
+        push(v, "--clock", self.clock.as_str());
         if let Some(n) = self.episodes {
             push(v, "--episodes", n.to_string());
         }

@@ -38,12 +38,31 @@ pub fn plant_client(index: usize) -> u64 {
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Clock {
     /// Absolute-time grid at `dt`.
     Realtime,
     /// The next step as soon as the control arrives: as fast as possible, deterministic.
     Lockstep,
+}
+
+impl Clock {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Clock::Realtime => "realtime",
+            Clock::Lockstep => "lockstep",
+        }
+    }
+}
+
+impl std::str::FromStr for Clock {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        [Clock::Realtime, Clock::Lockstep]
+            .into_iter()
+            .find(|c| c.as_str() == s)
+            .ok_or_else(|| format!("unknown clock `{s}` (realtime, lockstep)"))
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -375,7 +394,7 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
             disturbance: opts.disturbance.to_string(),
             seed: opts.seed,
             dt: model.dt,
-            clock: format!("{:?}", opts.clock).to_lowercase(),
+            clock: opts.clock.as_str().to_string(),
             tally,
             deadline_misses: extras.iter().map(|e| e.misses).sum(),
             refused_steps: extras.iter().map(|e| e.refused).sum(),

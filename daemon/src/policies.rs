@@ -23,16 +23,7 @@ pub fn build(
     beta: f64,
     label_margin: f64,
 ) -> anyhow::Result<Box<dyn Policy>> {
-    let mlp = match weights {
-        Some(path) => {
-            let named =
-                |e: &dyn std::fmt::Display| anyhow::anyhow!("weights `{}`: {e}", path.display());
-            let bytes = std::fs::read(path).map_err(|e| named(&e))?;
-            let mlp = Mlp::from_safetensors(&bytes).map_err(|e| named(&e))?;
-            Some(Arc::new(mlp))
-        }
-        None => None,
-    };
+    let mlp = weights.map(read_weights).transpose()?.map(Arc::new);
     // Only `certified` reads it: a swap to another policy needs no certificate.
     let certificate = certificate
         .filter(|_| kind == PolicyKind::Certified)
@@ -46,6 +37,14 @@ pub fn build(
         beta,
         label_margin,
     )?)
+}
+
+/// A weights file (what `cbfd dagger` writes), parsed and validated: the one reader
+/// of weights files; an error names the file.
+pub fn read_weights(path: &Path) -> anyhow::Result<Mlp> {
+    let named = |e: &dyn std::fmt::Display| anyhow::anyhow!("weights `{}`: {e}", path.display());
+    let bytes = std::fs::read(path).map_err(|e| named(&e))?;
+    Mlp::from_safetensors(&bytes).map_err(|e| named(&e))
 }
 
 /// A certificate file (`cbfd certify --out DIR` writes `DIR/certificate.safetensors`),

@@ -227,12 +227,7 @@ fn control_values(c: &Control, h_min: f64, compute_ns: u64) -> [(&'static str, S
 
 /// The control a diagnostic reports (what the plant counts, as `simulate` does).
 pub fn control_of(d: &DiagnosticStatus) -> Option<Control> {
-    let status = match d.value("qp_status")? {
-        "solved" => cbfd_core::qp::QpStatus::Solved,
-        "relaxed" => cbfd_core::qp::QpStatus::Relaxed,
-        "infeasible" => cbfd_core::qp::QpStatus::Infeasible,
-        _ => return None,
-    };
+    let status = cbfd_core::qp::QpStatus::from_name(d.value("qp_status")?)?;
     Some(Control {
         status,
         filtered: d.value("filtered")?.parse().ok()?,

@@ -189,7 +189,7 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
     );
     Ok(PlantReport {
         summary,
-        clock: format!("{:?}", opts.clock).to_lowercase(),
+        clock: opts.clock.as_str().to_string(),
         deadline_misses: misses,
         round_trip_p50_ns: q(0.5),
         round_trip_p99_ns: q(0.99),
