@@ -53,11 +53,11 @@ fn ros2_common(
     c: &Ros2Common,
 ) -> anyhow::Result<(
     cbfd_core::Scenario,
-    cbfd_core::ros2_settings::Ros2Settings,
+    cbfd_ros2::settings::Ros2Settings,
     u16,
 )> {
     let sc = cbfd_clients::load_scenario(&c.config)?;
-    let mut settings = sc.run.ros2.clone();
+    let mut settings = cbfd_ros2::settings::Ros2Settings::of(&sc)?;
     if let Some(ns) = &c.namespace {
         settings
             .set_namespace(ns)

@@ -4,7 +4,7 @@
 
 mod common;
 
-use cbfd_core::ros2_settings::Ros2Settings;
+use cbfd_ros2::settings::Ros2Settings;
 use cbfd_ros2::dds::{self, RosNode};
 use cbfd_ros2::msgs::{DiagnosticArray, DiagnosticStatus, Float64MultiArray, Twist, TwistStamped};
 use common::{config, root, Proc};

@@ -35,7 +35,8 @@ fn parse_message(key: &str, message: &str) -> String {
 }
 
 impl Error {
-    pub(crate) fn invalid(key: impl Into<String>, message: impl Into<String>) -> Self {
+    /// A scenario key with a bad value (also for tables that other crates read).
+    pub fn invalid(key: impl Into<String>, message: impl Into<String>) -> Self {
         Error::Invalid {
             key: key.into(),
             message: message.into(),

@@ -38,7 +38,6 @@ pub mod nn;
 pub mod policy;
 pub mod qp;
 pub mod reference;
-pub mod ros2_settings;
 pub mod scenario;
 pub mod shard;
 pub mod simulate;

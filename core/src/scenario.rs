@@ -11,7 +11,6 @@ use crate::limits::*;
 use crate::model::{Goal, Model};
 use crate::nn::Activation;
 use crate::reference::Reference;
-use crate::ros2_settings::{Ros2Settings, Ros2Spec};
 use crate::system::{BoxSet, Dynamics, System};
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
@@ -166,8 +165,11 @@ pub struct RunSettings {
     /// `[certify]`: the region `cbfd certify` and `dagger --certify` cover when no
     /// `--region` is given (`None`: `X0` widened to the obstacle field).
     pub certify_region: Option<BoxSet>,
-    /// `[ros2]`: the namespace, QoS and Twist mapping of `cbfd ros2`.
-    pub ros2: Ros2Settings,
+    /// `[ros2]`, as written: the `cbfd-ros2` crate gives it its meaning (and its
+    /// errors), so the math holds no ROS.
+    pub ros2: Option<toml::Table>,
+    /// The names the file's expressions may use, for tables other crates read.
+    pub names: ExpressionNames,
 }
 
 impl RunSettings {
@@ -211,8 +213,7 @@ struct ScenarioFile {
     dagger: DaggerConfig,
     #[serde(default)]
     nn: NnConfig,
-    #[serde(default)]
-    ros2: Ros2Spec,
+    ros2: Option<toml::Table>,
 }
 
 /// `[map]`: which pairs of states are positions in the plane, for the pictures.
@@ -822,7 +823,12 @@ impl Scenario {
         }
 
         let mut run = run_settings(&raw, horizon_s, dt, system.n())?;
-        run.ros2 = Ros2Settings::from_spec(&raw.ros2, &exprs.states, &exprs.inputs, &exprs.params)?;
+        run.ros2 = raw.ros2.clone();
+        run.names = ExpressionNames {
+            states: exprs.states.clone(),
+            inputs: exprs.inputs.clone(),
+            params: exprs.params.clone(),
+        };
         let rows_tape = RowsTape::new(&system, &barriers)
             .map_err(|e| Error::invalid("barrier", format!("the robust rows: {e}")))?;
         let mut model = Model {
@@ -856,6 +862,15 @@ impl Scenario {
             run,
         })
     }
+}
+
+/// The names a scenario's expressions use: its states (`x1`..`xn` for a built-in
+/// system), inputs and named constants.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ExpressionNames {
+    pub states: Vec<String>,
+    pub inputs: Vec<String>,
+    pub params: BTreeMap<String, f64>,
 }
 
 /// What the names in a scenario's expressions mean: the states (`x1`..`xn` for a
@@ -1227,7 +1242,8 @@ fn run_settings(raw: &ScenarioFile, horizon_s: f64, dt: f64, n: usize) -> Result
         dagger,
         nn,
         certify_region,
-        ros2: Ros2Settings::default(),
+        ros2: None,
+        names: ExpressionNames::default(),
     })
 }
 

@@ -5,7 +5,7 @@
 use crate::dds::{self, RosNode};
 use crate::msgs::Float64MultiArray;
 use crate::plant::now_stamp;
-use cbfd_core::ros2_settings::Ros2Settings;
+use crate::settings::Ros2Settings;
 use cbfd_core::Model;
 use cbfd_daemon::signals;
 use hdrhistogram::Histogram;

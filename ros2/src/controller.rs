@@ -6,7 +6,7 @@
 use crate::dds::{self, RosNode, Writer};
 use crate::msgs::*;
 use cbfd_core::policy::{Control, Policy, PolicyKind};
-use cbfd_core::ros2_settings::Ros2Settings;
+use crate::settings::Ros2Settings;
 use cbfd_core::Model;
 use cbfd_daemon::signals;
 use cbfd_daemon::wire::{check_state, ReplyError};

@@ -3,7 +3,7 @@
 //! RustDDS, which can set the source timestamp a reply carries.
 
 use crate::msgs::{RosMessage, Stamp};
-use cbfd_core::ros2_settings::{Reliability, Ros2Settings};
+use crate::settings::{Reliability, Ros2Settings};
 use ros2_client::dds::rustdds;
 use ros2_client::qos::{Durability, History, WhenFull};
 pub use ros2_client::Subscription;

@@ -8,3 +8,4 @@ pub mod controller;
 pub mod dds;
 pub mod msgs;
 pub mod plant;
+pub mod settings;

@@ -11,7 +11,7 @@ use crate::dds::{self, RosNode, Writer};
 use crate::msgs::*;
 use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
 use cbfd_core::policy::{Control, Policy};
-use cbfd_core::ros2_settings::Ros2Settings;
+use crate::settings::Ros2Settings;
 use cbfd_core::shard::episode_seed;
 use cbfd_core::simulate::{run_episode_while, trace_header, trace_line, Summary, Tally};
 use cbfd_core::Model;

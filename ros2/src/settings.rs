@@ -1,17 +1,18 @@
 //! `[ros2]`: how the scenario meets ROS 2 (`cbfd ros2 controller` and `plant`): the
 //! namespace, the QoS of the state and the control, and an optional mapping of the
-//! control onto `geometry_msgs/msg/Twist`. Plain data, checked when the file loads;
-//! the DDS side lives in the `cbfd-ros2` crate.
+//! control onto `geometry_msgs/msg/Twist`. The scenario file keeps the table as it
+//! is written (`cbfd_core` holds no ROS); its meaning and its errors are here.
 
-use crate::error::{Error, Result};
-use crate::expr::{Names, Program, Smoothness};
+use cbfd_core::expr::{Names, Program, Smoothness};
+use cbfd_core::scenario::ExpressionNames;
+use cbfd_core::{Error, Result, Scenario};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 
 /// The file's `[ros2]` table.
 #[derive(Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub(crate) struct Ros2Spec {
+struct Ros2Spec {
     namespace: Option<String>,
     reliability: Option<Reliability>,
     depth: Option<usize>,
@@ -94,14 +95,24 @@ impl Ros2Settings {
         Ok(())
     }
 
-    /// Checks `spec`; `states` and `inputs` are the names a Twist field may use,
-    /// `params` the named constants. Errors name the key.
-    pub(crate) fn from_spec(
-        spec: &Ros2Spec,
-        states: &[String],
-        inputs: &[String],
-        params: &BTreeMap<String, f64>,
-    ) -> Result<Ros2Settings> {
+    /// The scenario's `[ros2]` table (the defaults without one); errors name the key.
+    pub fn of(sc: &Scenario) -> Result<Ros2Settings> {
+        let Some(table) = &sc.run.ros2 else {
+            return Ok(Ros2Settings::default());
+        };
+        let spec: Ros2Spec = serde_path_to_error::deserialize(toml::Value::Table(table.clone()))
+            .map_err(|e| {
+                let path = e.path().to_string();
+                let key = if path == "." { "ros2".to_string() } else { format!("ros2.{path}") };
+                Error::invalid(&key, e.into_inner().to_string())
+            })?;
+        Ros2Settings::from_spec(&spec, &sc.run.names)
+    }
+
+    /// Checks `spec`; the states and inputs of `names` are what a Twist field may
+    /// use, its params the named constants. Errors name the key.
+    fn from_spec(spec: &Ros2Spec, names: &ExpressionNames) -> Result<Ros2Settings> {
+        let (states, inputs, params) = (&names.states, &names.inputs, &names.params);
         let mut s = Ros2Settings::default();
         if let Some(ns) = &spec.namespace {
             s.set_namespace(ns)
@@ -199,23 +210,23 @@ mod tests {
 
 #[cfg(test)]
 mod scenario_tests {
-    use crate::Scenario;
+    use super::Ros2Settings;
+    use cbfd_core::Scenario;
 
-    /// The water vehicle's file with its `[ros2]` tables replaced by `ros2`.
-    fn load(ros2: &str) -> crate::Result<Scenario> {
+    /// The water vehicle's file with its `[ros2]` tables replaced by `ros2`, and its
+    /// settings.
+    fn load(ros2: &str) -> cbfd_core::Result<Ros2Settings> {
         let text = include_str!("../../config/water_vehicle.toml");
         let base = &text[..text.find("[ros2]").expect("the file has [ros2]")];
-        Scenario::from_toml(&format!("{base}\n{ros2}"))
+        Ros2Settings::of(&Scenario::from_toml(&format!("{base}\n{ros2}"))?)
     }
 
     #[test]
     fn the_ros2_table_is_read_with_its_defaults() {
-        let s = load("").unwrap().run.ros2;
+        let s = load("").unwrap();
         assert_eq!(s, super::Ros2Settings::default());
         let s = load("[ros2]\nnamespace = \"/robot_1/\"\nreliability = \"reliable\"\ndepth = 5\n[ros2.twist]\nangular_z = \"2 * u + x3\"\n")
-            .unwrap()
-            .run
-            .ros2;
+            .unwrap();
         assert_eq!(s.namespace, "/robot_1");
         assert_eq!(s.reliability, super::Reliability::Reliable);
         assert_eq!(s.depth, 5);
