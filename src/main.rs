@@ -51,11 +51,7 @@ fn run(command: Command) -> anyhow::Result<()> {
 /// The scenario, the DDS domain and the `[ros2]` settings with `--namespace` applied.
 fn ros2_common(
     c: &Ros2Common,
-) -> anyhow::Result<(
-    cbfd_core::Scenario,
-    cbfd_ros2::settings::Ros2Settings,
-    u16,
-)> {
+) -> anyhow::Result<(cbfd_core::Scenario, cbfd_ros2::settings::Ros2Settings, u16)> {
     let sc = cbfd_clients::load_scenario(&c.config)?;
     let mut settings = cbfd_ros2::settings::Ros2Settings::of(&sc)?;
     if let Some(ns) = &c.namespace {

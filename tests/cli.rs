@@ -117,7 +117,10 @@ fn simulate_json_has_the_interface_fields() {
     ] {
         assert!(v.get(k).is_some(), "missing {k}: {v}");
     }
-    assert_eq!((v["policy"].as_str(), v["disturbance"].as_str()), (Some("exact"), Some("worst")));
+    assert_eq!(
+        (v["policy"].as_str(), v["disturbance"].as_str()),
+        (Some("exact"), Some("worst"))
+    );
     assert_eq!(v["episodes"], 4);
     assert_eq!(v["collisions"], 0);
 }
@@ -542,7 +545,11 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
     // The box lies outside the obstacle's layer (psi_1 cannot reach 0 within one
     // hold from it): cleared, with no layer volume to share.
     let v: Value = serde_json::from_str(&stdout).unwrap();
-    assert_eq!((v["cleared"].as_u64(), v["boxes"].as_u64()), (Some(1), Some(1)), "{v}");
+    assert_eq!(
+        (v["cleared"].as_u64(), v["boxes"].as_u64()),
+        (Some(1), Some(1)),
+        "{v}"
+    );
     assert_eq!(v["barriers"][0]["volume"], 0.0, "{v}");
     assert_eq!(v["rate_bounded"], false, "{v}");
     // `--everywhere` asks the row there too.

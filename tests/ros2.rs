@@ -4,9 +4,9 @@
 
 mod common;
 
-use cbfd_ros2::settings::Ros2Settings;
 use cbfd_ros2::dds::{self, RosNode};
 use cbfd_ros2::msgs::{DiagnosticArray, DiagnosticStatus, Float64MultiArray, Twist, TwistStamped};
+use cbfd_ros2::settings::Ros2Settings;
 use common::{config, root, Proc};
 use serde_json::Value;
 use std::process::{Command, Stdio};

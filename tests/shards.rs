@@ -457,7 +457,10 @@ fn certify_parts_sharded_merge_to_the_unsharded_certificate_bit_for_bit() {
     let boxes = whole["boxes"].as_u64().unwrap();
     assert!((300..=900).contains(&boxes), "{boxes} boxes");
     // Boxes of several verdicts, from every part.
-    assert!(whole["worst_certified_bound"].is_number(), "some box verified: {whole}");
+    assert!(
+        whole["worst_certified_bound"].is_number(),
+        "some box verified: {whole}"
+    );
     assert!(whole["falsified"].as_f64().unwrap() > 0.01, "{whole}");
     assert!(whole["undecided"].as_f64().unwrap() > 0.01, "{whole}");
     assert!(whole["cleared"].as_u64().unwrap() > 10, "{whole}");

@@ -70,11 +70,7 @@ pub fn bench_states(scenario: &Scenario, count: usize, seed: u64) -> anyhow::Res
         let x0 = sc
             .sample_initial_states(1, seed ^ (i as u64 + 77))
             .remove(0);
-        let d = Disturbance::new(
-            &DisturbanceSpec::Random,
-            &sc.system,
-            episode_seed(seed, i),
-        )?;
+        let d = Disturbance::new(&DisturbanceSpec::Random, &sc.system, episode_seed(seed, i))?;
         let mut k = 0;
         let want = count - states.len();
         let mut traj = Vec::new();

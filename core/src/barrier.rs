@@ -879,7 +879,9 @@ impl RowEnclosure {
             || self.lg_h[..m].iter().any(Interval::is_nan)
             || self.a[..m].iter().any(Interval::is_nan)
             || self.p_lin[..l].iter().any(Interval::is_nan)
-            || self.p_quad[..l].iter().any(|r| r[..l].iter().any(Interval::is_nan))
+            || self.p_quad[..l]
+                .iter()
+                .any(|r| r[..l].iter().any(Interval::is_nan))
             || self.coupling[..m * l].iter().any(Interval::is_nan)
     }
 

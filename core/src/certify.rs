@@ -554,7 +554,10 @@ impl CertifyReport {
             .map(|(_, r)| r.lipschitz.clone())
             .reduce(largest_each)
             .flatten();
-        let names = order.first().map(|(_, r)| r.barriers.clone()).unwrap_or_default();
+        let names = order
+            .first()
+            .map(|(_, r)| r.barriers.clone())
+            .unwrap_or_default();
         let barriers = names
             .iter()
             .enumerate()
@@ -594,7 +597,10 @@ impl CertifyReport {
         CertifyReport {
             barriers,
             rate_bounded: order.first().is_some_and(|(_, r)| r.rate_bounded),
-            cleared: leaves.iter().filter(|l| l.verdict == Verdict::Cleared).count(),
+            cleared: leaves
+                .iter()
+                .filter(|l| l.verdict == Verdict::Cleared)
+                .count(),
             hold: order.first().map_or(0.0, |(_, r)| r.hold),
             verified: share(Verdict::Verified),
             falsified: share(Verdict::Falsified),
@@ -834,12 +840,18 @@ impl Judge<'_> {
             bound = bound.min(if nan { f64::NEG_INFINITY } else { b });
         }
         let margin = asked.iter().map(|j| margins[*j]).fold(0.0, f64::max);
-        let asked_rows: Vec<RowEnclosure> =
-            asked.iter().map(|j| enclosures[*j].clone()).collect();
+        let asked_rows: Vec<RowEnclosure> = asked.iter().map(|j| enclosures[*j].clone()).collect();
         let proven_infeasible = !nan
             && bound < 0.0
             && no_control_meets_the_rows(&asked_rows, model.system.u_box.as_ref(), w_box, m);
-        let drawn = self.draw(lo, hi, &losses, bound >= 0.0 || proven_infeasible, deciding, rng);
+        let drawn = self.draw(
+            lo,
+            hi,
+            &losses,
+            bound >= 0.0 || proven_infeasible,
+            deciding,
+            rng,
+        );
         let verdict = if bound >= 0.0 {
             Some(Verdict::Verified)
         } else if proven_infeasible {

@@ -205,8 +205,9 @@ impl Disturbance {
             }
             // |w_k'| <= half the width * sum a w / sum a: slow the sines to the bound.
             let total: f64 = ch.iter().map(|s| s.0).sum();
-            let slope = 0.5 * (w_box.upper[k] - w_box.lower[k]) * ch.iter().map(|s| s.0 * s.1).sum::<f64>()
-                / total;
+            let slope =
+                0.5 * (w_box.upper[k] - w_box.lower[k]) * ch.iter().map(|s| s.0 * s.1).sum::<f64>()
+                    / total;
             if rate_bound[k] > 0.0 && slope > rate_bound[k] {
                 let scale = rate_bound[k] / slope;
                 ch.iter_mut().for_each(|s| s.1 *= scale);
@@ -294,17 +295,22 @@ mod tests {
         let mut rate = NO_RATE;
         rate[0] = 0.5;
         for seed in 0..50 {
-            let mut d = Disturbance::with_bounds(&DisturbanceSpec::Random, &w_box(), &rate, seed).unwrap();
+            let mut d =
+                Disturbance::with_bounds(&DisturbanceSpec::Random, &w_box(), &rate, seed).unwrap();
             let mut prev = d.value(0.0, || unreachable!())[0];
             for k in 1..2000 {
                 let w = d.value(k as f64 * dt, || unreachable!())[0];
-                assert!((w - prev).abs() <= 0.5 * dt * (1.0 + 1e-9), "seed {seed} step {k}");
+                assert!(
+                    (w - prev).abs() <= 0.5 * dt * (1.0 + 1e-9),
+                    "seed {seed} step {k}"
+                );
                 assert!(w_box().contains(&[w]));
                 prev = w;
             }
         }
         let flip = |k: usize| if (k / 37) % 2 == 0 { 0.1 } else { -0.1 };
-        let mut worst = Disturbance::with_bounds(&DisturbanceSpec::Worst, &w_box(), &rate, 0).unwrap();
+        let mut worst =
+            Disturbance::with_bounds(&DisturbanceSpec::Worst, &w_box(), &rate, 0).unwrap();
         let mut prev = worst.value(0.0, || [flip(0); MAX_DISTURBANCES])[0];
         assert_eq!(prev, 0.1);
         let mut turned_at_the_bound = 0;
@@ -316,7 +322,8 @@ mod tests {
             prev = w;
         }
         assert!(turned_at_the_bound > 100, "{turned_at_the_bound}");
-        let mut free = Disturbance::with_bounds(&DisturbanceSpec::Worst, &w_box(), &NO_RATE, 0).unwrap();
+        let mut free =
+            Disturbance::with_bounds(&DisturbanceSpec::Worst, &w_box(), &NO_RATE, 0).unwrap();
         assert_eq!(free.value(0.0, || [0.1; MAX_DISTURBANCES])[0], 0.1);
         assert_eq!(free.value(dt, || [-0.1; MAX_DISTURBANCES])[0], -0.1);
     }

@@ -465,7 +465,10 @@ mod tests {
                 let r = f(a, b);
                 if r.is_nan() {
                     // Only `0 / 0` is NaN among these.
-                    assert!(name == "div" && a.contains(0.0) && b.contains(0.0), "{name}({a:?}, {b:?})");
+                    assert!(
+                        name == "div" && a.contains(0.0) && b.contains(0.0),
+                        "{name}({a:?}, {b:?})"
+                    );
                     continue;
                 }
                 for (x, y) in pa.iter().zip(pb.iter()) {
@@ -487,24 +490,45 @@ mod tests {
         let cases = [
             ("ln of [-1, 2]", Interval::new(-1.0, 2.0).call1(Func1::Ln)),
             ("ln of [-2, -1]", Interval::new(-2.0, -1.0).call1(Func1::Ln)),
-            ("sqrt of [-1, 4]", Interval::new(-1.0, 4.0).call1(Func1::Sqrt)),
-            ("sqrt of [-4, -1]", Interval::new(-4.0, -1.0).call1(Func1::Sqrt)),
+            (
+                "sqrt of [-1, 4]",
+                Interval::new(-1.0, 4.0).call1(Func1::Sqrt),
+            ),
+            (
+                "sqrt of [-4, -1]",
+                Interval::new(-4.0, -1.0).call1(Func1::Sqrt),
+            ),
             ("x^0.5 of [-1, 4]", Interval::new(-1.0, 4.0).powf(0.5)),
             (
                 "[1, inf] / [1, inf]",
                 Interval::new(1.0, f64::INFINITY).div(Interval::new(1.0, f64::INFINITY)),
             ),
-            ("[-1, 1] / [-1, 1]", Interval::new(-1.0, 1.0).div(Interval::new(-1.0, 1.0))),
+            (
+                "[-1, 1] / [-1, 1]",
+                Interval::new(-1.0, 1.0).div(Interval::new(-1.0, 1.0)),
+            ),
             (
                 "inf - inf",
                 Interval::point(f64::INFINITY).sub(Interval::point(f64::INFINITY)),
             ),
             ("the point NaN", Interval::point(f64::NAN)),
-            ("NaN + 1", Interval::point(f64::NAN).add(Interval::point(1.0))),
-            ("hull with NaN", Interval::new(0.0, 1.0).hull(&Interval::point(f64::NAN))),
-            ("ln(sqrt([-1, 1]))", Interval::new(-1.0, 1.0).call1(Func1::Sqrt).ln()),
+            (
+                "NaN + 1",
+                Interval::point(f64::NAN).add(Interval::point(1.0)),
+            ),
+            (
+                "hull with NaN",
+                Interval::new(0.0, 1.0).hull(&Interval::point(f64::NAN)),
+            ),
+            (
+                "ln(sqrt([-1, 1]))",
+                Interval::new(-1.0, 1.0).call1(Func1::Sqrt).ln(),
+            ),
             ("sin of NaN", Interval::point(f64::NAN).call1(Func1::Sin)),
-            ("sin of [0, inf]", Interval::new(0.0, f64::INFINITY).call1(Func1::Sin)),
+            (
+                "sin of [0, inf]",
+                Interval::new(0.0, f64::INFINITY).call1(Func1::Sin),
+            ),
         ];
         for (name, r) in cases {
             assert!(r.is_nan(), "{name}: {r:?}");
@@ -539,7 +563,10 @@ mod tests {
         ];
         for (name, r) in kept {
             assert!(r.is_nan(), "{name} of NaN: {r:?}");
-            assert!(!(r.lo >= 0.0) && !(r.hi < 0.0), "{name}: a test passes on {r:?}");
+            assert!(
+                !(r.lo >= 0.0) && !(r.hi < 0.0),
+                "{name}: a test passes on {r:?}"
+            );
         }
         // A quotient by an interval around 0 that is never 0 / 0 is some number or an
         // infinity: the whole line, not NaN.
@@ -563,7 +590,10 @@ mod tests {
     fn sin_and_cos_keep_their_crests_at_large_arguments() {
         let a = 36204801719.05781f64;
         let r = Interval::new(a, a.next_up()).call1(Func1::Sin);
-        assert!(r.hi >= 1.0 && r.lo <= a.sin().min(a.next_up().sin()), "{r:?}");
+        assert!(
+            r.hi >= 1.0 && r.lo <= a.sin().min(a.next_up().sin()),
+            "{r:?}"
+        );
         let c = Interval::new(a, a.next_up()).call1(Func1::Cos);
         assert!(c.lo <= -1.0 && c.hi >= 1.0, "{c:?}");
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
@@ -584,8 +614,16 @@ mod tests {
             let (s, c) = (iv.call1(Func1::Sin), iv.call1(Func1::Cos));
             let mut x = lo;
             while x <= hi {
-                assert!(s.contains(x.sin()), "sin {iv:?} = {s:?} misses sin({x}) = {}", x.sin());
-                assert!(c.contains(x.cos()), "cos {iv:?} = {c:?} misses cos({x}) = {}", x.cos());
+                assert!(
+                    s.contains(x.sin()),
+                    "sin {iv:?} = {s:?} misses sin({x}) = {}",
+                    x.sin()
+                );
+                assert!(
+                    c.contains(x.cos()),
+                    "cos {iv:?} = {c:?} misses cos({x}) = {}",
+                    x.cos()
+                );
                 x = x.next_up();
             }
         }

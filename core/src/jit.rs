@@ -316,7 +316,9 @@ mod tests {
         let tape = g.tape(&vec![y; MAX_TAPE]).unwrap();
         let code = CompiledTape::new(tape);
         assert!(code.is_native());
-        let all_equal = code.with_outputs(&[2.0], |o| o.len() == MAX_TAPE && o.iter().all(|v| *v == 3.0));
+        let all_equal = code.with_outputs(&[2.0], |o| {
+            o.len() == MAX_TAPE && o.iter().all(|v| *v == 3.0)
+        });
         assert!(all_equal);
     }
 

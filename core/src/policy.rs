@@ -6,11 +6,11 @@
 use crate::barrier::RowSet;
 use crate::certificate::Certificate;
 use crate::error::{Error, Result};
+use crate::held_step::HeldStep;
+use crate::interval::Interval;
 use crate::limits::MAX_INPUTS;
 use crate::model::Model;
 use crate::nn::Mlp;
-use crate::held_step::HeldStep;
-use crate::interval::Interval;
 use crate::qp::{solve_exact, solve_exact_inputs, ClarabelQp, QpStatus};
 use crate::symbolic::Scalar;
 use std::fmt;

@@ -388,12 +388,16 @@ fn the_lookup_proves_only_states_of_verified_boxes() {
         }
         proven += 1;
         let in_a = |v: Verdict| {
-            report.leaves.iter().any(|l| {
-                l.verdict == v && (0..2).all(|i| l.lower[i] <= x[i] && x[i] <= l.upper[i])
-            })
+            report
+                .leaves
+                .iter()
+                .any(|l| l.verdict == v && (0..2).all(|i| l.lower[i] <= x[i] && x[i] <= l.upper[i]))
         };
         let (verified, cleared) = (in_a(Verdict::Verified), in_a(Verdict::Cleared));
-        assert!(verified || cleared, "{x:?} proven outside every verified or cleared box");
+        assert!(
+            verified || cleared,
+            "{x:?} proven outside every verified or cleared box"
+        );
         // The network's own control, unchecked.
         let mut nn = [0.0];
         mlp.forward(&x, &mut nn);
@@ -916,7 +920,11 @@ fn a_network_that_may_be_nan_proves_nothing() {
             Verdict::Verified | Verdict::Cleared | Verdict::ProvenInfeasible
         );
         if l.lower[0] < 8.5 {
-            assert!(!proven, "{:?} where the network may be NaN: {l:?}", l.verdict);
+            assert!(
+                !proven,
+                "{:?} where the network may be NaN: {l:?}",
+                l.verdict
+            );
         } else {
             proven_right += proven as usize;
         }
@@ -1009,10 +1017,7 @@ class_k = [2.0, 8.0]
     assert!(exact.verified > 0.0, "{exact:?}");
     let tilted = certify_with(" + 1e-12 * x3");
     assert_eq!(tilted.verified, 0.0);
-    assert!(tilted
-        .leaves
-        .iter()
-        .all(|l| l.verdict != Verdict::Verified));
+    assert!(tilted.leaves.iter().all(|l| l.verdict != Verdict::Verified));
 }
 
 /// The hold is bound to the certificate: it reads back from the file, and a
@@ -1072,7 +1077,12 @@ fn a_jump_of_w_collides_where_a_rate_bounded_turn_does_not() {
     let row = sc.row(2, &x0);
     assert!((row.h - 0.01).abs() < 2e-4, "h = {}", row.h);
     let psi_1 = |w: f64| row.psi_series(&[w, 0.0, 0.0, 0.0])[1];
-    assert!(psi_1(0.1).abs() < 2e-3 && psi_1(-0.1) < -0.3, "{} {}", psi_1(0.1), psi_1(-0.1));
+    assert!(
+        psi_1(0.1).abs() < 2e-3 && psi_1(-0.1) < -0.3,
+        "{} {}",
+        psi_1(0.1),
+        psi_1(-0.1)
+    );
     let rate = sc.system.rate_bound[0];
     assert!(rate > 0.0, "the file declares the rate bound");
     let fly = |w_at: &dyn Fn(usize, f64) -> f64| {
@@ -1099,7 +1109,13 @@ fn a_jump_of_w_collides_where_a_rate_bounded_turn_does_not() {
     };
     let held = fly(&|_, _| 0.1);
     let jump = fly(&|k, _| if k == 0 { 0.1 } else { -0.1 });
-    let turn = fly(&|k, w: f64| if k == 0 { 0.1 } else { (w - rate * sc.dt).max(-0.1) });
+    let turn = fly(&|k, w: f64| {
+        if k == 0 {
+            0.1
+        } else {
+            (w - rate * sc.dt).max(-0.1)
+        }
+    });
     assert!(held >= 0.0, "held at +0.1: min h {held}");
     assert!(jump < 0.0, "a jump to -0.1: min h {jump}");
     assert!(turn >= 0.0, "a turn at the rate bound: min h {turn}");
@@ -1133,7 +1149,10 @@ fn the_certified_shield_never_collides_from_the_robust_safe_set() {
         ],
         Activation::Relu,
     ));
-    let region = BoxSet::new(&[0.0, 0.0, -std::f64::consts::PI], &[10.0, 12.0, std::f64::consts::PI]);
+    let region = BoxSet::new(
+        &[0.0, 0.0, -std::f64::consts::PI],
+        &[10.0, 12.0, std::f64::consts::PI],
+    );
     let settings = CertifySettings {
         max_boxes: 20_000,
         parts: 2,

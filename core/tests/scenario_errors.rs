@@ -345,7 +345,9 @@ fn the_certify_region_is_read_and_a_bad_one_names_its_key() {
     // The shipped region is the workspace: it holds X0 and every obstacle.
     let region = shipped.run.certify_region.expect("the shipped region");
     let x0 = &shipped.model.initial;
-    assert!((0..3).all(|i| region.lower()[i] <= x0.lower()[i] && x0.upper()[i] <= region.upper()[i]));
+    assert!(
+        (0..3).all(|i| region.lower()[i] <= x0.lower()[i] && x0.upper()[i] <= region.upper()[i])
+    );
     assert_eq!(region.lower()[..2], [0.0, 0.0]);
     assert!(Scenario::from_toml(&base)
         .unwrap()

@@ -328,11 +328,8 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
                 if signals::stop_requested() {
                     break;
                 }
-                let d = Disturbance::new(
-                    &opts.disturbance,
-                    &sc.system,
-                    episode_seed(opts.seed, i),
-                )?;
+                let d =
+                    Disturbance::new(&opts.disturbance, &sc.system, episode_seed(opts.seed, i))?;
                 let (s, e) = ctx.episode(i as u64 + 1, x0, d, horizon, opts.strict)?;
                 summaries.push(s);
                 extras.push(e);

@@ -5,8 +5,8 @@
 
 use crate::dds::{self, RosNode, Writer};
 use crate::msgs::*;
-use cbfd_core::policy::{Control, Policy, PolicyKind};
 use crate::settings::Ros2Settings;
+use cbfd_core::policy::{Control, Policy, PolicyKind};
 use cbfd_core::Model;
 use cbfd_daemon::signals;
 use cbfd_daemon::wire::{check_state, ReplyError};

@@ -9,9 +9,9 @@ use crate::controller::control_of;
 use crate::dds::Subscription;
 use crate::dds::{self, RosNode, Writer};
 use crate::msgs::*;
+use crate::settings::Ros2Settings;
 use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
 use cbfd_core::policy::{Control, Policy};
-use crate::settings::Ros2Settings;
 use cbfd_core::shard::episode_seed;
 use cbfd_core::simulate::{run_episode_while, trace_header, trace_line, Summary, Tally};
 use cbfd_core::Model;
@@ -123,11 +123,7 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
         if signals::stop_requested() {
             break;
         }
-        let d = Disturbance::new(
-            &opts.disturbance,
-            &model.system,
-            episode_seed(opts.seed, i),
-        )?;
+        let d = Disturbance::new(&opts.disturbance, &model.system, episode_seed(opts.seed, i))?;
         let mut remote = DdsPolicy {
             ports: &mut ports,
             opts: &opts,

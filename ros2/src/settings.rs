@@ -103,7 +103,11 @@ impl Ros2Settings {
         let spec: Ros2Spec = serde_path_to_error::deserialize(toml::Value::Table(table.clone()))
             .map_err(|e| {
                 let path = e.path().to_string();
-                let key = if path == "." { "ros2".to_string() } else { format!("ros2.{path}") };
+                let key = if path == "." {
+                    "ros2".to_string()
+                } else {
+                    format!("ros2.{path}")
+                };
                 Error::invalid(&key, e.into_inner().to_string())
             })?;
         Ros2Settings::from_spec(&spec, &sc.run.names)
