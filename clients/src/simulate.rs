@@ -61,7 +61,7 @@ pub fn serial(
         .iter()
         .enumerate()
     {
-        let d = Disturbance::new(disturbance, &sys, episode_seed(seed, i))?;
+        let d = Disturbance::new(disturbance, sys, episode_seed(seed, i))?;
         let ep = i as u64 + 1;
         let e = run_episode(model, scenario.run.horizon, &mut p, d, x0, |r| {
             on_step(ep, r)

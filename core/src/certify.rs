@@ -981,7 +981,8 @@ impl Judge<'_> {
             let layer: Vec<bool> = losses
                 .iter()
                 .zip(&minimum)
-                .map(|(loss, v)| loss.is_some_and(|l| self.everywhere || !(*v > l)))
+                // A NaN value counts as in the layer.
+                .map(|(loss, v)| loss.is_some_and(|l| self.everywhere || v.is_nan() || *v <= l))
                 .collect();
             if !layer.iter().any(|b| *b) {
                 continue;

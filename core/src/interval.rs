@@ -563,10 +563,8 @@ mod tests {
         ];
         for (name, r) in kept {
             assert!(r.is_nan(), "{name} of NaN: {r:?}");
-            assert!(
-                !(r.lo >= 0.0) && !(r.hi < 0.0),
-                "{name}: a test passes on {r:?}"
-            );
+            let passes = r.lo >= 0.0 || r.hi < 0.0;
+            assert!(!passes, "{name}: a test passes on {r:?}");
         }
         // A quotient by an interval around 0 that is never 0 / 0 is some number or an
         // infinity: the whole line, not NaN.
