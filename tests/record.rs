@@ -107,6 +107,8 @@ fn up_with_a_recorder(extra: &[&str]) {
         .collect();
     let (recorded, dropped) = (nums[0], nums[1]);
     assert_eq!(recorded + dropped, steps, "{line}");
+    // A recorder that drops everything would count right too: most steps must land.
+    assert!(2 * recorded >= steps, "{line}");
     let rows = decode(&rrd);
     assert_eq!(rows["/plots/control/u/u"], recorded);
     for ep in 1..=3 {

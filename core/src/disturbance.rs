@@ -308,7 +308,13 @@ mod tests {
                 prev = w;
             }
         }
-        let flip = |k: usize| if (k / 37).is_multiple_of(2) { 0.1 } else { -0.1 };
+        let flip = |k: usize| {
+            if (k / 37).is_multiple_of(2) {
+                0.1
+            } else {
+                -0.1
+            }
+        };
         let mut worst =
             Disturbance::with_bounds(&DisturbanceSpec::Worst, &w_box(), &rate, 0).unwrap();
         let mut prev = worst.value(0.0, || [flip(0); MAX_DISTURBANCES])[0];

@@ -236,6 +236,10 @@ fn sweep(text: &str, bad: impl Fn(&str, &toml::Value) -> Option<toml::Value>) ->
     leaves(&root, String::new(), &mut all);
     let mut tried = 0;
     for path in all {
+        // `[ros2]` is the ROS crate's to read, and its tests sweep it.
+        if path.starts_with("ros2") {
+            continue;
+        }
         let mut v = root.clone();
         let Some(new) = bad(&path, at(&mut v, &path)) else {
             continue;

@@ -292,15 +292,28 @@ fn a_small_dagger_run_keeps_the_algorithms_promises() {
     }
     assert!(r[3].falsified_min_h.is_none());
     assert_eq!(state.x0s.len(), 10 + 3 * 2);
-    // Iteration 0's rollouts (the expert's) are those of the episodes run alone.
+    // Iteration 0's rollouts (the expert's) are those of the episodes run alone: the
+    // same states and labels, bit for bit, in episode order at the head of D.
     let rollouts = Rollouts::new(&sc).unwrap();
     let x0s = sc.model.sample_initial_states(10, sc.run.dagger.seed);
-    let alone: usize = x0s
-        .iter()
-        .enumerate()
-        .map(|(i, x0)| rollouts.episode(0, i, x0, 1.0, None).unwrap().len())
-        .sum();
-    assert_eq!(alone, r[0].new_samples);
+    let (n, m) = (sc.model.system.n(), sc.model.system.m());
+    let mut alone = Dataset::new(n, m);
+    for (i, x0) in x0s.iter().enumerate() {
+        alone.extend(&rollouts.episode(0, i, x0, 1.0, None).unwrap());
+    }
+    assert_eq!(alone.len(), r[0].new_samples);
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let d = &state.dataset;
+    assert_eq!(
+        bits(&alone.states),
+        bits(&d.states[..alone.states.len()]),
+        "the states differ"
+    );
+    assert_eq!(
+        bits(&alone.labels),
+        bits(&d.labels[..alone.labels.len()]),
+        "the labels differ"
+    );
     // The best is first by (fewer collisions, more reached, smaller imitation RMSE).
     let key = |v: &Validation| (v.collisions, std::cmp::Reverse(v.reached), v.imitation_rmse);
     let best = dagger::best(r, Select::Validation).unwrap();

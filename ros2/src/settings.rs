@@ -245,6 +245,10 @@ mod scenario_tests {
         for (table, key) in [
             ("[ros2]\nnamespace = \"cbfd\"\n", "ros2.namespace"),
             ("[ros2]\ndepth = 0\n", "ros2.depth"),
+            ("[ros2]\ndepth = \"seven\"\n", "ros2.depth"),
+            ("[ros2]\nnamespace = 3\n", "ros2.namespace"),
+            ("[ros2]\nstamped_twist = \"yes\"\n", "ros2.stamped_twist"),
+            ("[ros2.twist]\nangular_z = 2\n", "ros2.twist.angular_z"),
             ("[ros2]\nstamped_twist = true\n", "ros2.stamped_twist"),
             ("[ros2]\nreliability = \"sometimes\"\n", "ros2.reliability"),
             ("[ros2]\nqos = 1\n", "qos"),
