@@ -529,22 +529,28 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
     std::fs::write(&weights, mlp.to_safetensors().unwrap()).unwrap();
     let out = dir.join("out");
     let rrd = dir.join("certificate.rrd");
-    let (code, stdout, err) = cbfd(&[
-        "certify",
-        "--config",
-        "config/double_integrator.toml",
-        "--weights",
-        weights.to_str().unwrap(),
-        "--region",
-        "2,0..3,1",
-        "--out",
-        out.to_str().unwrap(),
-        "--json",
-    ]);
-    assert_eq!(code, 0, "{err}");
+    // `certify` on the box `[2, 3] x [0, 1]` with `extra` flags: its JSON.
+    let certify_box = |extra: &[&str]| -> Value {
+        let mut args = vec![
+            "certify",
+            "--config",
+            "config/double_integrator.toml",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--region",
+            "2,0..3,1",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let (code, stdout, err) = cbfd(&args);
+        assert_eq!(code, 0, "{err}");
+        serde_json::from_str(&stdout).unwrap()
+    };
     // The box lies outside the obstacle's layer (psi_1 cannot reach 0 within one
     // hold from it): cleared, with no layer volume to share.
-    let v: Value = serde_json::from_str(&stdout).unwrap();
+    let v = certify_box(&[]);
     assert_eq!(
         (v["cleared"].as_u64(), v["boxes"].as_u64()),
         (Some(1), Some(1)),
@@ -553,23 +559,7 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
     assert_eq!(v["barriers"][0]["volume"], 0.0, "{v}");
     assert_eq!(v["rate_bounded"], false, "{v}");
     // `--everywhere` asks the row there too.
-    let (code, stdout, err) = cbfd(&[
-        "certify",
-        "--config",
-        "config/double_integrator.toml",
-        "--weights",
-        weights.to_str().unwrap(),
-        "--region",
-        "2,0..3,1",
-        "--everywhere",
-        "--out",
-        out.to_str().unwrap(),
-        "--record",
-        rrd.to_str().unwrap(),
-        "--json",
-    ]);
-    assert_eq!(code, 0, "{err}");
-    let v: Value = serde_json::from_str(&stdout).unwrap();
+    let v = certify_box(&["--everywhere", "--record", rrd.to_str().unwrap()]);
     assert_eq!(v["verified"], 1.0, "{v}");
     assert_eq!(v["falsified"], 0.0, "{v}");
     assert_eq!(v["proven_infeasible"], 0.0, "{v}");

@@ -1,28 +1,33 @@
-//! A certificate for a trained network against its robust CBF condition: branch and
-//! bound over boxes of states. In each box, for each barrier, a sound lower bound of
-//! the robust row at the network's control,
-//! `Lg Lf^{m-1} h(x) . pi(x) + Psi(x) + min_W P(x, w) - rate term`, from interval
-//! enclosures of the row's pieces (the rows tape over [`Interval`]s) and of the
-//! deployed `f32` kernel's output ([`Mlp::output_bounds`]), less the sampled-data
+//! A certificate for a trained network against its robust CBF condition, about what
+//! users fear: no collision. Branch and bound over boxes of the workspace. In each
+//! box, for each barrier, a sound lower bound of the robust row at the network's
+//! control, `Lg Lf^{m-1} h(x) . pi(x) + Psi(x) + min_W P(x, w) - rate term`, from
+//! interval enclosures of the row's pieces (the rows tape over [`Interval`]s) and of
+//! the deployed `f32` kernel's output ([`Mlp::output_bounds`]), less the sampled-data
 //! margin of the held control ([`HeldStep`]). A box is
 //! - dropped when it provably lies outside the union set
-//!   `K = {h >= 0, max_W psi_1 >= 0}`: under a constant `w*` the theorem keeps
-//!   `C_1 n C_2(w*)` invariant, and `K` holds every such set, so the rows are asked
-//!   wherever a trajectory the theorem speaks of can be (docs/certify.md);
-//! - *verified* when every bound is at least its margin: the network's held control
-//!   satisfies every robust row at every state the system passes through during the
-//!   hold from any state of the box;
-//! - *proven infeasible* when an interval bound shows that no `u` in `U` meets the
-//!   rows anywhere in the box: no controller meets the robust CBF condition there;
-//! - *falsified* when one of a few states drawn in it lies in `K` and the kernel's
-//!   control violates a row there although some `u` in `U` meets every row (the
-//!   witness: not a proof, a state to look at), once the box is small (a larger box
-//!   with a witness is split, to localize it);
+//!   `K = {h >= 0, max_W psi_1 >= 0}`, where no trajectory the theorem speaks of goes;
+//! - *cleared* when no barrier asks its row there: from every state of it, each
+//!   barrier's `min_W psi_1` is at least what `psi_1` can lose in one hold under any
+//!   control in `U` (the hold's enclosure). The boxes where a barrier is not clear
+//!   are its *layer*;
+//! - *verified* when every row its layers ask holds with its margin: the network's
+//!   held control satisfies those rows at every state the system passes through
+//!   during the hold from any state of the box;
+//! - *proven infeasible* when an interval bound shows that no `u` in `U` meets those
+//!   rows anywhere in the box;
+//! - *falsified* when one of a few states drawn in it lies in a layer and the
+//!   kernel's control violates that barrier's row there although some `u` in `U`
+//!   meets every row (the witness: not a proof, a state to look at), once the box is
+//!   small (a larger box with a witness is split, to localize it);
 //! - otherwise split along its widest side (relative to the region), until the budget
 //!   of boxes is spent (*undecided*).
 //!
-//! Only *verified* and *proven infeasible* are proofs. Volumes are of `K`: each box
-//! counts the share of its volume in `K`, estimated from states drawn in it.
+//! Nothing whose value may be NaN is proven. Only *cleared*, *verified* and *proven
+//! infeasible* are proofs; with them, docs/math.md proves that no trajectory from
+//! `C(w(0))` collides while it stays in the workspace and its samples in the layers
+//! lie in verified boxes. Volumes are of the layers: each box counts the share of the
+//! states drawn in it that lie in `K` and in some layer.
 
 use crate::barrier::{RowEnclosure, RowsTape};
 use crate::error::{Error, Result};
@@ -67,7 +72,8 @@ pub struct Leaf {
     /// The largest held-step margin over the barriers (0: not computed).
     #[serde(default, with = "extended")]
     pub margin: f64,
-    /// The estimated share of the box in the union set `K`.
+    /// The estimated share of the box in `K` and in some barrier's layer (what the
+    /// report's shares weigh).
     pub safe_share: f64,
     /// A state drawn in the box has no control in `U` that meets every robust row
     /// (looked for in infeasible and falsified boxes).
@@ -915,7 +921,8 @@ impl Judge<'_> {
                 let least = e.psi_1(w_box).lo;
                 let loss = match (&reach, self.held) {
                     (Some(r), Some(h)) => {
-                        if r[j].may_be_nan() {
+                        // The rate below needs the row's structure over the reach.
+                        if r[j].may_be_nan() || !r[j].structure_holds() {
                             return Some(f64::INFINITY);
                         }
                         let rate = r[j].psi_1_rate_lower(u, w_box);
