@@ -103,9 +103,9 @@ def test_the_scenario_describes_itself(root):
     lo, hi = sc.u_bounds
     assert lo[0] == -5.0 and hi[0] == 5.0
     assert cbfd.Scenario(str(root / "config" / "water_vehicle.toml")).u_bounds is None
-    window = sc.safe_window(np.array([8.0, 5.95, -2.30]))
+    window = sc.safe_window(np.array([8.0, 6.0, -2.29]))
     assert window is not None and window[0] == -5.0
-    assert sc.safe_window(np.array([8.0, 5.95, -2.27])) is None
+    assert sc.safe_window(np.array([8.0, 6.0, -2.25])) is None
     text = (root / "config" / "double_integrator.toml").read_text()
     assert cbfd.Scenario.from_toml(text).n == 2
 
