@@ -73,6 +73,9 @@ pub enum Ros2Command {
     Plant(Ros2PlantArgs),
     /// The state-to-control round trip over DDS against a controller node it starts.
     Bench(Ros2BenchArgs),
+    /// A safety filter: the robust CBF QP between a planner's cmd_vel_nominal and the
+    /// robot's cmd_vel, for each state on odom (docs/ros2.md).
+    Filter(Ros2FilterArgs),
 }
 
 /// Where a ROS 2 node is: its scenario, DDS domain and namespace.
@@ -86,6 +89,10 @@ pub struct Ros2Common {
     /// The topics' namespace (default: the file's [ros2] namespace, else /cbfd).
     #[arg(long)]
     pub namespace: Option<String>,
+    /// ROS 2 arguments, last on the line: `-r from:=to`, `-r __node:=name`,
+    /// `-r __ns:=/ns`, `-p name:=value`.
+    #[arg(long = "ros-args", num_args = 0.., allow_hyphen_values = true, value_name = "ARGS")]
+    pub ros_args: Option<Vec<String>>,
 }
 
 #[derive(clap::Args)]
@@ -132,6 +139,18 @@ pub struct Ros2PlantArgs {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(clap::Args)]
+pub struct Ros2FilterArgs {
+    #[command(flatten)]
+    pub common: Ros2Common,
+    /// The expert that filters: exact, qp or nominal-qp (`-p policy:=` too).
+    #[arg(long, default_value = "exact")]
+    pub policy: PolicyKind,
+    /// States with an entry beyond this magnitude are refused (and the robot stopped).
+    #[arg(long, default_value_t = 1e6)]
+    pub state_limit: f64,
 }
 
 #[derive(clap::Args)]
@@ -513,6 +532,9 @@ pub struct EvalArgs {
     /// The disturbance at which to evaluate P(x, w) (default 0).
     #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
     pub w: Option<Floats>,
+    /// The nominal control the QP filters (default: the scenario's reference).
+    #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
+    pub u_ref: Option<Floats>,
     /// Also the control of this network (the deployed f32 kernel) at the state.
     #[arg(long)]
     pub weights: Option<PathBuf>,

@@ -36,6 +36,7 @@ fn run(command: Command) -> anyhow::Result<()> {
             &a.config,
             &a.state.0,
             a.w.as_ref().map(|w| w.0.as_slice()),
+            a.u_ref.as_ref().map(|u| u.0.as_slice()),
             a.weights.as_deref(),
             a.json,
         ),
@@ -48,10 +49,19 @@ fn run(command: Command) -> anyhow::Result<()> {
     }
 }
 
-/// The scenario, the DDS domain and the `[ros2]` settings with `--namespace` applied.
-fn ros2_common(
-    c: &Ros2Common,
-) -> anyhow::Result<(cbfd_core::Scenario, cbfd_ros2::settings::Ros2Settings, u16)> {
+/// Where a ROS 2 node runs: its scenario, `[ros2]` settings (with `--namespace`,
+/// `__ns` and the `-p` settings applied), DDS domain, name and remapping rules, and
+/// the `-p` parameters left for the node itself.
+struct Ros2Place {
+    sc: cbfd_core::Scenario,
+    settings: cbfd_ros2::settings::Ros2Settings,
+    domain: u16,
+    node_name: String,
+    remaps: Vec<(String, String)>,
+    args: cbfd_ros2::args::RosArgs,
+}
+
+fn ros2_place(c: &Ros2Common, default_name: &str) -> anyhow::Result<Ros2Place> {
     let sc = cbfd_clients::load_scenario(&c.config)?;
     let mut settings = cbfd_ros2::settings::Ros2Settings::of(&sc)?;
     if let Some(ns) = &c.namespace {
@@ -59,32 +69,89 @@ fn ros2_common(
             .set_namespace(ns)
             .map_err(|m| anyhow::anyhow!("argument `--namespace`: {m}"))?;
     }
+    let mut args = cbfd_ros2::args::RosArgs::parse(c.ros_args.as_deref().unwrap_or_default())
+        .map_err(anyhow::Error::msg)?;
+    if let Some(ns) = &args.namespace {
+        settings.set_namespace(ns).map_err(anyhow::Error::msg)?;
+    }
+    settings
+        .take_parameters(&mut args)
+        .map_err(anyhow::Error::msg)?;
     let domain = cbfd_ros2::dds::domain_id(c.domain)?;
-    Ok((sc, settings, domain))
+    Ok(Ros2Place {
+        sc,
+        settings,
+        domain,
+        node_name: args.node_name.clone().unwrap_or(default_name.into()),
+        remaps: std::mem::take(&mut args.remaps),
+        args,
+    })
+}
+
+/// Takes `-p policy:=` over `flag`, then refuses any other parameter.
+fn ros2_policy(
+    p: &mut Ros2Place,
+    flag: cbfd_core::policy::PolicyKind,
+    extra: &[&str],
+) -> anyhow::Result<cbfd_core::policy::PolicyKind> {
+    let policy = p
+        .args
+        .take("policy", |v| {
+            v.parse::<cbfd_core::policy::PolicyKind>()
+                .map_err(|e| e.to_string())
+        })
+        .map_err(anyhow::Error::msg)?
+        .unwrap_or(flag);
+    let mut known = cbfd_ros2::settings::Ros2Settings::PARAMETERS.to_vec();
+    known.extend(extra);
+    p.args.finish(&known).map_err(anyhow::Error::msg)?;
+    Ok(policy)
 }
 
 fn ros2(command: Ros2Command) -> anyhow::Result<()> {
     match command {
         Ros2Command::Controller(a) => {
-            let (sc, settings, domain) = ros2_common(&a.common)?;
+            let mut p = ros2_place(&a.common, cbfd_ros2::controller::NODE_NAME)?;
+            let policy = ros2_policy(&mut p, a.policy.policy, &["policy"])?;
             cbfd_ros2::controller::run(cbfd_ros2::controller::ControllerOptions {
-                model: sc.model.clone(),
-                settings,
-                domain,
-                policy: a.policy.policy,
+                model: p.sc.model.clone(),
+                settings: p.settings,
+                domain: p.domain,
+                policy,
                 weights: a.policy.network.weights,
                 certificate: a.policy.network.certificate,
                 beta: a.beta,
-                label_margin: sc.run.dagger.label_margin,
+                label_margin: p.sc.run.dagger.label_margin,
                 state_limit: a.state_limit,
+                node_name: p.node_name,
+                remaps: p.remaps,
+            })
+        }
+        Ros2Command::Filter(a) => {
+            let mut p = ros2_place(&a.common, cbfd_ros2::filter::NODE_NAME)?;
+            let policy = ros2_policy(&mut p, a.policy, &["policy"])?;
+            cbfd_ros2::filter::run(cbfd_ros2::filter::FilterOptions {
+                model: p.sc.model.clone(),
+                settings: p.settings,
+                domain: p.domain,
+                policy,
+                state_limit: a.state_limit,
+                node_name: p.node_name,
+                remaps: p.remaps,
             })
         }
         Ros2Command::Plant(a) => {
-            let (sc, settings, domain) = ros2_common(&a.common)?;
+            let p = ros2_place(&a.common, cbfd_ros2::plant::NODE_NAME)?;
+            p.args
+                .finish(&cbfd_ros2::settings::Ros2Settings::PARAMETERS)
+                .map_err(anyhow::Error::msg)?;
+            let sc = p.sc;
             let report = cbfd_ros2::plant::run(cbfd_ros2::plant::PlantOptions {
                 model: sc.model.clone(),
-                settings,
-                domain,
+                settings: p.settings,
+                domain: p.domain,
+                node_name: p.node_name,
+                remaps: p.remaps,
                 clock: a.clock,
                 episodes: a.episodes,
                 seed: a.seed,
@@ -101,7 +168,11 @@ fn ros2(command: Ros2Command) -> anyhow::Result<()> {
             Ok(())
         }
         Ros2Command::Bench(a) => {
-            let (sc, settings, domain) = ros2_common(&a.common)?;
+            let p = ros2_place(&a.common, cbfd_ros2::bench::NODE_NAME)?;
+            p.args
+                .finish(&cbfd_ros2::settings::Ros2Settings::PARAMETERS)
+                .map_err(anyhow::Error::msg)?;
+            let (sc, settings, domain) = (p.sc, p.settings, p.domain);
             let child = cbfd_ros2::controller::ControllerChild {
                 config: a.common.config.clone(),
                 domain,

@@ -6,7 +6,7 @@ speaking the ROS 2 wire as rmw_cyclonedds_cpp does (topic `rt/<ns>/<name>`, type
 
 Writes each state of STATES_JSON (a list of lists; an entry may be "nan" or "inf")
 on rt/cbfd/state with its own source timestamp, reads what comes back on
-rt/cbfd/control and rt/cbfd/diagnostics, and prints one JSON object per state:
+rt/cbfd/control and rt/cbfd/control_status, and prints one JSON object per state:
 the stamp it wrote, the control's data and label, the stamp read back, and the
 diagnostic's level, message and values.
 """
@@ -122,7 +122,7 @@ def main() -> None:
     dp = DomainParticipant(domain)
     state_w = DataWriter(dp, Topic(dp, "rt/cbfd/state", Float64MultiArray_, qos=stream), qos=stream)
     control_r = DataReader(dp, Topic(dp, "rt/cbfd/control", Float64MultiArray_, qos=stream), qos=stream)
-    diag_r = DataReader(dp, Topic(dp, "rt/cbfd/diagnostics", DiagnosticArray_, qos=reliable), qos=reliable)
+    diag_r = DataReader(dp, Topic(dp, "rt/cbfd/control_status", DiagnosticArray_, qos=reliable), qos=reliable)
 
     for x in states:
         # Discovery first, then each state until its diagnostic comes back.

@@ -2,14 +2,21 @@
 
 use anyhow::Context;
 use cbfd_core::limits::*;
-use cbfd_core::policy::{ExpertPolicy, Policy, PolicyKind};
+use cbfd_core::policy::{ExpertPolicy, PolicyKind};
 use cbfd_core::qp::{admits_control, safe_window};
 use cbfd_core::Model;
 use serde_json::{json, Value};
 use std::sync::Arc;
 
-/// The `cbfd eval` object: `psi_m = lg_lf_h . u + psi_x + p_at_w` at `w`.
-pub fn eval(scenario: &Arc<Model>, x: &[f64], w: Option<&[f64]>) -> anyhow::Result<Value> {
+/// The `cbfd eval` object: `psi_m = lg_lf_h . u + psi_x + p_at_w` at `w`, and the
+/// expert's QP (Clarabel's `u_qp` and the exact `u_exact`) for the nominal control
+/// `u_ref` (default: the scenario's reference).
+pub fn eval(
+    scenario: &Arc<Model>,
+    x: &[f64],
+    w: Option<&[f64]>,
+    nominal: Option<&[f64]>,
+) -> anyhow::Result<Value> {
     scenario
         .check_state("state", x)
         .context("argument `--state`")?;
@@ -29,10 +36,25 @@ pub fn eval(scenario: &Arc<Model>, x: &[f64], w: Option<&[f64]>) -> anyhow::Resu
         w_at[..l].copy_from_slice(w);
     }
     let mut u_ref = [0.0; MAX_INPUTS];
-    scenario.reference.control(x, &mut u_ref);
-    let mut expert = ExpertPolicy::new(scenario.clone(), PolicyKind::Qp)?;
+    match nominal {
+        None => scenario.reference.control(x, &mut u_ref),
+        Some(v) if v.len() != m => anyhow::bail!(
+            "argument `--u-ref`: expected {m} values (the inputs), got {}",
+            v.len()
+        ),
+        Some(v) => {
+            if let Some(i) = v.iter().position(|u| !u.is_finite()) {
+                anyhow::bail!("argument `--u-ref`: entry {i} is not finite");
+            }
+            u_ref[..m].copy_from_slice(v);
+        }
+    }
+    let qp = ExpertPolicy::new(scenario.clone(), PolicyKind::Qp)?;
     let mut u = [0.0; MAX_INPUTS];
-    let control = expert.control(x, &mut u[..m]);
+    let (status, _) = qp.solve(x, &u_ref[..m], &mut u[..m]);
+    let exact = ExpertPolicy::new(scenario.clone(), PolicyKind::Exact)?;
+    let mut u_exact = [0.0; MAX_INPUTS];
+    let (exact_status, _) = exact.solve(x, &u_ref[..m], &mut u_exact[..m]);
     let rows = scenario.rows(x, true);
     let admits = admits_control(&rows, sys.u_box.as_ref(), m);
     let mut barriers: Vec<Value> = Vec::new();
@@ -55,8 +77,10 @@ pub fn eval(scenario: &Arc<Model>, x: &[f64], w: Option<&[f64]>) -> anyhow::Resu
     Ok(json!({
         "state": x,
         "u_ref": &u_ref[..m],
-        "status": control.status.as_str(),
+        "status": status.as_str(),
         "u_qp": &u[..m],
+        "exact_status": exact_status.as_str(),
+        "u_exact": &u_exact[..m],
         "admits_control": admits,
         // One input: the interval of controls in U that meet every robust row (an
         // infinite side is null); null when there is none.
@@ -146,12 +170,13 @@ pub fn command(
     config: &std::path::Path,
     x: &[f64],
     w: Option<&[f64]>,
+    u_ref: Option<&[f64]>,
     weights: Option<&std::path::Path>,
     json: bool,
 ) -> anyhow::Result<()> {
     let sc = crate::load_scenario(config)?;
     let mlp = crate::weights::load_opt(weights, &sc.model)?;
-    let mut v = eval(&sc.model, x, w)?;
+    let mut v = eval(&sc.model, x, w, u_ref)?;
     if let Some(mlp) = mlp {
         let mut u = vec![0.0; sc.model.system.m()];
         mlp.forward(x, &mut u);

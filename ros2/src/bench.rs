@@ -4,7 +4,8 @@
 
 use crate::dds::{self, RosNode};
 use crate::msgs::Float64MultiArray;
-use crate::plant::now_stamp;
+use crate::msgs::Stamp;
+
 use crate::settings::Ros2Settings;
 use cbfd_core::Model;
 use cbfd_daemon::signals;
@@ -12,6 +13,9 @@ use hdrhistogram::Histogram;
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+/// The node's name in the ROS graph.
+pub const NODE_NAME: &str = "cbfd_bench";
 
 pub struct BenchOptions {
     pub model: Arc<Model>,
@@ -70,7 +74,7 @@ impl std::fmt::Display for BenchReport {
 
 fn measure(opts: &BenchOptions) -> anyhow::Result<BenchReport> {
     let s = &opts.settings;
-    let mut node = RosNode::new(opts.domain, &s.namespace, "cbfd_bench")?;
+    let mut node = RosNode::new(opts.domain, &s.namespace, NODE_NAME)?;
     let state = node.writer::<Float64MultiArray>("state", dds::stream_qos(s))?;
     let mut control = node.subscribe::<Float64MultiArray>("control", dds::stream_qos(s))?;
     let mut poll = Poll::new()?;
@@ -89,7 +93,7 @@ fn measure(opts: &BenchOptions) -> anyhow::Result<BenchReport> {
             measured_since = Some(Instant::now());
         }
         let x = &states[k % states.len()];
-        let sent = state.write_now(Float64MultiArray::vector("x".into(), x.clone()))?;
+        let sent = state.write_labelled(x.clone())?;
         let until = Instant::now() + Duration::from_secs(1);
         let mut answered = false;
         'wait: loop {
@@ -119,7 +123,7 @@ fn measure(opts: &BenchOptions) -> anyhow::Result<BenchReport> {
             }
             lost += 1;
         } else if k >= opts.warmup {
-            h.saturating_record(now_stamp().0.saturating_sub(sent.0).max(1) as u64);
+            h.saturating_record(Stamp::now().0.saturating_sub(sent.0).max(1) as u64);
         }
         k += 1;
     }

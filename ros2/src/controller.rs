@@ -1,9 +1,11 @@
 //! `cbfd ros2 controller`: a ROS 2 node that answers each state on `<ns>/state` with
 //! the control of the same policy code the iceoryx2 controller runs, on
-//! `<ns>/control` (and `<ns>/cmd_vel` with `[ros2.twist]`), and one diagnostic on
-//! `<ns>/diagnostics`. A bad state gets an error diagnostic and no control.
+//! `<ns>/control` (and `<ns>/cmd_vel` with `[ros2.twist]`), and one record on
+//! `<ns>/control_status`. A bad state gets an error record and no control. Its
+//! health goes to `/diagnostics` ([`crate::health`]).
 
 use crate::dds::{self, RosNode, Writer};
+use crate::health::{self, Health};
 use crate::msgs::*;
 use crate::settings::Ros2Settings;
 use cbfd_core::policy::{Control, Policy, PolicyKind};
@@ -28,6 +30,9 @@ pub struct ControllerOptions {
     pub label_margin: f64,
     /// States with an entry beyond this magnitude are refused.
     pub state_limit: f64,
+    /// The node's name (`__node`) and its topics' remapping rules (`--ros-args`).
+    pub node_name: String,
+    pub remaps: Vec<(String, String)>,
 }
 
 /// A controller node to start as a child process (`cbfd ros2 bench`): its command
@@ -71,34 +76,37 @@ pub fn run(opts: ControllerOptions) -> anyhow::Result<()> {
         opts.label_margin,
     )?;
     let s = &opts.settings;
-    let mut node = RosNode::new(opts.domain, &s.namespace, NODE_NAME)?;
+    let mut node = RosNode::with_remaps(
+        opts.domain,
+        &s.namespace,
+        &opts.node_name,
+        opts.remaps.clone(),
+    )?;
     let mut states = node.subscribe::<Float64MultiArray>("state", dds::stream_qos(s))?;
-    let ports = Ports {
-        control: node.writer("control", dds::stream_qos(s))?,
-        twist: match (&s.twist, s.stamped_twist) {
-            (None, _) => None,
-            (Some(_), false) => Some(TwistWriter::Plain(
-                node.writer("cmd_vel", dds::stream_qos(s))?,
-            )),
-            (Some(_), true) => Some(TwistWriter::Stamped(
-                node.writer("cmd_vel", dds::stream_qos(s))?,
-            )),
-        },
-        diagnostics: node.writer("diagnostics", dds::diagnostics_qos())?,
+    let mut ports = Ports {
+        control: node.writer("control", dds::publish_qos(s.depth))?,
+        twist: TwistWriter::new(&mut node, s)?,
+        status: node.writer(STATUS_TOPIC, dds::diagnostics_qos())?,
+        health: Health::new(&mut node, &full_name(&s.namespace, &opts.node_name))?,
     };
     let mut poll = Poll::new()?;
     poll.registry()
         .register(&mut states, Token(0), Interest::READABLE)?;
     let mut events = Events::with_capacity(4);
     eprintln!(
-        "[ros2 controller] domain {}, {}/state -> {}/control, policy {}",
+        "[ros2 controller] domain {}, node {}, {} -> {}, policy {}",
         node.domain(),
-        s.namespace,
-        s.namespace,
+        full_name(&s.namespace, &opts.node_name),
+        node.topic_name("state"),
+        node.topic_name("control"),
         opts.policy
     );
     let mut answered = 0u64;
+    ports
+        .health
+        .set(DiagnosticStatus::OK, "waiting for states", Vec::new());
     while !signals::stop_requested() {
+        ports.health.tick();
         // An interrupted poll (the stop signal) is not an error.
         if let Err(e) = poll.poll(&mut events, Some(dds::POLL)) {
             if e.kind() != std::io::ErrorKind::Interrupted {
@@ -109,9 +117,14 @@ pub fn run(opts: ControllerOptions) -> anyhow::Result<()> {
         loop {
             match states.take() {
                 Ok(Some((msg, info))) => {
-                    let stamp = dds::received_stamp(&info).unwrap_or(Stamp(0));
+                    // The stamp a plant wrote in the state's label, else the sample's
+                    // source timestamp (a bare state from any ROS 2 node).
+                    let stamp = msg
+                        .stamp()
+                        .or_else(|| dds::received_stamp(&info))
+                        .unwrap_or(Stamp(0));
                     // A write that fails loses this reply only: the node keeps serving.
-                    match answer(&msg.data, stamp, &mut *policy, &opts, &ports) {
+                    match answer(&msg.data, stamp, &mut *policy, &opts, &mut ports) {
                         Ok(()) => answered += 1,
                         Err(e) => eprintln!("[ros2 controller] {e:#}"),
                     }
@@ -120,8 +133,9 @@ pub fn run(opts: ControllerOptions) -> anyhow::Result<()> {
                 // A sample that does not decode: not this type, or truncated.
                 Err(e) => {
                     let why = format!("a state that does not decode: {e:?}");
-                    let d = diagnostic(Stamp(0), DiagnosticStatus::ERROR, why, &[]);
-                    let _ = ports.diagnostics.write_now(d);
+                    let d = record(Stamp(0), DiagnosticStatus::ERROR, why.clone(), &[]);
+                    let _ = ports.status.write(d);
+                    ports.health.event(DiagnosticStatus::ERROR, why, &[]);
                 }
             }
         }
@@ -130,28 +144,55 @@ pub fn run(opts: ControllerOptions) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The topic of the per-state records (relative: under the namespace).
+pub const STATUS_TOPIC: &str = "control_status";
+
+/// `<namespace>/<name>`, the node's fully qualified name.
+pub fn full_name(namespace: &str, name: &str) -> String {
+    format!("{}/{name}", namespace.trim_end_matches('/'))
+}
+
 struct Ports {
     control: Writer<Float64MultiArray>,
     twist: Option<TwistWriter>,
-    diagnostics: Writer<DiagnosticArray>,
+    status: Writer<DiagnosticArray>,
+    health: Health,
 }
 
-/// `cmd_vel`, as `[ros2] stamped_twist` says.
-enum TwistWriter {
+/// `cmd_vel` (ROS's default QoS), as `[ros2] stamped_twist` says.
+pub enum TwistWriter {
     Plain(Writer<Twist>),
     Stamped(Writer<TwistStamped>),
 }
 
 impl TwistWriter {
-    fn write(&self, twist: Twist, stamp: Stamp) -> anyhow::Result<()> {
+    /// The writer `[ros2.twist]` asks for, if any.
+    pub fn new(node: &mut RosNode, s: &Ros2Settings) -> anyhow::Result<Option<TwistWriter>> {
+        Ok(match (&s.twist, s.stamped_twist) {
+            (None, _) => None,
+            (Some(_), stamped) => Some(TwistWriter::on(node, stamped)?),
+        })
+    }
+
+    /// A writer of `cmd_vel`.
+    pub fn on(node: &mut RosNode, stamped: bool) -> anyhow::Result<TwistWriter> {
+        Ok(if stamped {
+            TwistWriter::Stamped(node.writer("cmd_vel", dds::default_qos())?)
+        } else {
+            TwistWriter::Plain(node.writer("cmd_vel", dds::default_qos())?)
+        })
+    }
+
+    /// Writes `twist`; a stamped one carries `stamp` in its header.
+    pub fn write(&self, twist: Twist, stamp: Stamp) -> anyhow::Result<()> {
         match self {
-            TwistWriter::Plain(w) => w.write_stamped(twist, stamp),
+            TwistWriter::Plain(w) => w.write(twist),
             TwistWriter::Stamped(w) => {
                 let header = Header {
                     stamp: stamp.time(),
                     frame_id: String::new(),
                 };
-                w.write_stamped(TwistStamped { header, twist }, stamp)
+                w.write(TwistStamped { header, twist })
             }
         }
     }
@@ -163,32 +204,33 @@ fn answer(
     stamp: Stamp,
     policy: &mut dyn Policy,
     opts: &ControllerOptions,
-    ports: &Ports,
+    ports: &mut Ports,
 ) -> anyhow::Result<()> {
     let model = &opts.model;
     let (n, m) = (model.system.n(), model.system.m());
     if let Err(e) = check_state(x, n, opts.state_limit) {
         let why = refusal(e, x, n, opts.state_limit);
-        let d = diagnostic(
-            stamp,
-            DiagnosticStatus::ERROR,
-            why,
-            &[("error", refusal_code(e).into())],
-        );
-        return ports.diagnostics.write_stamped(d, stamp);
+        let values = [("error", refusal_code(e).into())];
+        ports
+            .health
+            .event(DiagnosticStatus::ERROR, why.clone(), &values);
+        return ports
+            .status
+            .write(record(stamp, DiagnosticStatus::ERROR, why, &values));
     }
     let mut u = vec![0.0; m];
     let t0 = Instant::now();
     let control = policy.control(x, &mut u);
     let compute_ns = t0.elapsed().as_nanos() as u64;
     if u.iter().any(|v| !v.is_finite()) {
-        let d = diagnostic(
-            stamp,
-            DiagnosticStatus::ERROR,
-            "the policy produced a non-finite control".into(),
-            &[("error", "policy_failed".into())],
-        );
-        return ports.diagnostics.write_stamped(d, stamp);
+        let why = "the policy produced a non-finite control".to_string();
+        let values = [("error", "policy_failed".into())];
+        ports
+            .health
+            .event(DiagnosticStatus::ERROR, why.clone(), &values);
+        return ports
+            .status
+            .write(record(stamp, DiagnosticStatus::ERROR, why, &values));
     }
     let h_min = model
         .barriers
@@ -200,18 +242,22 @@ fn answer(
     }
     ports
         .control
-        .write_stamped(Float64MultiArray::vector(stamp.label(), u), stamp)?;
+        .write(Float64MultiArray::vector(stamp.label(), u))?;
     let level = match control.status {
         cbfd_core::qp::QpStatus::Solved => DiagnosticStatus::OK,
         _ => DiagnosticStatus::WARN,
     };
-    let d = diagnostic(
-        stamp,
+    let values = control_values(&control, h_min, compute_ns);
+    ports.health.set(
         level,
-        control.status.as_str().into(),
-        &control_values(&control, h_min, compute_ns),
+        control.status.as_str(),
+        values
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect(),
     );
-    ports.diagnostics.write_stamped(d, stamp)
+    let d = record(stamp, level, control.status.as_str().into(), &values);
+    ports.status.write(d)
 }
 
 /// The diagnostic's values of an answered state.
@@ -235,18 +281,11 @@ pub fn control_of(d: &DiagnosticStatus) -> Option<Control> {
     })
 }
 
-fn diagnostic(
-    stamp: Stamp,
-    level: u8,
-    message: String,
-    values: &[(&str, String)],
-) -> DiagnosticArray {
-    DiagnosticArray {
-        header: Header {
-            stamp: stamp.time(),
-            frame_id: String::new(),
-        },
-        status: vec![DiagnosticStatus {
+/// The per-state record of `<ns>/control_status`, stamped with the state's stamp.
+fn record(stamp: Stamp, level: u8, message: String, values: &[(&str, String)]) -> DiagnosticArray {
+    health::array(
+        stamp,
+        DiagnosticStatus {
             level,
             name: NODE_NAME.into(),
             message,
@@ -258,12 +297,12 @@ fn diagnostic(
                     value: v.clone(),
                 })
                 .collect(),
-        }],
-    }
+        },
+    )
 }
 
 /// Why a state was refused, in words.
-fn refusal(e: ReplyError, x: &[f64], n: usize, limit: f64) -> String {
+pub fn refusal(e: ReplyError, x: &[f64], n: usize, limit: f64) -> String {
     match e {
         ReplyError::BadDimension => format!(
             "state refused: it has {} entries, the scenario has {n} states",
@@ -285,7 +324,7 @@ fn refusal(e: ReplyError, x: &[f64], n: usize, limit: f64) -> String {
 }
 
 /// The `error` value of a refused state's diagnostic.
-fn refusal_code(e: ReplyError) -> &'static str {
+pub fn refusal_code(e: ReplyError) -> &'static str {
     match e {
         ReplyError::BadDimension => "bad_dimension",
         ReplyError::NotFinite => "not_finite",

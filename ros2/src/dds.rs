@@ -1,19 +1,20 @@
-//! A ROS 2 node and its topics: ros2-client's context and node (so the node takes
-//! part in the ROS graph), subscriptions through it, and writers straight on
-//! RustDDS, which can set the source timestamp a reply carries.
+//! A ROS 2 node and its topics: ros2-client's context and node, every publisher and
+//! subscription made through the node (so a ROS graph query lists them under its
+//! name), topic names resolved and remapped as ROS 2 does ([`crate::args`]).
 
+use crate::args;
 use crate::msgs::{RosMessage, Stamp};
 use crate::settings::{Reliability, Ros2Settings};
-use ros2_client::dds::rustdds;
 use ros2_client::qos::{Durability, History, WhenFull};
 pub use ros2_client::Subscription;
-use ros2_client::{Context, ContextOptions, Name, Node, NodeName, NodeOptions, QosProfile};
-use rustdds::no_key::DataWriterCdr;
-use rustdds::Timestamp;
+use ros2_client::{
+    Context, ContextOptions, Name, Node, NodeName, NodeOptions, Publisher, QosProfile,
+};
 use std::time::Duration;
 
-/// The QoS of the state and the control: `[ros2]`'s reliability, keep last `depth`,
-/// volatile.
+/// The QoS cbfd subscribes to the state and the control with: `[ros2]`'s
+/// reliability, keep last `depth`, volatile. Best effort (the default) also matches a
+/// reliable publisher.
 pub fn stream_qos(s: &Ros2Settings) -> QosProfile {
     let q = QosProfile::publisher_default()
         .durability(Durability::Volatile)
@@ -24,41 +25,66 @@ pub fn stream_qos(s: &Ros2Settings) -> QosProfile {
     }
 }
 
-/// The QoS of `diagnostics`: reliable, keep last 100 (a monitor sees every error).
-pub fn diagnostics_qos() -> QosProfile {
+/// The QoS cbfd publishes with: reliable, keep last `depth`, volatile. A reliable
+/// publisher matches a subscriber of either reliability, so `ros2 topic echo` and
+/// a node with ROS's default QoS get every topic; keep last never blocks the writer.
+pub fn publish_qos(depth: usize) -> QosProfile {
     QosProfile::publisher_default()
         .durability(Durability::Volatile)
-        .history(History::KeepLast { depth: 100 })
+        .history(History::KeepLast { depth })
         .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
 }
 
-/// One node in one DDS domain, its topics under one namespace.
+/// The QoS of the status records and `/diagnostics`: reliable, keep last 100 (a
+/// monitor sees every error).
+pub fn diagnostics_qos() -> QosProfile {
+    publish_qos(100)
+}
+
+/// ROS's default QoS (`rmw_qos_profile_default`): reliable, keep last 10, volatile.
+/// `cmd_vel` uses it, as teleop and nav2 do.
+pub fn default_qos() -> QosProfile {
+    publish_qos(10)
+}
+
+/// One node in one DDS domain, its relative topics under its namespace.
 pub struct RosNode {
     context: Context,
     node: Node,
     namespace: String,
-    publisher: rustdds::Publisher,
+    name: String,
+    remaps: Vec<(String, String)>,
 }
 
 impl RosNode {
     /// Joins DDS domain `domain` as node `<namespace>/<name>`.
     pub fn new(domain: u16, namespace: &str, name: &str) -> anyhow::Result<RosNode> {
+        RosNode::with_remaps(domain, namespace, name, Vec::new())
+    }
+
+    /// [`RosNode::new`] with `--ros-args` remapping rules for its topics.
+    pub fn with_remaps(
+        domain: u16,
+        namespace: &str,
+        name: &str,
+        remaps: Vec<(String, String)>,
+    ) -> anyhow::Result<RosNode> {
         let context = Context::with_options(ContextOptions::new().domain_id(domain))
             .map_err(|e| anyhow::anyhow!("DDS domain {domain}: {e:?}"))?;
         let node_name = NodeName::new(namespace, name)
             .map_err(|e| anyhow::anyhow!("node `{namespace}/{name}`: {e:?}"))?;
+        // No parameter services: their replies need a spinner thread, and cbfd's
+        // parameters are set at start (`-p`).
+        let options = NodeOptions::new().start_parameter_services(false);
         let node = context
-            .new_node(node_name, NodeOptions::new())
+            .new_node(node_name, options)
             .map_err(|e| anyhow::anyhow!("node `{namespace}/{name}`: {e:?}"))?;
-        let publisher = context
-            .domain_participant()
-            .create_publisher(&rustdds::QosPolicyBuilder::new().build())
-            .map_err(|e| anyhow::anyhow!("DDS publisher: {e:?}"))?;
         Ok(RosNode {
             context,
             node,
             namespace: namespace.to_string(),
-            publisher,
+            name: name.to_string(),
+            remaps,
         })
     }
 
@@ -66,15 +92,25 @@ impl RosNode {
         self.context.domain_id()
     }
 
-    fn topic<M: RosMessage>(&self, name: &str, qos: &QosProfile) -> anyhow::Result<rustdds::Topic> {
-        let topic_name = Name::new(&self.namespace, name)
-            .map_err(|e| anyhow::anyhow!("topic `{}/{name}`: {e:?}", self.namespace))?;
-        self.node
-            .create_topic(&topic_name, M::type_name(), qos)
-            .map_err(|e| anyhow::anyhow!("topic `{}/{name}`: {e:?}", self.namespace))
+    /// The full name topic `name` has for this node, after remapping.
+    pub fn topic_name(&self, name: &str) -> String {
+        args::remapped(&self.remaps, &self.namespace, &self.name, name)
     }
 
-    /// A subscription to `<namespace>/<name>`.
+    fn topic<M: RosMessage>(
+        &self,
+        name: &str,
+        qos: &QosProfile,
+    ) -> anyhow::Result<rustdds_topic::Topic> {
+        let full = self.topic_name(name);
+        let topic_name =
+            Name::parse(&full).map_err(|e| anyhow::anyhow!("topic `{full}`: {e:?}"))?;
+        self.node
+            .create_topic(&topic_name, M::type_name(), qos)
+            .map_err(|e| anyhow::anyhow!("topic `{full}`: {e:?}"))
+    }
+
+    /// A subscription to topic `name` (relative: under the namespace).
     pub fn subscribe<M: RosMessage>(
         &mut self,
         name: &str,
@@ -83,63 +119,50 @@ impl RosNode {
         let topic = self.topic::<M>(name, &qos)?;
         self.node
             .create_subscription::<M>(&topic, Some(qos))
-            .map_err(|e| anyhow::anyhow!("subscription to `{name}`: {e:?}"))
+            .map_err(|e| anyhow::anyhow!("subscription to `{}`: {e:?}", self.topic_name(name)))
     }
 
-    /// A writer to `<namespace>/<name>`.
-    pub fn writer<M: RosMessage>(&self, name: &str, qos: QosProfile) -> anyhow::Result<Writer<M>> {
+    /// A publisher on topic `name` (relative: under the namespace).
+    pub fn writer<M: RosMessage>(
+        &mut self,
+        name: &str,
+        qos: QosProfile,
+    ) -> anyhow::Result<Writer<M>> {
         let topic = self.topic::<M>(name, &qos)?;
         let inner = self
-            .publisher
-            .create_datawriter_no_key_cdr::<M>(&topic, Some(qos.into()))
-            .map_err(|e| anyhow::anyhow!("writer of `{name}`: {e:?}"))?;
+            .node
+            .create_publisher::<M>(&topic, Some(qos))
+            .map_err(|e| anyhow::anyhow!("publisher of `{}`: {e:?}", self.topic_name(name)))?;
         Ok(Writer { inner })
     }
 }
 
-/// A writer that chooses each sample's source timestamp.
+impl Writer<crate::msgs::Float64MultiArray> {
+    /// Writes the vector `data` labelled with the stamp now ([`Stamp::label`]), which
+    /// a controller's reply carries back; returns that stamp.
+    pub fn write_labelled(&self, data: Vec<f64>) -> anyhow::Result<Stamp> {
+        let stamp = Stamp::now();
+        self.write(crate::msgs::Float64MultiArray::vector(stamp.label(), data))?;
+        Ok(stamp)
+    }
+}
+
+mod rustdds_topic {
+    pub use ros2_client::dds::rustdds::Topic;
+}
+
+/// A publisher; its samples carry the time they are written as their source
+/// timestamp, and cbfd's stamps travel in the messages (a header, or a label).
 pub struct Writer<M: RosMessage> {
-    inner: DataWriterCdr<M>,
+    inner: Publisher<M>,
 }
 
 impl<M: RosMessage> Writer<M> {
-    /// Writes `message` stamped now; the stamp a reader sees.
-    pub fn write_now(&self, message: M) -> anyhow::Result<Stamp> {
-        let ts = Timestamp::now();
-        self.write_at(message, ts)?;
-        Ok(stamp_of(ts))
-    }
-
-    /// Writes `message` with the source timestamp `stamp` (a reply: its state's).
-    pub fn write_stamped(&self, message: M, stamp: Stamp) -> anyhow::Result<()> {
-        self.write_at(message, timestamp_of(stamp))
-    }
-
-    fn write_at(&self, message: M, ts: Timestamp) -> anyhow::Result<()> {
+    pub fn write(&self, message: M) -> anyhow::Result<()> {
         self.inner
-            .write(message, Some(ts))
+            .publish(message)
             .map_err(|e| anyhow::anyhow!("DDS write: {e:?}"))
     }
-}
-
-/// What a reader's `MessageInfo::source_timestamp` gives for `ts` (ros2-client's
-/// conversion of the RTPS time, 2^-32 s ticks, to ns).
-pub fn stamp_of(ts: Timestamp) -> Stamp {
-    Stamp(
-        ros2_client::ROSTime::try_from(ts)
-            .map(|t| t.to_nanos())
-            .unwrap_or(0),
-    )
-}
-
-/// The RTPS time a reader sees as `stamp` ([`stamp_of`] inverted): the fraction
-/// rounded up, so that `floor(fraction * 10^9 / 2^32)` gives the ns back exactly.
-/// (Rounding to nearest would lose a nanosecond on some stamps.)
-fn timestamp_of(stamp: Stamp) -> Timestamp {
-    let ns = stamp.0.max(0) as u64;
-    let (sec, nanos) = (ns / 1_000_000_000, ns % 1_000_000_000);
-    let fraction = (nanos << 32).div_ceil(1_000_000_000);
-    Timestamp::from_ticks((sec << 32) + fraction)
 }
 
 /// The stamp of a received sample: its DDS source timestamp.
@@ -166,21 +189,3 @@ pub fn domain_id(flag: Option<u16>) -> anyhow::Result<u16> {
 
 /// Ticks of a poll that also watches the stop flag.
 pub const POLL: Duration = Duration::from_millis(50);
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_stamp_survives_the_rtps_clock() {
-        let mut ns: i64 = 1_797_513_785_425_797_035;
-        for _ in 0..200_000 {
-            assert_eq!(stamp_of(timestamp_of(Stamp(ns))), Stamp(ns), "{ns}");
-            ns += 7_919;
-        }
-        for nanos in [0, 1, 999_999_999] {
-            let s = Stamp(1_700_000_000_000_000_000 + nanos);
-            assert_eq!(stamp_of(timestamp_of(s)), s);
-        }
-    }
-}

@@ -106,6 +106,155 @@ impl Twist {
     }
 }
 
+impl Twist {
+    /// The six fields in the message's order ([`Twist::from_fields`] inverted).
+    pub fn fields(&self) -> [f64; 6] {
+        let (l, a) = (self.linear, self.angular);
+        [l.x, l.y, l.z, a.x, a.y, a.z]
+    }
+}
+
+/// `geometry_msgs/msg/Point`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Point {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+/// `geometry_msgs/msg/Quaternion`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Quaternion {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub w: f64,
+}
+
+impl Default for Quaternion {
+    /// The identity, as the `.msg` file's default `w = 1`.
+    fn default() -> Self {
+        Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }
+    }
+}
+
+impl Quaternion {
+    /// The rotation about z of the quaternion (yaw, ZYX convention, as tf2's
+    /// `getRPY`), in [-pi, pi]. Both arguments of `atan2` scale with `|q|^2`, so a
+    /// quaternion need not be normalized.
+    pub fn yaw(&self) -> f64 {
+        let Quaternion { x, y, z, w } = *self;
+        (2.0 * (w * z + x * y)).atan2(w * w + x * x - y * y - z * z)
+    }
+}
+
+/// `geometry_msgs/msg/Pose`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub position: Point,
+    pub orientation: Quaternion,
+}
+
+/// A 6x6 covariance, row-major: `float64[36]`, a fixed array (CDR writes no length),
+/// which serde's derive does not take beyond 32 entries.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Covariance(pub [f64; 36]);
+
+impl Default for Covariance {
+    fn default() -> Self {
+        Covariance([0.0; 36])
+    }
+}
+
+impl Serialize for Covariance {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let mut t = s.serialize_tuple(36)?;
+        for v in &self.0 {
+            t.serialize_element(v)?;
+        }
+        t.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for Covariance {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visit;
+        impl<'de> serde::de::Visitor<'de> for Visit {
+            type Value = Covariance;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("36 float64")
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut a: A,
+            ) -> Result<Covariance, A::Error> {
+                let mut c = [0.0; 36];
+                for (i, v) in c.iter_mut().enumerate() {
+                    *v = a
+                        .next_element()?
+                        .ok_or_else(|| serde::de::Error::invalid_length(i, &self))?;
+                }
+                Ok(Covariance(c))
+            }
+        }
+        d.deserialize_tuple(36, Visit)
+    }
+}
+
+/// `geometry_msgs/msg/PoseWithCovariance`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PoseWithCovariance {
+    pub pose: Pose,
+    pub covariance: Covariance,
+}
+
+/// `geometry_msgs/msg/TwistWithCovariance`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TwistWithCovariance {
+    pub twist: Twist,
+    pub covariance: Covariance,
+}
+
+/// `nav_msgs/msg/Odometry`: the robot's state, as a mobile base publishes it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Odometry {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub pose: PoseWithCovariance,
+    pub twist: TwistWithCovariance,
+}
+ros_message!(Odometry, "nav_msgs", "Odometry");
+
+impl Odometry {
+    /// The values of [`crate::settings::ODOMETRY_FIELDS`], in that order.
+    pub fn fields(&self) -> [f64; 14] {
+        let (p, q) = (self.pose.pose.position, self.pose.pose.orientation);
+        let t = self.twist.twist.fields();
+        [
+            p.x,
+            p.y,
+            p.z,
+            q.x,
+            q.y,
+            q.z,
+            q.w,
+            q.yaw(),
+            t[0],
+            t[1],
+            t[2],
+            t[3],
+            t[4],
+            t[5],
+        ]
+    }
+}
+
 /// `geometry_msgs/msg/TwistStamped`: the Twist with the state's stamp.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct TwistStamped {
@@ -175,6 +324,14 @@ pub struct Stamp(pub i64);
 
 impl Stamp {
     const PREFIX: &'static str = "stamp=";
+
+    /// Now on the system clock (what DDS source timestamps use).
+    pub fn now() -> Stamp {
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default();
+        Stamp(t.as_nanos() as i64)
+    }
 
     pub fn time(self) -> Time {
         Time {

@@ -42,6 +42,9 @@ pub struct PlantOptions {
     /// Lockstep: how long a step waits in all before the run fails.
     pub give_up: Duration,
     pub trace: Option<PathBuf>,
+    /// The node's name (`__node`) and its topics' remapping rules (`--ros-args`).
+    pub node_name: String,
+    pub remaps: Vec<(String, String)>,
 }
 
 /// The node's name in the ROS graph.
@@ -78,17 +81,22 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
     let model = &*opts.model;
     let (n, m, l) = (model.system.n(), model.system.m(), model.system.l());
     let s = &opts.settings;
-    let mut node = RosNode::new(opts.domain, &s.namespace, NODE_NAME)?;
+    let mut node = RosNode::with_remaps(
+        opts.domain,
+        &s.namespace,
+        &opts.node_name,
+        opts.remaps.clone(),
+    )?;
     let mut control = node.subscribe::<Float64MultiArray>("control", dds::stream_qos(s))?;
     let mut diagnostics =
-        node.subscribe::<DiagnosticArray>("diagnostics", dds::diagnostics_qos())?;
+        node.subscribe::<DiagnosticArray>(crate::controller::STATUS_TOPIC, dds::diagnostics_qos())?;
     let poll = Poll::new()?;
     poll.registry()
         .register(&mut control, Token(0), Interest::READABLE)?;
     poll.registry()
         .register(&mut diagnostics, Token(1), Interest::READABLE)?;
     let mut ports = Ports {
-        state: node.writer("state", dds::stream_qos(s))?,
+        state: node.writer("state", dds::publish_qos(s.depth))?,
         control,
         diagnostics,
         poll,
@@ -237,8 +245,7 @@ impl Policy for DdsPolicy<'_> {
         let mut stamps = Vec::new();
         let mut reply = Reply::default();
         while Instant::now() < deadline && !signals::stop_requested() {
-            let msg = Float64MultiArray::vector("x".into(), x.to_vec());
-            match self.ports.state.write_now(msg) {
+            match self.ports.state.write_labelled(x.to_vec()) {
                 Ok(s) => stamps.push(s),
                 Err(e) => eprintln!("[ros2 plant] {e:#}"),
             }
@@ -260,7 +267,7 @@ impl Policy for DdsPolicy<'_> {
                 u[..m].copy_from_slice(&v);
                 self.last_u = v;
                 if let Some(&s) = stamps.last() {
-                    let rt = now_stamp().0.saturating_sub(s.0).max(1) as u64;
+                    let rt = Stamp::now().0.saturating_sub(s.0).max(1) as u64;
                     self.round_trip.saturating_record(rt);
                 }
                 control.unwrap_or_default()
@@ -292,10 +299,7 @@ impl Ports {
         let mut stamps = Vec::new();
         let mut reply = Reply::default();
         while Instant::now() < end && !signals::stop_requested() {
-            stamps.push(
-                self.state
-                    .write_now(Float64MultiArray::vector("x".into(), x.to_vec()))?,
-            );
+            stamps.push(self.state.write_labelled(x.to_vec())?);
             if self.wait(&stamps, m, end.min(Instant::now() + resend), &mut reply) {
                 return Ok(());
             }
@@ -337,13 +341,4 @@ impl Ports {
             let _ = self.poll.poll(&mut self.events, Some(until - now));
         }
     }
-}
-
-/// Now on the clock DDS source timestamps use (the system clock).
-pub fn now_stamp() -> Stamp {
-    Stamp(
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos() as i64),
-    )
 }
