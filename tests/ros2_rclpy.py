@@ -9,6 +9,7 @@ one JSON object per line.
     python ros2_rclpy.py nan                  # NaN odometry
     python ros2_rclpy.py graph NODE NS        # what the ROS graph lists of a node
     python ros2_rclpy.py controller STATES_JSON  # `cbfd ros2 controller`'s controls
+    python ros2_rclpy.py latency SAMPLES      # odometry -> cmd_vel, p50 and p99
 """
 
 import json
@@ -288,6 +289,33 @@ def mode_controller(states):
         print(json.dumps({"state": x, "control": list(found.data)}), flush=True)
 
 
+def mode_latency(samples):
+    """The round trip odometry -> cmd_vel through the filter, as an rclpy node sees
+    it (its own executor included): p50 and p99 over `samples`, in microseconds."""
+    peer = Peer("rclpy_robot")
+    deadline = time.monotonic() + 20.0
+    while not (peer.cmd_vel and not is_stop(peer.cmd_vel[-1][1])) and time.monotonic() < deadline:
+        peer.nominal.publish(twist(1.0, 0.3))
+        peer.odom.publish(odometry(8.5, 8.0, -2.0))
+        peer.spin(0.05)
+    rtts = []
+    for k in range(samples):
+        if k % 20 == 0:
+            peer.nominal.publish(twist(1.0, 0.3))
+            peer.spin(0.001)
+        peer.cmd_vel.clear()
+        t0 = time.monotonic()
+        peer.odom.publish(odometry(8.5, 8.0, -2.0))
+        until = t0 + 1.0
+        while not peer.cmd_vel and time.monotonic() < until:
+            rclpy.spin_once(peer.node, timeout_sec=0.001)
+        if peer.cmd_vel:
+            rtts.append(peer.cmd_vel[0][0] - t0)
+    rtts.sort()
+    pick = lambda q: rtts[min(len(rtts) - 1, int(q * len(rtts)))] * 1e6
+    print(json.dumps({"samples": len(rtts), "p50_us": pick(0.5), "p99_us": pick(0.99)}), flush=True)
+
+
 def main():
     rclpy.init()
     mode, args = sys.argv[1], sys.argv[2:]
@@ -302,6 +330,8 @@ def main():
             mode_nan()
         elif mode == "graph":
             mode_graph(args[0], args[1])
+        elif mode == "latency":
+            mode_latency(int(args[0]))
         elif mode == "controller":
             mode_controller(json.loads(args[0]))
         else:
