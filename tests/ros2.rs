@@ -688,3 +688,89 @@ fn an_rclpy_node_gets_the_controllers_controls_of_cbfd_eval() {
         );
     }
 }
+
+#[test]
+#[ignore = "needs rclpy on Fast DDS (the ROS 2 wheels): .ci/run installs them"]
+fn rclpy_with_default_qos_echoes_the_lockstep_plant_s_states_and_controls() {
+    let d = domain(11);
+    let dir = std::env::temp_dir().join(format!("cbfd-ros2-echo-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let trace = dir.join("plant.csv");
+    let mut echo = Command::new(rclpy_python());
+    echo.arg(root().join("tests/ros2_rclpy.py"))
+        .arg("echo")
+        .env("ROS_DOMAIN_ID", d.to_string())
+        .env("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+        .stdin(Stdio::null());
+    let mut echo = Proc::spawn(echo);
+    assert!(echo
+        .wait_for_line("ready", Duration::from_secs(30))
+        .is_some());
+    let ctl = controller(d, "water_vehicle.toml", "exact");
+    let (ds, file, tr) = (
+        d.to_string(),
+        config("water_vehicle.toml"),
+        trace.display().to_string(),
+    );
+    let (code, _, err) = Proc::spawn(cbfd(&[
+        "ros2",
+        "plant",
+        "--config",
+        &file,
+        "--domain",
+        &ds,
+        "--clock",
+        "lockstep",
+        "--episodes",
+        "1",
+        "--seed",
+        "5",
+        "--disturbance",
+        "random",
+        "--trace",
+        &tr,
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    let (_, out, echo_err) = echo.finish(Duration::from_secs(150));
+    stop(ctl);
+    let seen: Value = serde_json::from_str(out.lines().last().unwrap_or("{}"))
+        .unwrap_or_else(|e| panic!("{e}: {out}\n{echo_err}"));
+    // The plant's states, from its trace (the `x` columns, in shortest exact form).
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let xs: Vec<usize> = (0..3)
+        .map(|k| header.iter().position(|h| *h == format!("x{k}")).unwrap())
+        .collect();
+    let steps: Vec<Vec<f64>> = lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            xs.iter().map(|&i| f[i].parse().unwrap()).collect()
+        })
+        .collect();
+    let states: Vec<Vec<f64>> = serde_json::from_value(seen["states"].clone()).unwrap();
+    // Reliable, so rclpy with ROS's default QoS gets them all: every state it got is
+    // one the plant stepped, bit for bit, and it got one per step (resends aside).
+    assert!(
+        states.len() >= steps.len(),
+        "{} states of {} steps",
+        states.len(),
+        steps.len()
+    );
+    for x in &states {
+        assert!(
+            steps.contains(x),
+            "rclpy saw {x:?}, which the plant never stepped"
+        );
+    }
+    assert!(seen["controls"].as_array().unwrap().len() >= steps.len());
+    let statuses = seen["statuses"].to_string();
+    for node in ["/cbfd/cbfd_plant", "/cbfd/cbfd_controller"] {
+        assert!(
+            statuses.contains(node),
+            "{node} not on /diagnostics: {statuses}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

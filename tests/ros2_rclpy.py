@@ -10,6 +10,7 @@ one JSON object per line.
     python ros2_rclpy.py graph NODE NS        # what the ROS graph lists of a node
     python ros2_rclpy.py controller STATES_JSON  # `cbfd ros2 controller`'s controls
     python ros2_rclpy.py latency SAMPLES      # odometry -> cmd_vel, p50 and p99
+    python ros2_rclpy.py echo                 # /cbfd/state, /cbfd/control, /diagnostics
 """
 
 import json
@@ -316,6 +317,29 @@ def mode_latency(samples):
     print(json.dumps({"samples": len(rtts), "p50_us": pick(0.5), "p99_us": pick(0.99)}), flush=True)
 
 
+def mode_echo():
+    """What `ros2 topic echo` would show, with ROS's default QoS: every state and
+    control on /cbfd, and /diagnostics, until 3 s pass with nothing new (at most
+    120 s). Says "echo ready" on stderr once subscribed, then prints the states, the
+    controls, and the statuses' names."""
+    node = rclpy.create_node("rclpy_echo")
+    states, controls, statuses = [], [], set()
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Float64MultiArray, NS + "/state", lambda m: states.append(list(m.data)), qos)
+    node.create_subscription(Float64MultiArray, NS + "/control", lambda m: controls.append(list(m.data)), qos)
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: statuses.update(s.name for s in m.status), qos)
+    print("echo ready", file=sys.stderr, flush=True)
+    start = last = time.monotonic()
+    seen = 0
+    while time.monotonic() - start < 120.0:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        if len(states) + len(controls) != seen:
+            seen, last = len(states) + len(controls), time.monotonic()
+        elif seen and time.monotonic() - last > 3.0:
+            break
+    print(json.dumps({"states": states, "controls": controls, "statuses": sorted(statuses)}), flush=True)
+
+
 def main():
     rclpy.init()
     mode, args = sys.argv[1], sys.argv[2:]
@@ -330,6 +354,8 @@ def main():
             mode_nan()
         elif mode == "graph":
             mode_graph(args[0], args[1])
+        elif mode == "echo":
+            mode_echo()
         elif mode == "latency":
             mode_latency(int(args[0]))
         elif mode == "controller":

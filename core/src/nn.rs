@@ -243,29 +243,38 @@ impl Mlp {
         self.layers.iter().map(|l| l.inp * l.out).sum()
     }
 
-    /// The real-time forward pass: f32, stack buffers, no allocation; AVX2+FMA when
-    /// the CPU has them (checked once), portable code otherwise.
+    /// The real-time forward pass: f32, stack buffers, no allocation; 8-lane AVX2
+    /// when the CPU has it (checked once), portable code otherwise. Every path rounds
+    /// the same operations in the same order (a product, then a sum: no fused
+    /// multiply-add, which Rust never forms on its own), so the bits are the same on
+    /// every CPU ([`KERNEL`]).
     #[inline]
     pub fn forward(&self, x: &[f64], u: &mut [f64]) {
         #[cfg(target_arch = "x86_64")]
         {
-            if has_avx2_fma() {
-                // SAFETY: the CPU supports AVX2 and FMA (checked above).
+            if has_avx2() {
+                // SAFETY: the CPU supports AVX2 (checked above).
                 unsafe { self.forward_avx2(x, u) };
                 return;
             }
         }
-        self.forward_impl::<false>(x, u)
+        self.forward_impl(x, u)
+    }
+
+    /// [`Mlp::forward`] on the portable path, whatever the CPU: what a CPU without
+    /// AVX2 (or not x86-64) computes. The kernel test compares the two bit for bit.
+    pub fn forward_portable(&self, x: &[f64], u: &mut [f64]) {
+        self.forward_impl(x, u)
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     unsafe fn forward_avx2(&self, x: &[f64], u: &mut [f64]) {
-        self.forward_impl::<true>(x, u)
+        self.forward_impl(x, u)
     }
 
     #[inline(always)]
-    fn forward_impl<const FMA: bool>(&self, x: &[f64], u: &mut [f64]) {
+    fn forward_impl(&self, x: &[f64], u: &mut [f64]) {
         let mut a = [0.0f32; MAX_WIDTH];
         let mut b = [0.0f32; MAX_WIDTH];
         let d = self.features.dim();
@@ -280,7 +289,7 @@ impl Mlp {
             } else {
                 (&b, &mut a)
             };
-            dense::<FMA>(layer, &src[..layer.inp], &mut dst[..layer.out]);
+            dense(layer, &src[..layer.inp], &mut dst[..layer.out]);
             if k != last {
                 activate(self.activation, &mut dst[..layer.out]);
             }
@@ -545,33 +554,43 @@ impl Mlp {
     }
 }
 
+/// The network kernel's name, the same on every CPU: f32, each multiply-add rounded
+/// twice (`acc + w * x`), inputs summed in order. Results that carry it
+/// (`bench.json`, the shard files, the certificate) can be mixed.
+pub const KERNEL: &str = "f32-mul-add-in-order";
+
 #[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
+fn has_avx2() -> bool {
     use std::sync::OnceLock;
     static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    *HAS.get_or_init(|| is_x86_feature_detected!("avx2"))
 }
 
-/// `y = b + sum_i x_i W[:, i]` over the transposed weights. Outputs go in blocks
-/// whose accumulators stay in registers for the whole input loop: 32 at a time (four
-/// independent FMA chains hide the FMA latency), then 8, then one by one.
+/// Whether [`Mlp::forward`] runs its 8-lane AVX2 path here (the bits are the same
+/// either way).
+pub fn simd_lanes() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        return "avx2";
+    }
+    "portable"
+}
+
+/// `y = b + sum_i x_i W[:, i]` over the transposed weights, in input order. Outputs
+/// go in blocks whose accumulators stay in registers for the whole input loop: 32 at
+/// a time (four independent chains hide the add latency), then 8, then one by one.
 #[inline(always)]
-fn dense<const FMA: bool>(l: &Layer, x: &[f32], y: &mut [f32]) {
+fn dense(l: &Layer, x: &[f32], y: &mut [f32]) {
     let mut c = 0;
-    c = dense_block::<FMA, 32>(l, x, y, c);
-    c = dense_block::<FMA, 8>(l, x, y, c);
-    dense_block::<FMA, 1>(l, x, y, c);
+    c = dense_block::<32>(l, x, y, c);
+    c = dense_block::<8>(l, x, y, c);
+    dense_block::<1>(l, x, y, c);
 }
 
 /// Computes outputs `start..` in blocks of `B` while a whole block fits; returns
 /// the first output not computed.
 #[inline(always)]
-fn dense_block<const FMA: bool, const B: usize>(
-    l: &Layer,
-    x: &[f32],
-    y: &mut [f32],
-    start: usize,
-) -> usize {
+fn dense_block<const B: usize>(l: &Layer, x: &[f32], y: &mut [f32], start: usize) -> usize {
     let out = l.out;
     let mut c = start;
     while c + B <= out {
@@ -580,11 +599,7 @@ fn dense_block<const FMA: bool, const B: usize>(
         for (i, xi) in x.iter().enumerate() {
             let w = &l.wt[i * out + c..i * out + c + B];
             for k in 0..B {
-                acc[k] = if FMA {
-                    w[k].mul_add(*xi, acc[k])
-                } else {
-                    acc[k] + w[k] * xi
-                };
+                acc[k] += w[k] * xi;
             }
         }
         y[c..c + B].copy_from_slice(&acc);
@@ -752,8 +767,9 @@ impl Mlp {
                     y = y.add(Interval::point(w).mul(*ai));
                     magnitude += w.abs() * ai.mag();
                 }
-                // Each of the `inp` products may also underflow (FMA: none does, its
-                // product is exact), and the sums carry that error on.
+                // Each of the `inp` rounded products may also underflow, and the
+                // sums carry that error on (the bound holds with a fused multiply-add
+                // too, whose product is exact).
                 let e = gamma(layer.inp + 1) * magnitude * (1.0 + 4.0 * F32_U)
                     + (layer.inp + 1) as f64 * F32_UNDERFLOW * (1.0 + 4.0 * F32_U);
                 z.push(y.widen(e));

@@ -8,6 +8,7 @@
 use crate::controller::control_of;
 use crate::dds::Subscription;
 use crate::dds::{self, RosNode, Writer};
+use crate::health::Health;
 use crate::msgs::*;
 use crate::settings::Ros2Settings;
 use cbfd_core::disturbance::{Disturbance, DisturbanceSpec};
@@ -102,6 +103,11 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
         poll,
         events: Events::with_capacity(8),
     };
+    let mut health = Health::new(
+        &mut node,
+        &crate::controller::full_name(&s.namespace, &opts.node_name),
+    )?;
+    health.set(DiagnosticStatus::OK, "waiting for a controller", Vec::new());
     let mut trace = match &opts.trace {
         Some(p) => {
             let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
@@ -145,7 +151,10 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
             failed: None,
         };
         let mut io_error = None;
+        let message = format!("episode {} of {}", i + 1, x0s.len());
+        health.set(DiagnosticStatus::OK, &message, Vec::new());
         let summary = run_episode_while(model, opts.horizon, &mut remote, d, x0, |r| {
+            health.tick();
             if let Some(t) = trace.as_mut() {
                 if let Err(e) = writeln!(t, "{}", trace_line(i as u64 + 1, r, n, m, l)) {
                     io_error = Some(e);
@@ -160,6 +169,11 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
         });
         misses += remote.misses;
         if let Some(e) = remote.failed.take() {
+            health.set(
+                DiagnosticStatus::ERROR,
+                &format!("episode {}: {e}", i + 1),
+                Vec::new(),
+            );
             anyhow::bail!("episode {}: {e}", i + 1);
         }
         if let Some(e) = io_error {
@@ -170,6 +184,11 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
     if let Some(t) = trace.as_mut() {
         t.flush()?;
     }
+    health.set(
+        DiagnosticStatus::OK,
+        &format!("{} episodes flown", tally.episodes),
+        Vec::new(),
+    );
     let summary = Summary::from_tally(
         "ros2",
         &opts.disturbance.to_string(),
