@@ -99,6 +99,11 @@ fn machine() -> Value {
         "cpu": cpu,
         "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
         "kernel": std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default().trim(),
+        // The network kernel: the same rounding on every CPU, no fused multiply-add;
+        // the lanes it ran in here.
+        "nn_kernel": cbfd_core::nn::KERNEL,
+        "nn_lanes": cbfd_core::nn::simd_lanes(),
+        "fma": false,
     })
 }
 
@@ -353,6 +358,13 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
     let mut text = markdown(
         &["measurement", "p50 [ns]", "p90", "p99", "p99.9", "max", "n"],
         &rows,
+    );
+    let m = &report["machine"];
+    text += &format!(
+        "\nCPU {}; network kernel {} ({} lanes, no FMA: the same bits on every CPU)",
+        m["cpu"].as_str().unwrap_or("?"),
+        cbfd_core::nn::KERNEL,
+        cbfd_core::nn::simd_lanes()
     );
     text += &format!(
         "\ntimer overhead (included above) {overhead} ns; ratios of p50: qp/nn {}, nn/exact {}, qp/exact {}\n",

@@ -265,7 +265,7 @@ impl Disturbance {
                     let total: f64 = self.sines[k].iter().map(|s| s.0).sum();
                     let s: f64 = self.sines[k]
                         .iter()
-                        .map(|(a, om, ph)| a * (om * t + ph).sin())
+                        .map(|(a, om, ph)| a * crate::math::sin(om * t + ph))
                         .sum();
                     // s / total lies in [-1, 1], so w stays in W.
                     *wk = 0.5 * (lo + hi) + 0.5 * (hi - lo) * s / total;

@@ -163,7 +163,7 @@ impl Program {
 
     /// The value at `vars` (indexed as the compile-time variables). Allocation-free for
     /// `f64` and num-dual's fixed-size duals.
-    pub fn eval<D: DualNum<Primitive = f64>>(&self, vars: &[D]) -> D {
+    pub fn eval<D: DualNum<Primitive = f64> + 'static>(&self, vars: &[D]) -> D {
         // Inline and uninitialized until pushed: no zeroing of unused slots, and never
         // on the heap (compile refuses programs deeper than MAX_STACK).
         let mut stack: SmallVec<[D; MAX_STACK]> = SmallVec::new();
@@ -174,7 +174,7 @@ impl Program {
                 Op::Var(i) => vars[i].clone(),
                 Op::Neg => -top(&mut stack),
                 Op::PowI(n) => top(&mut stack).powi(n),
-                Op::PowF(c) => top(&mut stack).powf(c),
+                Op::PowF(c) => crate::math::powf_d(top(&mut stack), c),
                 Op::Call1(f) => call1(f, &top(&mut stack)),
                 Op::Add | Op::Sub | Op::Mul | Op::Div | Op::Pow | Op::Call2(_) => {
                     let b = top(&mut stack);
@@ -184,7 +184,7 @@ impl Program {
                         Op::Sub => a - b,
                         Op::Mul => a * b,
                         Op::Div => a / b,
-                        Op::Pow => a.powd(b),
+                        Op::Pow => crate::math::pow_d(a, b),
                         Op::Call2(f) => call2(f, &a, b),
                         _ => unreachable!("binary ops only"),
                     }
@@ -222,7 +222,10 @@ impl Program {
     }
 }
 
-pub(crate) fn call1<D: DualNum<Primitive = f64>>(f: Func1, a: &D) -> D {
+pub(crate) fn call1<D: DualNum<Primitive = f64> + 'static>(f: Func1, a: &D) -> D {
+    if let Some(v) = crate::math::call1(f, a) {
+        return v;
+    }
     match f {
         Func1::Sin => a.sin(),
         Func1::Cos => a.cos(),
@@ -252,7 +255,10 @@ pub(crate) fn call1<D: DualNum<Primitive = f64>>(f: Func1, a: &D) -> D {
     }
 }
 
-pub(crate) fn call2<D: DualNum<Primitive = f64>>(f: Func2, a: &D, b: D) -> D {
+pub(crate) fn call2<D: DualNum<Primitive = f64> + 'static>(f: Func2, a: &D, b: D) -> D {
+    if let Some(v) = crate::math::call2(f, a, &b) {
+        return v;
+    }
     match f {
         Func2::Atan2 => a.atan2(b),
         Func2::Min => {

@@ -7,6 +7,7 @@
 //! ([`crate::certify`]); a [`crate::symbolic::Tape`] evaluates over it unchanged.
 
 use crate::expr::{Func1, Func2};
+use crate::math;
 use crate::symbolic::Scalar;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
@@ -191,7 +192,7 @@ impl Interval {
         if self.width() >= TAU || self.mag() >= SIN_CREST_LIMIT {
             return Interval::new(-1.0, 1.0);
         }
-        let (a, b) = (self.lo.sin(), self.hi.sin());
+        let (a, b) = (math::sin(self.lo), math::sin(self.hi));
         let (mut lo, mut hi) = (a.min(b), a.max(b));
         // Crests at pi/2 + 2 k pi, troughs at -pi/2 + 2 k pi.
         let has = |phase: f64| {
@@ -316,7 +317,7 @@ impl Scalar for Interval {
                 }
             }
             Func1::Exp => {
-                let r = self.monotone(f64::exp, true);
+                let r = self.monotone(math::exp, true);
                 if r.is_nan() {
                     r
                 } else {
@@ -328,9 +329,9 @@ impl Scalar for Interval {
                 if !self.defined_from(0.0) {
                     Interval::NAN
                 } else if self.lo == 0.0 {
-                    Interval::new(f64::NEG_INFINITY, self.monotone(f64::ln, true).hi)
+                    Interval::new(f64::NEG_INFINITY, self.monotone(math::ln, true).hi)
                 } else {
-                    self.monotone(f64::ln, true)
+                    self.monotone(math::ln, true)
                 }
             }
             Func1::Sqrt => {
@@ -340,7 +341,7 @@ impl Scalar for Interval {
                 let r = self.monotone(f64::sqrt, true);
                 Interval::new(r.lo.max(0.0), r.hi)
             }
-            Func1::Tanh => self.monotone(f64::tanh, true).clamp(-1.0, 1.0),
+            Func1::Tanh => self.monotone(math::tanh, true).clamp(-1.0, 1.0),
             Func1::Abs => self.abs(),
             // Into (-pi, pi]; the identity when the whole interval is already there.
             Func1::Wrap => {
@@ -420,13 +421,13 @@ mod tests {
         );
         let unary: [Op1; 11] = [
             ("neg", |a| a.neg(), |x| -x, -10.0, 10.0),
-            ("sin", |a| a.call1(Func1::Sin), f64::sin, -20.0, 20.0),
-            ("cos", |a| a.call1(Func1::Cos), f64::cos, -20.0, 20.0),
+            ("sin", |a| a.call1(Func1::Sin), math::sin, -20.0, 20.0),
+            ("cos", |a| a.call1(Func1::Cos), math::cos, -20.0, 20.0),
             ("tan", |a| a.call1(Func1::Tan), f64::tan, -3.0, 3.0),
-            ("exp", |a| a.call1(Func1::Exp), f64::exp, -20.0, 20.0),
-            ("ln", |a| a.call1(Func1::Ln), f64::ln, 1e-6, 50.0),
+            ("exp", |a| a.call1(Func1::Exp), math::exp, -20.0, 20.0),
+            ("ln", |a| a.call1(Func1::Ln), math::ln, 1e-6, 50.0),
             ("sqrt", |a| a.call1(Func1::Sqrt), f64::sqrt, 0.0, 50.0),
-            ("tanh", |a| a.call1(Func1::Tanh), f64::tanh, -5.0, 5.0),
+            ("tanh", |a| a.call1(Func1::Tanh), math::tanh, -5.0, 5.0),
             ("abs", |a| a.call1(Func1::Abs), f64::abs, -5.0, 5.0),
             ("x^3", |a| a.powi(3), |x| x.powi(3), -5.0, 5.0),
             ("x^2", |a| a.powi(2), |x| x.powi(2), -5.0, 5.0),
@@ -454,7 +455,7 @@ mod tests {
             ("sub", |a, b| a.sub(b), |x, y| x - y),
             ("mul", |a, b| a.mul(b), |x, y| x * y),
             ("div", |a, b| a.div(b), |x, y| x / y),
-            ("atan2", |a, b| a.call2(Func2::Atan2, b), f64::atan2),
+            ("atan2", |a, b| a.call2(Func2::Atan2, b), math::atan2),
             ("pow", |a, b| a.pow(b), f64::powf),
         ];
         for (name, f, g) in binary {
@@ -589,7 +590,7 @@ mod tests {
         let a = 36204801719.05781f64;
         let r = Interval::new(a, a.next_up()).call1(Func1::Sin);
         assert!(
-            r.hi >= 1.0 && r.lo <= a.sin().min(a.next_up().sin()),
+            r.hi >= 1.0 && r.lo <= math::sin(a).min(math::sin(a.next_up())),
             "{r:?}"
         );
         let c = Interval::new(a, a.next_up()).call1(Func1::Cos);
@@ -613,14 +614,14 @@ mod tests {
             let mut x = lo;
             while x <= hi {
                 assert!(
-                    s.contains(x.sin()),
+                    s.contains(math::sin(x)),
                     "sin {iv:?} = {s:?} misses sin({x}) = {}",
-                    x.sin()
+                    math::sin(x)
                 );
                 assert!(
-                    c.contains(x.cos()),
+                    c.contains(math::cos(x)),
                     "cos {iv:?} = {c:?} misses cos({x}) = {}",
-                    x.cos()
+                    math::cos(x)
                 );
                 x = x.next_up();
             }
@@ -637,6 +638,6 @@ mod tests {
         // A crest inside: sin reaches 1.
         let r = Interval::new(1.0, 2.0).call1(Func1::Sin);
         assert_eq!(r.hi, 1.0);
-        assert!(r.lo <= 1.0f64.sin());
+        assert!(r.lo <= math::sin(1.0));
     }
 }

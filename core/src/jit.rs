@@ -265,7 +265,7 @@ fn powi_inline(b: &mut FunctionBuilder, a: Value, n: i32) -> Value {
 // The functions the generated code calls: the interpreter's own, so both round alike.
 
 extern "C" fn powf(a: f64, b: f64) -> f64 {
-    a.powf(b)
+    crate::math::powf(a, b)
 }
 const POWF: extern "C" fn(f64, f64) -> f64 = powf;
 

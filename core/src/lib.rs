@@ -33,6 +33,7 @@ pub mod held_step;
 pub mod interval;
 pub mod jit;
 pub mod limits;
+pub mod math;
 pub mod model;
 pub mod nn;
 pub mod policy;

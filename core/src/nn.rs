@@ -134,7 +134,7 @@ impl FeatureMap {
     pub fn apply(&self, x: &[f64], out: &mut [f32]) {
         match self {
             FeatureMap::Unicycle => {
-                let (s, c) = x[2].sin_cos();
+                let (s, c) = crate::math::sin_cos(x[2]);
                 out[0] = x[0] as f32;
                 out[1] = x[1] as f32;
                 out[2] = s as f32;
@@ -612,7 +612,7 @@ fn dense_block<const B: usize>(l: &Layer, x: &[f32], y: &mut [f32], start: usize
 fn activate(a: Activation, v: &mut [f32]) {
     match a {
         Activation::Relu => v.iter_mut().for_each(|x| *x = x.max(0.0)),
-        Activation::Tanh => v.iter_mut().for_each(|x| *x = x.tanh()),
+        Activation::Tanh => v.iter_mut().for_each(|x| *x = crate::math::tanhf(*x)),
     }
 }
 

@@ -50,7 +50,8 @@ impl Reference {
                 heading,
                 target,
             } => {
-                let theta_ref = (target[1] - x[position[1]]).atan2(target[0] - x[position[0]]);
+                let theta_ref =
+                    crate::math::atan2(target[1] - x[position[1]], target[0] - x[position[0]]);
                 u[0] = gain * wrap_angle(theta_ref - x[*heading]);
             }
             Reference::Pd {

@@ -210,7 +210,7 @@ impl Graph {
 
     pub fn powf(&mut self, a: NodeId, c: f64) -> NodeId {
         match self.constant_of(a) {
-            Some(x) => self.constant(x.powf(c)),
+            Some(x) => self.constant(crate::math::powf(x, c)),
             None if c == 1.0 => a,
             None => self.intern(Node::PowF(a, c)),
         }
@@ -551,10 +551,10 @@ impl Scalar for f64 {
         f64::powi(self, n)
     }
     fn powf(self, c: f64) -> Self {
-        f64::powf(self, c)
+        crate::math::powf(self, c)
     }
     fn pow(self, b: Self) -> Self {
-        f64::powf(self, b)
+        crate::math::powf(self, b)
     }
     fn call1(self, f: Func1) -> Self {
         f64_call1(f, self)

@@ -122,7 +122,7 @@ impl Dynamics {
     pub fn drift<D: DualNum<Primitive = f64>>(&self, x: &[D], f: &mut [D]) {
         match self {
             Dynamics::Unicycle { speed } => {
-                let (s, c) = x[2].sin_cos();
+                let (s, c) = crate::math::sin_cos_d(&x[2]);
                 f[0] = c * *speed;
                 f[1] = s * *speed;
                 f[2] = D::from(0.0);

@@ -1,11 +1,13 @@
-//! The certificate's interval bounds take the platform's `f64` `sin`, `cos`, `tanh`,
-//! `exp`, `ln` and `atan` to lie within 4 ulps of the exact value, and `f32` `tanh`
+//! The certificate's interval bounds take cbfd's `f64` `sin`, `cos`, `tanh`, `exp`,
+//! `ln` and `atan` (`cbfd_core::math`, the `libm` crate) to lie within 4 ulps of the
+//! exact value, and `f32` `tanh`
 //! (the network kernel's) within 2 ulps (`core/src/interval.rs`, `core/src/nn.rs`).
 //! This measures that on the machine that runs the tests, against values correctly
 //! rounded from 192-bit arithmetic (astro-float): 1.15 * 10^6 arguments, 250 000
 //! for each of `sin`, `cos`, `tanh` and `tanhf` and 50 000 for each of the others.
 
 use astro_float::{BigFloat, Consts, RoundingMode};
+use cbfd_core::math;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 
@@ -83,21 +85,21 @@ fn libm_is_within_the_ulps_the_bounds_assume() {
         (
             "sin",
             4.0,
-            worst_ulps(&trig, f64_of(f64::sin), |x, cc| {
+            worst_ulps(&trig, f64_of(math::sin), |x, cc| {
                 big(x).sin(PRECISION, RM, cc)
             }),
         ),
         (
             "cos",
             4.0,
-            worst_ulps(&trig, f64_of(f64::cos), |x, cc| {
+            worst_ulps(&trig, f64_of(math::cos), |x, cc| {
                 big(x).cos(PRECISION, RM, cc)
             }),
         ),
         (
             "tanh",
             4.0,
-            worst_ulps(&hyperbolic, f64_of(f64::tanh), |x, cc| {
+            worst_ulps(&hyperbolic, f64_of(math::tanh), |x, cc| {
                 big(x).tanh(PRECISION, RM, cc)
             }),
         ),
@@ -107,7 +109,7 @@ fn libm_is_within_the_ulps_the_bounds_assume() {
             worst_ulps(
                 &hyperbolic,
                 |x| {
-                    let t = (x as f32).tanh();
+                    let t = math::tanhf(x as f32);
                     (t as f64, ulp32(t) as f64)
                 },
                 // The exact value at the f32 argument the kernel sees.
@@ -119,7 +121,7 @@ fn libm_is_within_the_ulps_the_bounds_assume() {
             4.0,
             worst_ulps(
                 &arguments(50_000, -700.0, 700.0, 4),
-                f64_of(f64::exp),
+                f64_of(math::exp),
                 |x, cc| big(x).exp(PRECISION, RM, cc),
             ),
         ),
@@ -128,7 +130,7 @@ fn libm_is_within_the_ulps_the_bounds_assume() {
             4.0,
             worst_ulps(
                 &arguments(50_000, 1e-300, 1e3, 5),
-                f64_of(f64::ln),
+                f64_of(math::ln),
                 |x, cc| big(x).ln(PRECISION, RM, cc),
             ),
         ),
@@ -137,7 +139,7 @@ fn libm_is_within_the_ulps_the_bounds_assume() {
             4.0,
             worst_ulps(
                 &arguments(50_000, -1e3, 1e3, 6),
-                f64_of(f64::atan),
+                f64_of(math::atan),
                 |x, cc| big(x).atan(PRECISION, RM, cc),
             ),
         ),
