@@ -194,7 +194,7 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
             DisturbanceSpec::Worst,
         ] {
             let w = policy.needs_weights().then_some(&mlp);
-            rows.push(simulate::run(
+            rows.push(cbfd_core::matrix::run_cell(
                 &sc,
                 policy,
                 w,
@@ -223,7 +223,7 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<PathBuf> {
         write_atomic(&dir.join(format!("{name}.toml")), text.as_bytes())?;
         let other = Scenario::from_toml(text)?;
         for policy in [PolicyKind::Exact, PolicyKind::NominalQp] {
-            let mut summary = simulate::run(
+            let mut summary = cbfd_core::matrix::run_cell(
                 &other,
                 policy,
                 None,

@@ -3,9 +3,9 @@
 //! a PNG heat map.
 
 use crate::files::write_atomic;
-use crate::matrix::Matrix;
 use crate::plots::{heat_maps, HeatPanel};
 use cbfd_core::disturbance::DisturbanceSpec;
+use cbfd_core::matrix::Matrix;
 use cbfd_core::policy::PolicyKind;
 use cbfd_core::simulate::Summary;
 use cbfd_core::Model;

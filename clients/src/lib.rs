@@ -10,7 +10,6 @@ pub mod evaluate;
 pub mod falsify;
 pub mod files;
 pub mod map;
-pub mod matrix;
 pub mod merge;
 pub mod plots;
 pub mod record;

@@ -9,10 +9,10 @@
 //!   ([`cbfd_core::certify::certify_parts`]).
 
 use crate::files::write_atomic;
-use crate::matrix::Matrix;
 use anyhow::{bail, Context};
 use cbfd_core::certify::{CertifyPart, CertifyReport};
 use cbfd_core::falsify::FalsifyReport;
+use cbfd_core::matrix::Matrix;
 use cbfd_core::shard::Shard;
 use cbfd_core::simulate::{Summary, Tally};
 use cbfd_core::Scenario;

@@ -1,9 +1,9 @@
 //! `cbfd simulate`: in-process Monte-Carlo of a policy under a disturbance.
 
-use crate::matrix::Matrix;
 use crate::table::markdown;
 use cbfd_core::disturbance::Disturbance;
 use cbfd_core::disturbance::DisturbanceSpec;
+use cbfd_core::matrix::Matrix;
 use cbfd_core::nn::Mlp;
 use cbfd_core::policy::build_policy;
 use cbfd_core::policy::PolicyKind;
@@ -14,30 +14,6 @@ use cbfd_core::simulate::{
 use cbfd_core::Scenario;
 use std::path::PathBuf;
 use std::sync::Arc;
-
-/// Runs the Monte-Carlo for a policy (`nn`, `shielded` need `weights`).
-pub fn run(
-    scenario: &Scenario,
-    policy: PolicyKind,
-    weights: Option<&Arc<Mlp>>,
-    disturbance: &DisturbanceSpec,
-    episodes: usize,
-    seed: u64,
-) -> anyhow::Result<Summary> {
-    let mut cells = Matrix {
-        scenario,
-        weights,
-        policies: std::slice::from_ref(&policy),
-        disturbances: std::slice::from_ref(disturbance),
-        episodes,
-        seed,
-    }
-    .summaries(|_, _| {})?;
-    // One policy under one disturbance: one cell.
-    cells
-        .pop()
-        .ok_or_else(|| anyhow::anyhow!("the run has no cell"))
-}
 
 /// Runs one policy serially from the same initial states and disturbance seeds as
 /// [`run`], handing every step and every episode's end to the callbacks.

@@ -34,6 +34,7 @@ pub mod interval;
 pub mod jit;
 pub mod limits;
 pub mod math;
+pub mod matrix;
 pub mod model;
 pub mod nn;
 pub mod policy;

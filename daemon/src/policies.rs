@@ -47,6 +47,20 @@ pub fn read_weights(path: &Path) -> anyhow::Result<Mlp> {
     Mlp::from_safetensors(&bytes).map_err(|e| named(&e))
 }
 
+/// A weights file, read ([`read_weights`]) and checked against `model`: the network
+/// must be the one trained for this scenario.
+pub fn load_weights(path: &Path, model: &Model) -> anyhow::Result<Arc<Mlp>> {
+    let mlp = read_weights(path)?;
+    mlp.check_against(model)
+        .map_err(|e| anyhow::anyhow!("weights {}: {e}", path.display()))?;
+    Ok(Arc::new(mlp))
+}
+
+/// [`load_weights`] for an optional path (the `--weights` of most commands).
+pub fn load_weights_opt(path: Option<&Path>, model: &Model) -> anyhow::Result<Option<Arc<Mlp>>> {
+    path.map(|p| load_weights(p, model)).transpose()
+}
+
 /// A certificate file (`cbfd certify --out DIR` writes `DIR/certificate.safetensors`),
 /// parsed and validated; an error names the file.
 pub fn read_certificate(path: &Path) -> anyhow::Result<Arc<Certificate>> {

@@ -565,7 +565,7 @@ impl Network {
     #[staticmethod]
     fn load(path: PathBuf, scenario: &Scenario) -> PyResult<Network> {
         guarded(|| {
-            let mlp = cbfd_clients::weights::load(&path, scenario.model())
+            let mlp = cbfd_daemon::policies::load_weights(&path, scenario.model())
                 .map_err(|e| value_error(format!("{e:#}")))?;
             let (n, m, _) = scenario.dims();
             Ok(Network { mlp, n, m })
@@ -729,7 +729,7 @@ fn simulate_json(
         let sc = &scenario.inner;
         let summary = py
             .detach(|| {
-                cbfd_clients::simulate::run(sc, kind, weights.as_ref(), &spec, episodes, seed)
+                cbfd_core::matrix::run_cell(sc, kind, weights.as_ref(), &spec, episodes, seed)
             })
             .map_err(|e| value_error(format!("{e:#}")))?;
         serde_json::to_string(&summary).map_err(value_error)
@@ -764,7 +764,7 @@ fn evaluate_json(
         let sc = &scenario.inner;
         let cells = py
             .detach(|| {
-                cbfd_clients::matrix::Matrix {
+                cbfd_core::matrix::Matrix {
                     scenario: sc,
                     weights: weights.as_ref(),
                     policies: &kinds,

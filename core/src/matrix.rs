@@ -2,13 +2,13 @@
 //! from the same initial states and disturbance seeds. `simulate`, `evaluate` and
 //! their shards all run it.
 
-use cbfd_core::disturbance::DisturbanceSpec;
-use cbfd_core::nn::Mlp;
-use cbfd_core::policy::build_policy;
-use cbfd_core::policy::PolicyKind;
-use cbfd_core::shard::Shard;
-use cbfd_core::simulate::{simulate_shard, Summary, Tally};
-use cbfd_core::Scenario;
+use crate::disturbance::DisturbanceSpec;
+use crate::nn::Mlp;
+use crate::policy::build_policy;
+use crate::policy::PolicyKind;
+use crate::shard::Shard;
+use crate::simulate::{simulate_shard, Summary, Tally};
+use crate::{Error, Result, Scenario};
 use std::sync::Arc;
 
 /// A run's cells and what each cell runs.
@@ -38,7 +38,7 @@ impl<'a> Matrix<'a> {
         &self,
         shard: Shard,
         mut on_cell: impl FnMut(PolicyKind, &DisturbanceSpec, &Tally, f64),
-    ) -> anyhow::Result<Vec<Tally>> {
+    ) -> Result<Vec<Tally>> {
         self.cells()
             .map(|(policy, disturbance)| {
                 let t0 = std::time::Instant::now();
@@ -58,10 +58,7 @@ impl<'a> Matrix<'a> {
     }
 
     /// Every cell's summary of the whole run; `on_cell` hears of each as it ends.
-    pub fn summaries(
-        &self,
-        mut on_cell: impl FnMut(&Summary, f64),
-    ) -> anyhow::Result<Vec<Summary>> {
+    pub fn summaries(&self, mut on_cell: impl FnMut(&Summary, f64)) -> Result<Vec<Summary>> {
         let mut out = Vec::new();
         self.tallies(Shard::WHOLE, |policy, disturbance, tally, secs| {
             let s = Summary::from_tally(
@@ -87,10 +84,10 @@ fn cell(
     episodes: usize,
     seed: u64,
     shard: Shard,
-) -> anyhow::Result<Tally> {
+) -> Result<Tally> {
     let model = &scenario.model;
     let margin = scenario.run.dagger.label_margin;
-    Ok(simulate_shard(
+    simulate_shard(
         model,
         scenario.run.horizon,
         || build_policy(policy, model.clone(), weights.cloned(), None, 1.0, margin),
@@ -98,5 +95,30 @@ fn cell(
         episodes,
         seed,
         shard,
-    )?)
+    )
+}
+
+/// One policy under one disturbance over the whole run: its summary (`cbfd simulate`
+/// of one cell, and Python's `Scenario.simulate`).
+pub fn run_cell(
+    scenario: &Scenario,
+    policy: PolicyKind,
+    weights: Option<&Arc<Mlp>>,
+    disturbance: &DisturbanceSpec,
+    episodes: usize,
+    seed: u64,
+) -> Result<Summary> {
+    let mut cells = Matrix {
+        scenario,
+        weights,
+        policies: std::slice::from_ref(&policy),
+        disturbances: std::slice::from_ref(disturbance),
+        episodes,
+        seed,
+    }
+    .summaries(|_, _| {})?;
+    // One policy under one disturbance: one cell.
+    cells
+        .pop()
+        .ok_or_else(|| Error::argument("policy", "the run has no cell"))
 }
