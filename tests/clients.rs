@@ -291,6 +291,26 @@ fn certified_runs_on_the_certificate_that_certify_writes() {
         assert_ne!(code, Some(0));
         assert!(err.contains("certificate"), "{err}");
     }
+    // `up --rate 50` steps every 0.02 s, longer than the certificate's hold (the
+    // scenario's dt): refused before any process starts, naming both.
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "up",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--policy",
+        "certified",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--certificate",
+        lookup.to_str().unwrap(),
+        "--rate",
+        "50",
+        "--episodes",
+        "1",
+    ]))
+    .finish(Duration::from_secs(30));
+    assert_ne!(code, Some(0));
+    assert!(err.contains("hold of") && err.contains("0.02"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }

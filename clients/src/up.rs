@@ -12,11 +12,20 @@ pub fn run(common: &CommonSpec, spec: &UpSpec, plant_args: &[String]) -> anyhow:
     let sc = crate::load_scenario(&common.config)?;
     check_counts(spec.plants, spec.controllers, spec.record.is_some())?;
     spec.run.check(&sc.model).map_err(plant_option_error)?;
-    // Fail here, with the real message, rather than in a restart loop.
+    // Fail here, with the real message, rather than in a restart loop. The plants
+    // step at `--rate` when it is given: a certificate must cover that period.
     let c = &spec.controller;
+    let at_rate = match spec.run.rate_hz {
+        Some(r) => {
+            let mut m = (*sc.model).clone();
+            m.dt = 1.0 / r;
+            std::sync::Arc::new(m)
+        }
+        None => sc.model.clone(),
+    };
     cbfd_daemon::policies::build(
         c.policy,
-        sc.model.clone(),
+        at_rate,
         c.weights.as_deref(),
         c.certificate.as_deref(),
         1.0,
