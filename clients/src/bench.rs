@@ -319,16 +319,7 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
             }
         }
     }
-    // Each round trip's p50 over the raw transport's, mode by mode.
-    let mut over_raw = serde_json::Map::new();
-    for (key, p50) in &rt_p50 {
-        let mode = key.rsplit('/').next().unwrap_or("");
-        if let Some(base) = rt_p50.get(&format!("raw/{mode}")).filter(|b| **b > 0) {
-            if !key.starts_with("raw/") {
-                over_raw.insert(key.clone(), json!(*p50 as f64 / *base as f64));
-            }
-        }
-    }
+    let over_raw = over_raw_p50(&rt_p50);
     let ratio = |a: PolicyKind, b: PolicyKind| -> Value {
         match (p50.get(&a), p50.get(&b)) {
             (Some(x), Some(y)) if *y > 0 => json!(*x as f64 / *y as f64),
@@ -355,9 +346,27 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
         },
         "nn_multiply_adds": nn_macs,
     });
+    let text = text_report(&report, &rows);
+    if let Some(dir) = &opts.out {
+        write_atomic(
+            &dir.join("bench.json"),
+            serde_json::to_string_pretty(&report)?.as_bytes(),
+        )?;
+        write_atomic(&dir.join("bench.md"), text.as_bytes())?;
+        crate::plots::latency_cdf(
+            &dir.join("bench.png"),
+            "cbfd: policy cost, compute and round trip",
+            &cdf,
+        )?;
+    }
+    Ok((report, text))
+}
+
+/// The report as text: the table, then the machine, the timer and the ratios.
+fn text_report(report: &Value, rows: &[Vec<String>]) -> String {
     let mut text = markdown(
         &["measurement", "p50 [ns]", "p90", "p99", "p99.9", "max", "n"],
-        &rows,
+        rows,
     );
     let m = &report["machine"];
     text += &format!(
@@ -367,18 +376,22 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
         cbfd_core::nn::simd_lanes()
     );
     text += &format!(
-        "\ntimer overhead (included above) {overhead} ns; ratios of p50: qp/nn {}, nn/exact {}, qp/exact {}\n",
+        "\ntimer overhead (included above) {} ns; ratios of p50: qp/nn {}, nn/exact {}, qp/exact {}\n",
+        report["timer_overhead_ns"],
         fmt_ratio(&report["ratios_p50"]["qp_over_nn"]),
         fmt_ratio(&report["ratios_p50"]["nn_over_exact"]),
         fmt_ratio(&report["ratios_p50"]["qp_over_exact"]),
     );
-    if let Some(share) = proven_share {
+    if let Some(share) = report["certificate_proven_share"].as_f64() {
         text += &format!(
             "the certificate proves {:.1}% of the bench's states\n",
             100.0 * share
         );
     }
-    if !over_raw.is_empty() {
+    if let Some(over_raw) = report["round_trip_over_raw_p50"]
+        .as_object()
+        .filter(|o| !o.is_empty())
+    {
         let parts: Vec<String> = over_raw
             .iter()
             // Two decimals: the targets (1.3x, 1.5x) are that close.
@@ -394,19 +407,23 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<(Value, String)> {
             parts.join(", ")
         );
     }
-    if let Some(dir) = &opts.out {
-        write_atomic(
-            &dir.join("bench.json"),
-            serde_json::to_string_pretty(&report)?.as_bytes(),
-        )?;
-        write_atomic(&dir.join("bench.md"), text.as_bytes())?;
-        crate::plots::latency_cdf(
-            &dir.join("bench.png"),
-            "cbfd: policy cost, compute and round trip",
-            &cdf,
-        )?;
+    text
+}
+
+/// Each round trip's p50 over the raw transport's, mode by mode.
+fn over_raw_p50(
+    rt_p50: &std::collections::BTreeMap<String, u64>,
+) -> serde_json::Map<String, Value> {
+    let mut over_raw = serde_json::Map::new();
+    for (key, p50) in rt_p50 {
+        let mode = key.rsplit('/').next().unwrap_or("");
+        if let Some(base) = rt_p50.get(&format!("raw/{mode}")).filter(|b| **b > 0) {
+            if !key.starts_with("raw/") {
+                over_raw.insert(key.clone(), json!(*p50 as f64 / *base as f64));
+            }
+        }
     }
-    Ok((report, text))
+    over_raw
 }
 
 fn fmt_ratio(v: &Value) -> String {

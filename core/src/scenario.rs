@@ -570,102 +570,9 @@ impl Scenario {
     fn from_file_spec(raw: ScenarioFile) -> Result<Self> {
         let dt = positive("dt", raw.dt)?;
         let horizon_s = positive("horizon_s", raw.horizon_s)?;
-        let (dynamics, exprs) = match &raw.system {
-            SystemSpec::Unicycle(u) => (
-                Dynamics::Unicycle {
-                    speed: finite("system.speed", u.speed)?,
-                },
-                ExprNames::builtin(3),
-            ),
-            SystemSpec::DoubleIntegrator(NoParameters {}) => {
-                (Dynamics::DoubleIntegrator, ExprNames::builtin(2))
-            }
-            SystemSpec::Expr(spec) => expr_system(spec)?,
-        };
-        let (n, m) = (dynamics.state_dim(), dynamics.input_dim());
-
-        let d = &raw.disturbance;
-        let l = d.lower.len();
-        if l > MAX_DISTURBANCES {
-            return Err(Error::invalid(
-                "disturbance.lower",
-                format!("at most {MAX_DISTURBANCES} disturbance channels"),
-            ));
-        }
-        let w_box = parse_box(
-            "disturbance",
-            &d.lower,
-            &d.upper,
-            l,
-            "one per disturbance channel",
-        )?;
-        if d.matrix.len() != n {
-            return Err(Error::invalid(
-                "disturbance.matrix",
-                format!("must have {n} rows (one per state), got {}", d.matrix.len()),
-            ));
-        }
-        let mut disturbance_matrix = [[0.0; MAX_DISTURBANCES]; MAX_STATES];
-        for (i, row) in d.matrix.iter().enumerate() {
-            let key = format!("disturbance.matrix[{i}]");
-            if row.len() != l {
-                return Err(Error::invalid(
-                    key,
-                    format!("must have {l} entries (one per channel), got {}", row.len()),
-                ));
-            }
-            finite_all(&key, row)?;
-            disturbance_matrix[i][..l].copy_from_slice(row);
-        }
-        let u_box = match &raw.input {
-            Some(b) => Some(parse_box("input", &b.lower, &b.upper, m, "one per input")?),
-            None => None,
-        };
-        let mut rate_bound = [0.0; MAX_DISTURBANCES];
-        if let Some(r) = &d.rate_bound {
-            if r.len() != l {
-                return Err(Error::invalid(
-                    "disturbance.rate_bound",
-                    format!("must have {l} entries (one per channel), got {}", r.len()),
-                ));
-            }
-            for (k, v) in r.iter().enumerate() {
-                if !(v.is_finite() && *v >= 0.0) {
-                    return Err(Error::invalid(
-                        format!("disturbance.rate_bound[{k}]"),
-                        format!("must be a finite number >= 0, got {v}"),
-                    ));
-                }
-            }
-            rate_bound[..l].copy_from_slice(r);
-        }
-        let system = System {
-            dynamics,
-            disturbance_matrix,
-            w_box,
-            u_box,
-            rate_bound,
-        };
-
-        let goal = match &raw.goal {
-            Some(g) => {
-                check_states("goal.states", &g.states, n)?;
-                if g.center.len() != g.states.len() {
-                    return Err(Error::invalid(
-                        "goal.center",
-                        format!("must have {} entries, like goal.states", g.states.len()),
-                    ));
-                }
-                finite_all("goal.center", &g.center)?;
-                Some(Goal {
-                    states: g.states.clone(),
-                    center: g.center.clone(),
-                    radius_sq: positive("goal.radius_sq", g.radius_sq)?,
-                })
-            }
-            None => None,
-        };
-
+        let (system, exprs) = system_of(&raw)?;
+        let (n, m) = (system.n(), system.m());
+        let goal = goal_of(raw.goal.as_ref(), n)?;
         let initial = parse_box(
             "initial",
             &raw.initial.lower,
@@ -674,154 +581,10 @@ impl Scenario {
             "one per state",
         )?;
         let x0_samples = samples_of(&initial, n);
-        if let Dynamics::Expr(e) = &system.dynamics {
-            for (i, p) in e.f.iter().enumerate() {
-                finite_on("system.f", &format!("[{i}]"), p, &x0_samples)?;
-            }
-            for (k, p) in e.g.iter().enumerate() {
-                finite_on(
-                    "system.g",
-                    &format!("[{}][{}]", k / m, k % m),
-                    p,
-                    &x0_samples,
-                )?;
-            }
-        }
-
-        let reference = match &raw.reference {
-            ReferenceSpec::Heading(HeadingSpec {
-                gain,
-                position,
-                heading,
-                target,
-            }) => {
-                if position.len() != 2 {
-                    return Err(Error::invalid("reference.position", "needs two states"));
-                }
-                check_states("reference.position", position, n)?;
-                check_states("reference.heading", &[*heading], n)?;
-                let target = match (target, &goal) {
-                    (Some(t), _) => t.clone(),
-                    (None, Some(g)) if g.center.len() == 2 => g.center.clone(),
-                    _ => {
-                        return Err(Error::invalid(
-                            "reference.target",
-                            "required (no 2-D goal to aim at)",
-                        ))
-                    }
-                };
-                if target.len() != 2 {
-                    return Err(Error::invalid("reference.target", "needs two entries"));
-                }
-                finite_all("reference.target", &target)?;
-                Reference::Heading {
-                    gain: positive("reference.gain", *gain)?,
-                    position: [position[0], position[1]],
-                    heading: *heading,
-                    target: [target[0], target[1]],
-                }
-            }
-            ReferenceSpec::Pd(PdSpec {
-                kp,
-                kd,
-                position,
-                velocity,
-                target,
-            }) => {
-                check_states("reference.position", position, n)?;
-                check_states("reference.velocity", &[*velocity], n)?;
-                if target.len() != 1 {
-                    return Err(Error::invalid("reference.target", "needs one entry"));
-                }
-                Reference::Pd {
-                    kp: positive("reference.kp", *kp)?,
-                    kd: positive("reference.kd", *kd)?,
-                    position: position[0],
-                    velocity: *velocity,
-                    target: finite("reference.target[0]", target[0])?,
-                }
-            }
-            ReferenceSpec::Expr(ExprReferenceSpec { u }) => {
-                if u.len() != m {
-                    return Err(Error::invalid(
-                        "reference.u",
-                        format!("expected {m} expressions (one per input), got {}", u.len()),
-                    ));
-                }
-                let mut programs = Vec::new();
-                for (j, text) in u.iter().enumerate() {
-                    let key = format!("reference.u[{j}]");
-                    let p = exprs.compile(&key, text, Smoothness::Any)?;
-                    finite_on("reference.u", &format!("[{j}]"), &p, &x0_samples)?;
-                    programs.push(p);
-                }
-                Reference::expr(programs)
-                    .map_err(|e| Error::invalid("reference.u", e.to_string()))?
-            }
-        };
-
-        if raw.barriers.is_empty() {
-            return Err(Error::invalid(
-                "barrier",
-                "at least one [[barrier]] is required",
-            ));
-        }
-        if raw.barriers.len() > MAX_BARRIERS {
-            return Err(Error::invalid(
-                "barrier",
-                format!("at most {MAX_BARRIERS} barriers"),
-            ));
-        }
-        let mut barriers = Vec::new();
-        for (i, spec) in raw.barriers.iter().enumerate() {
-            let b = barrier(i, spec, n, &exprs)?;
-            if let Shape::Expr { program, .. } = &b.shape {
-                finite_on(&format!("barrier[{i}].h"), "", program, &x0_samples)?;
-            }
-            barriers.push(b);
-        }
-
-        // Geometry: X0 must be safe, and the goal reachable.
-        for b in &barriers {
-            let lowest = min_h_over_box(b, &initial);
-            if lowest < 0.0 {
-                return Err(Error::invalid(
-                    "initial",
-                    format!(
-                        "X0 overlaps the unsafe set of barrier `{}` (min h over X0 = {lowest:.4})",
-                        b.name
-                    ),
-                ));
-            }
-            if let Some(g) = &goal {
-                let mut x = [0.0; MAX_STATES];
-                for i in 0..n {
-                    x[i] = 0.5 * (initial.lower[i] + initial.upper[i]);
-                }
-                for (s, c) in g.states.iter().zip(&g.center) {
-                    x[*s] = *c;
-                }
-                let depends_on_goal_states_only = match &b.shape {
-                    Shape::Circle { states, .. } => states.iter().all(|s| g.states.contains(s)),
-                    Shape::HalfSpace { normal, .. } => normal
-                        .iter()
-                        .enumerate()
-                        .all(|(i, a)| *a == 0.0 || g.states.contains(&i)),
-                    // Which states an expression reads is not tracked: not checked.
-                    Shape::Expr { .. } => false,
-                };
-                if depends_on_goal_states_only && b.h(&x[..n]) < 0.0 {
-                    return Err(Error::invalid(
-                        "goal.center",
-                        format!(
-                            "the goal lies inside the unsafe set of barrier `{}`",
-                            b.name
-                        ),
-                    ));
-                }
-            }
-        }
-
+        check_system_finite(&system, m, &x0_samples)?;
+        let reference = reference_of(&raw.reference, n, m, goal.as_ref(), &exprs, &x0_samples)?;
+        let barriers = barriers_of(&raw.barriers, n, &exprs, &x0_samples)?;
+        check_geometry(&barriers, &initial, goal.as_ref(), n)?;
         let mut run = run_settings(&raw, horizon_s, dt, system.n())?;
         run.ros2 = raw.ros2.clone();
         run.names = ExpressionNames {
@@ -862,6 +625,287 @@ impl Scenario {
             run,
         })
     }
+}
+
+/// `[system]`, `[disturbance]` and `[input]`: the control-affine system, and the names
+/// its expressions use.
+fn system_of(raw: &ScenarioFile) -> Result<(System, ExprNames)> {
+    let (dynamics, exprs) = match &raw.system {
+        SystemSpec::Unicycle(u) => (
+            Dynamics::Unicycle {
+                speed: finite("system.speed", u.speed)?,
+            },
+            ExprNames::builtin(3),
+        ),
+        SystemSpec::DoubleIntegrator(NoParameters {}) => {
+            (Dynamics::DoubleIntegrator, ExprNames::builtin(2))
+        }
+        SystemSpec::Expr(spec) => expr_system(spec)?,
+    };
+    let (n, m) = (dynamics.state_dim(), dynamics.input_dim());
+    let d = &raw.disturbance;
+    let l = d.lower.len();
+    if l > MAX_DISTURBANCES {
+        return Err(Error::invalid(
+            "disturbance.lower",
+            format!("at most {MAX_DISTURBANCES} disturbance channels"),
+        ));
+    }
+    let w_box = parse_box(
+        "disturbance",
+        &d.lower,
+        &d.upper,
+        l,
+        "one per disturbance channel",
+    )?;
+    if d.matrix.len() != n {
+        return Err(Error::invalid(
+            "disturbance.matrix",
+            format!("must have {n} rows (one per state), got {}", d.matrix.len()),
+        ));
+    }
+    let mut disturbance_matrix = [[0.0; MAX_DISTURBANCES]; MAX_STATES];
+    for (i, row) in d.matrix.iter().enumerate() {
+        let key = format!("disturbance.matrix[{i}]");
+        if row.len() != l {
+            return Err(Error::invalid(
+                key,
+                format!("must have {l} entries (one per channel), got {}", row.len()),
+            ));
+        }
+        finite_all(&key, row)?;
+        disturbance_matrix[i][..l].copy_from_slice(row);
+    }
+    let u_box = match &raw.input {
+        Some(b) => Some(parse_box("input", &b.lower, &b.upper, m, "one per input")?),
+        None => None,
+    };
+    let mut rate_bound = [0.0; MAX_DISTURBANCES];
+    if let Some(r) = &d.rate_bound {
+        if r.len() != l {
+            return Err(Error::invalid(
+                "disturbance.rate_bound",
+                format!("must have {l} entries (one per channel), got {}", r.len()),
+            ));
+        }
+        for (k, v) in r.iter().enumerate() {
+            if !(v.is_finite() && *v >= 0.0) {
+                return Err(Error::invalid(
+                    format!("disturbance.rate_bound[{k}]"),
+                    format!("must be a finite number >= 0, got {v}"),
+                ));
+            }
+        }
+        rate_bound[..l].copy_from_slice(r);
+    }
+    let system = System {
+        dynamics,
+        disturbance_matrix,
+        w_box,
+        u_box,
+        rate_bound,
+    };
+    Ok((system, exprs))
+}
+
+/// `[goal]`, checked against the `n` states.
+fn goal_of(g: Option<&GoalSpec>, n: usize) -> Result<Option<Goal>> {
+    Ok(match g {
+        Some(g) => {
+            check_states("goal.states", &g.states, n)?;
+            if g.center.len() != g.states.len() {
+                return Err(Error::invalid(
+                    "goal.center",
+                    format!("must have {} entries, like goal.states", g.states.len()),
+                ));
+            }
+            finite_all("goal.center", &g.center)?;
+            Some(Goal {
+                states: g.states.clone(),
+                center: g.center.clone(),
+                radius_sq: positive("goal.radius_sq", g.radius_sq)?,
+            })
+        }
+        None => None,
+    })
+}
+
+/// An expression system must be finite at the samples of X0.
+fn check_system_finite(system: &System, m: usize, x0_samples: &[Vec<f64>]) -> Result<()> {
+    if let Dynamics::Expr(e) = &system.dynamics {
+        for (i, p) in e.f.iter().enumerate() {
+            finite_on("system.f", &format!("[{i}]"), p, x0_samples)?;
+        }
+        for (k, p) in e.g.iter().enumerate() {
+            finite_on(
+                "system.g",
+                &format!("[{}][{}]", k / m, k % m),
+                p,
+                x0_samples,
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// `[reference]`: the nominal controller.
+fn reference_of(
+    spec: &ReferenceSpec,
+    n: usize,
+    m: usize,
+    goal: Option<&Goal>,
+    exprs: &ExprNames,
+    x0_samples: &[Vec<f64>],
+) -> Result<Reference> {
+    Ok(match spec {
+        ReferenceSpec::Heading(HeadingSpec {
+            gain,
+            position,
+            heading,
+            target,
+        }) => {
+            if position.len() != 2 {
+                return Err(Error::invalid("reference.position", "needs two states"));
+            }
+            check_states("reference.position", position, n)?;
+            check_states("reference.heading", &[*heading], n)?;
+            let target = match (target, goal) {
+                (Some(t), _) => t.clone(),
+                (None, Some(g)) if g.center.len() == 2 => g.center.clone(),
+                _ => {
+                    return Err(Error::invalid(
+                        "reference.target",
+                        "required (no 2-D goal to aim at)",
+                    ))
+                }
+            };
+            if target.len() != 2 {
+                return Err(Error::invalid("reference.target", "needs two entries"));
+            }
+            finite_all("reference.target", &target)?;
+            Reference::Heading {
+                gain: positive("reference.gain", *gain)?,
+                position: [position[0], position[1]],
+                heading: *heading,
+                target: [target[0], target[1]],
+            }
+        }
+        ReferenceSpec::Pd(PdSpec {
+            kp,
+            kd,
+            position,
+            velocity,
+            target,
+        }) => {
+            check_states("reference.position", position, n)?;
+            check_states("reference.velocity", &[*velocity], n)?;
+            if target.len() != 1 {
+                return Err(Error::invalid("reference.target", "needs one entry"));
+            }
+            Reference::Pd {
+                kp: positive("reference.kp", *kp)?,
+                kd: positive("reference.kd", *kd)?,
+                position: position[0],
+                velocity: *velocity,
+                target: finite("reference.target[0]", target[0])?,
+            }
+        }
+        ReferenceSpec::Expr(ExprReferenceSpec { u }) => {
+            if u.len() != m {
+                return Err(Error::invalid(
+                    "reference.u",
+                    format!("expected {m} expressions (one per input), got {}", u.len()),
+                ));
+            }
+            let mut programs = Vec::new();
+            for (j, text) in u.iter().enumerate() {
+                let key = format!("reference.u[{j}]");
+                let p = exprs.compile(&key, text, Smoothness::Any)?;
+                finite_on("reference.u", &format!("[{j}]"), &p, x0_samples)?;
+                programs.push(p);
+            }
+            Reference::expr(programs).map_err(|e| Error::invalid("reference.u", e.to_string()))?
+        }
+    })
+}
+
+/// The `[[barrier]]`s, each finite at the samples of X0.
+fn barriers_of(
+    specs: &[BarrierSpec],
+    n: usize,
+    exprs: &ExprNames,
+    x0_samples: &[Vec<f64>],
+) -> Result<Vec<Barrier>> {
+    if specs.is_empty() {
+        return Err(Error::invalid(
+            "barrier",
+            "at least one [[barrier]] is required",
+        ));
+    }
+    if specs.len() > MAX_BARRIERS {
+        return Err(Error::invalid(
+            "barrier",
+            format!("at most {MAX_BARRIERS} barriers"),
+        ));
+    }
+    let mut barriers = Vec::new();
+    for (i, spec) in specs.iter().enumerate() {
+        let b = barrier(i, spec, n, exprs)?;
+        if let Shape::Expr { program, .. } = &b.shape {
+            finite_on(&format!("barrier[{i}].h"), "", program, x0_samples)?;
+        }
+        barriers.push(b);
+    }
+    Ok(barriers)
+}
+
+/// Geometry: X0 must be safe, and the goal reachable.
+fn check_geometry(
+    barriers: &[Barrier],
+    initial: &BoxSet,
+    goal: Option<&Goal>,
+    n: usize,
+) -> Result<()> {
+    for b in barriers {
+        let lowest = min_h_over_box(b, initial);
+        if lowest < 0.0 {
+            return Err(Error::invalid(
+                "initial",
+                format!(
+                    "X0 overlaps the unsafe set of barrier `{}` (min h over X0 = {lowest:.4})",
+                    b.name
+                ),
+            ));
+        }
+        if let Some(g) = goal {
+            let mut x = [0.0; MAX_STATES];
+            for i in 0..n {
+                x[i] = 0.5 * (initial.lower[i] + initial.upper[i]);
+            }
+            for (s, c) in g.states.iter().zip(&g.center) {
+                x[*s] = *c;
+            }
+            let depends_on_goal_states_only = match &b.shape {
+                Shape::Circle { states, .. } => states.iter().all(|s| g.states.contains(s)),
+                Shape::HalfSpace { normal, .. } => normal
+                    .iter()
+                    .enumerate()
+                    .all(|(i, a)| *a == 0.0 || g.states.contains(&i)),
+                // Which states an expression reads is not tracked: not checked.
+                Shape::Expr { .. } => false,
+            };
+            if depends_on_goal_states_only && b.h(&x[..n]) < 0.0 {
+                return Err(Error::invalid(
+                    "goal.center",
+                    format!(
+                        "the goal lies inside the unsafe set of barrier `{}`",
+                        b.name
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The names a scenario's expressions use: its states (`x1`..`xn` for a built-in

@@ -238,26 +238,7 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
     rt::apply(&opts.realtime, "plant");
     let inst = &opts.instance;
     let node = inst.node("plant")?;
-    let ports = Ports {
-        controller: ControllerPorts::open_for(inst, &node, opts.controller)?,
-        telemetry: services::publisher(
-            inst,
-            &node,
-            &topic::of_plant(topic::TELEMETRY, opts.index),
-        )?,
-        episodes: services::publisher(inst, &node, topic::EPISODES)?,
-        episode_event: services::notifier(inst, &node, topic::EPISODE_EVENT)?,
-        commands: services::subscriber(
-            inst,
-            &node,
-            &topic::of_plant(topic::PLANT_COMMAND, opts.index),
-        )?,
-        command_event: services::listener(
-            inst,
-            &node,
-            &topic::of_plant(topic::PLANT_COMMAND_EVENT, opts.index),
-        )?,
-    };
+    let ports = Ports::open(&opts, &node)?;
     // A rate override changes the integration step too (same horizon in seconds).
     let (model, horizon) = match opts.rate_hz {
         Some(r) => {
@@ -335,53 +316,13 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
                 extras.push(e);
             }
         }
-        None => {
-            // Serve: wait for reset commands.
-            while !signals::stop_requested() {
-                let mut started = false;
-                while let Ok(Some(cmd)) = ports.commands.receive() {
-                    let cmd = *cmd;
-                    match cmd.kind {
-                        plant_command::SHUTDOWN => signals::request_stop(),
-                        plant_command::RESET => match ctx.accept(&cmd) {
-                            Ok((x0, d, steps, strict)) => {
-                                ctx.episode(cmd.episode, &x0, d, steps, strict)?;
-                                started = true;
-                            }
-                            Err(e) => eprintln!("[plant] refused reset {}: {e}", cmd.episode),
-                        },
-                        _ => {}
-                    }
-                }
-                if !started {
-                    // A command's sender raises the event; the timeout serves one
-                    // that does not, and the stop signal.
-                    let _ = ports
-                        .command_event
-                        .timed_wait(|_| {}, Duration::from_millis(1));
-                }
-            }
-        }
+        None => serve(&mut ctx, &ports)?,
     }
     if let Some(t) = trace.as_mut() {
         t.flush()?;
     }
+    log_stats(&opts, &stats);
     let lat = &stats.lateness;
-    if opts.clock == Clock::Realtime && !lat.is_empty() {
-        eprintln!(
-            "[plant] tick lateness p50 {:.1} us, p99 {:.1} us, max {:.1} us over {} ticks; {} deadline misses",
-            lat.value_at_quantile(0.5) as f64 / 1e3,
-            lat.value_at_quantile(0.99) as f64 / 1e3,
-            lat.max() as f64 / 1e3,
-            lat.len(),
-            stats.deadline_misses
-        );
-    } else {
-        eprintln!(
-            "[plant] {} steps, {} deadline misses, {} refused",
-            stats.steps, stats.deadline_misses, stats.refused
-        );
-    }
     Ok(opts.episodes.map(|_| {
         let mut tally = Tally::default();
         for e in &summaries {
@@ -404,6 +345,83 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<Option<PlantReport>> {
             wall_s: started.elapsed().as_secs_f64(),
         }
     }))
+}
+
+impl Ports {
+    /// The plant's services: its controller's, its telemetry and commands, and the
+    /// episodes' history.
+    fn open(opts: &PlantOptions, node: &services::IpcNode) -> anyhow::Result<Ports> {
+        let inst = &opts.instance;
+        Ok(Ports {
+            controller: ControllerPorts::open_for(inst, node, opts.controller)?,
+            telemetry: services::publisher(
+                inst,
+                node,
+                &topic::of_plant(topic::TELEMETRY, opts.index),
+            )?,
+            episodes: services::publisher(inst, node, topic::EPISODES)?,
+            episode_event: services::notifier(inst, node, topic::EPISODE_EVENT)?,
+            commands: services::subscriber(
+                inst,
+                node,
+                &topic::of_plant(topic::PLANT_COMMAND, opts.index),
+            )?,
+            command_event: services::listener(
+                inst,
+                node,
+                &topic::of_plant(topic::PLANT_COMMAND_EVENT, opts.index),
+            )?,
+        })
+    }
+}
+
+/// Serves: flies an episode for each reset command, until shutdown or a signal.
+fn serve(ctx: &mut Ctx, ports: &Ports) -> anyhow::Result<()> {
+    while !signals::stop_requested() {
+        let mut started = false;
+        while let Ok(Some(cmd)) = ports.commands.receive() {
+            let cmd = *cmd;
+            match cmd.kind {
+                plant_command::SHUTDOWN => signals::request_stop(),
+                plant_command::RESET => match ctx.accept(&cmd) {
+                    Ok((x0, d, steps, strict)) => {
+                        ctx.episode(cmd.episode, &x0, d, steps, strict)?;
+                        started = true;
+                    }
+                    Err(e) => eprintln!("[plant] refused reset {}: {e}", cmd.episode),
+                },
+                _ => {}
+            }
+        }
+        if !started {
+            // A command's sender raises the event; the timeout serves one
+            // that does not, and the stop signal.
+            let _ = ports
+                .command_event
+                .timed_wait(|_| {}, Duration::from_millis(1));
+        }
+    }
+    Ok(())
+}
+
+/// The run's timing, on stderr.
+fn log_stats(opts: &PlantOptions, stats: &PlantStats) {
+    let lat = &stats.lateness;
+    if opts.clock == Clock::Realtime && !lat.is_empty() {
+        eprintln!(
+            "[plant] tick lateness p50 {:.1} us, p99 {:.1} us, max {:.1} us over {} ticks; {} deadline misses",
+            lat.value_at_quantile(0.5) as f64 / 1e3,
+            lat.value_at_quantile(0.99) as f64 / 1e3,
+            lat.max() as f64 / 1e3,
+            lat.len(),
+            stats.deadline_misses
+        );
+    } else {
+        eprintln!(
+            "[plant] {} steps, {} deadline misses, {} refused",
+            stats.steps, stats.deadline_misses, stats.refused
+        );
+    }
 }
 
 /// A histogram's recorded buckets as `(value, count)`: recorded again into a histogram

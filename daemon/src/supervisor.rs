@@ -118,15 +118,8 @@ fn controller_name(j: usize) -> String {
     }
 }
 
-/// Runs the supervisor until the plant finishes (finite runs) or a signal arrives.
-pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
-    signals::install();
-    let inst = &opts.instance;
-    let stale = inst.remove_stale_resources();
-    if stale > 0 {
-        eprintln!("[up] removed the resources of {stale} dead iceoryx2 node(s)");
-    }
-    let controllers_n = opts.controllers.max(1);
+/// The controllers' and the plants' specs: plant `i` asks controller `i mod count`.
+fn child_specs(opts: &UpOptions, controllers_n: usize) -> (Vec<ChildSpec>, Vec<ChildSpec>) {
     let controller_specs: Vec<ChildSpec> = (0..controllers_n)
         .map(|index| {
             ChildSpec::Controller(
@@ -150,24 +143,13 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
             )
         })
         .collect();
-    let mut controllers: Vec<Child> = Vec::with_capacity(controllers_n);
-    for (j, spec) in controller_specs.iter().enumerate() {
-        let started = spec.spawn(Stdio::inherit(), false).and_then(|mut c| {
-            eprintln!("[up] {} started (pid {})", controller_name(j), c.id());
-            let ready = wait_ready(inst, j, state_dim, opts.ready_timeout, &mut c);
-            controllers.push(c);
-            ready
-        });
-        if let Err(e) = started {
-            terminate(
-                &mut controllers.iter_mut().collect::<Vec<_>>(),
-                Duration::from_millis(500),
-            );
-            inst.remove_stale_resources();
-            return Err(e);
-        }
-    }
-    // Observers (the recorder) first, so they see the first step.
+    (controller_specs, plant_specs)
+}
+
+/// Starts the observers (the recorder) and waits, up to the ready timeout, until each
+/// has subscribed to the telemetry.
+fn start_observers(opts: &UpOptions) -> anyhow::Result<Vec<Child>> {
+    let inst = &opts.instance;
     let mut extras: Vec<Child> = Vec::new();
     if let Some(r) = &opts.recorder {
         let c = ChildSpec::Record(opts.common.clone(), r.clone()).spawn(Stdio::inherit(), false)?;
@@ -194,6 +176,55 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
             std::thread::sleep(Duration::from_millis(5));
         }
     }
+    Ok(extras)
+}
+
+/// Each plant's stdout, read to its end on a thread of its own (its report).
+fn read_stdout(plants: &mut [Child]) -> Vec<std::thread::JoinHandle<String>> {
+    plants
+        .iter_mut()
+        .map(|p| {
+            let mut out = p.stdout.take();
+            std::thread::spawn(move || {
+                let mut s = String::new();
+                if let Some(out) = out.as_mut() {
+                    let _ = out.read_to_string(&mut s);
+                }
+                s
+            })
+        })
+        .collect()
+}
+
+/// Runs the supervisor until the plant finishes (finite runs) or a signal arrives.
+pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
+    signals::install();
+    let inst = &opts.instance;
+    let stale = inst.remove_stale_resources();
+    if stale > 0 {
+        eprintln!("[up] removed the resources of {stale} dead iceoryx2 node(s)");
+    }
+    let controllers_n = opts.controllers.max(1);
+    let (controller_specs, plant_specs) = child_specs(&opts, controllers_n);
+    let mut controllers: Vec<Child> = Vec::with_capacity(controllers_n);
+    for (j, spec) in controller_specs.iter().enumerate() {
+        let started = spec.spawn(Stdio::inherit(), false).and_then(|mut c| {
+            eprintln!("[up] {} started (pid {})", controller_name(j), c.id());
+            let ready = wait_ready(inst, j, state_dim, opts.ready_timeout, &mut c);
+            controllers.push(c);
+            ready
+        });
+        if let Err(e) = started {
+            terminate(
+                &mut controllers.iter_mut().collect::<Vec<_>>(),
+                Duration::from_millis(500),
+            );
+            inst.remove_stale_resources();
+            return Err(e);
+        }
+    }
+    // Observers (the recorder) first, so they see the first step.
+    let mut extras = start_observers(&opts)?;
     let mut plants: Vec<Child> = Vec::with_capacity(plant_specs.len());
     for spec in &plant_specs {
         match spec.spawn(Stdio::piped(), false) {
@@ -212,19 +243,7 @@ pub fn run(opts: UpOptions, state_dim: usize) -> anyhow::Result<UpReport> {
             }
         }
     }
-    let readers: Vec<_> = plants
-        .iter_mut()
-        .map(|p| {
-            let mut out = p.stdout.take();
-            std::thread::spawn(move || {
-                let mut s = String::new();
-                if let Some(out) = out.as_mut() {
-                    let _ = out.read_to_string(&mut s);
-                }
-                s
-            })
-        })
-        .collect();
+    let readers = read_stdout(&mut plants);
     // A finite run (`--episodes`) ends when every plant has flown its share, or one
     // fails; a serving one when any plant ends.
     let finite = opts.plant.run.episodes.is_some();

@@ -187,26 +187,17 @@ fn normalized_rows(sc: &Model, data: &Dataset, mean: &[f32], std: &[f32]) -> (Ve
     (a, b)
 }
 
-/// Trains on `data`; `warm` (a previous iteration's network) is the starting point
-/// when given. `on_epoch(epoch, train_loss, val_loss)` reports progress.
-pub fn train(
-    sc: &Model,
-    data: &Dataset,
-    cfg: &NnConfig,
-    warm: Option<&Mlp>,
-    seed: u64,
-    on_epoch: &mut dyn FnMut(usize, f64, f64),
-) -> Result<(Mlp, TrainReport)> {
-    if data.len() < 2 {
-        return Err(Error::Training(format!(
-            "needs at least 2 samples, got {}",
-            data.len()
-        )));
-    }
-    let dev = Device::Cpu;
-    let features = FeatureMap::configured(sc, cfg.features.as_deref())?;
-    let act = cfg.activation;
-    let (d, m) = (features.dim(), sc.system.m());
+/// The training set's features and labels, standardized: by the warm start's
+/// statistics when given (its network reads its inputs so), else by the data's.
+struct Normalized {
+    feats: Vec<f32>,
+    labels: Vec<f32>,
+    inputs: (Vec<f32>, Vec<f32>),
+    outputs: (Vec<f32>, Vec<f32>),
+}
+
+fn normalized(features: &FeatureMap, data: &Dataset, m: usize, warm: Option<&Mlp>) -> Normalized {
+    let d = features.dim();
     let n_all = data.len();
     let mut feats = vec![0.0f32; n_all * d];
     let mut labels = vec![0.0f32; n_all * m];
@@ -233,6 +224,142 @@ pub fn train(
             row[k] = (row[k] - out_mean[k]) / out_std[k];
         }
     }
+    Normalized {
+        feats,
+        labels,
+        inputs: (in_mean, in_std),
+        outputs: (out_mean, out_std),
+    }
+}
+
+/// The layers' starting weights: the warm start's where its shapes match, else He
+/// (ReLU) or Glorot (tanh) uniform, seeded.
+fn initial_params(
+    widths: &[usize],
+    warm: Option<&Mlp>,
+    act: Activation,
+    rng: &mut Xoshiro256PlusPlus,
+    dev: &Device,
+) -> Result<Params> {
+    let mut params = Params {
+        w: vec![],
+        b: vec![],
+    };
+    for k in 0..widths.len() - 1 {
+        let (inp, out) = (widths[k], widths[k + 1]);
+        let (w, b): (Vec<f32>, Vec<f32>) = match warm {
+            Some(wm)
+                if wm.layers.len() == widths.len() - 1
+                    && wm.layers[k].inp == inp
+                    && wm.layers[k].out == out =>
+            {
+                (wm.layers[k].w.clone(), wm.layers[k].b.clone())
+            }
+            _ => {
+                // He (relu) or Glorot (tanh) uniform initialization, seeded.
+                let bound = match act {
+                    Activation::Relu => (6.0 / inp as f64).sqrt(),
+                    Activation::Tanh => (6.0 / (inp + out) as f64).sqrt(),
+                };
+                (
+                    (0..inp * out)
+                        .map(|_| rng.random_range(-bound..bound) as f32)
+                        .collect(),
+                    vec![0.0; out],
+                )
+            }
+        };
+        params.w.push(
+            Var::from_tensor(&Tensor::from_vec(w, (out, inp), dev).map_err(terr)?).map_err(terr)?,
+        );
+        params
+            .b
+            .push(Var::from_tensor(&Tensor::from_vec(b, out, dev).map_err(terr)?).map_err(terr)?);
+    }
+    Ok(params)
+}
+
+// Huber with delta = 1 standard deviation of the labels: quadratic for ordinary
+// errors, linear for the expert's rare huge controls near singular states.
+fn imitation_loss(huber: bool, pred: &Tensor, y: &Tensor) -> candle_core::Result<Tensor> {
+    if !huber {
+        return candle_nn::loss::mse(pred, y);
+    }
+    let e = (pred - y)?;
+    let a = e.abs()?;
+    let quad = (e.sqr()? * 0.5)?;
+    let lin = (a.clone() - 0.5)?;
+    a.le(1.0)?.where_cond(&quad, &lin)?.mean_all()
+}
+
+/// The trained network, saturated to the scenario's `U` when it has one.
+fn saturated(mut mlp: Mlp, sc: &Model) -> Mlp {
+    let m = sc.system.m();
+    let (u_lower, u_upper) = match &sc.system.u_box {
+        Some(b) => (
+            Some(b.lower()[..m].iter().map(|v| *v as f32).collect()),
+            Some(b.upper()[..m].iter().map(|v| *v as f32).collect()),
+        ),
+        None => (None, None),
+    };
+    mlp.u_lower = u_lower;
+    mlp.u_upper = u_upper;
+    mlp
+}
+
+/// A network of `layers` for `sc`, with its normalization, unsaturated.
+fn network_of(
+    sc: &Model,
+    features: FeatureMap,
+    activation: Activation,
+    (in_mean, in_std): (Vec<f32>, Vec<f32>),
+    (out_mean, out_std): (Vec<f32>, Vec<f32>),
+    layers: Vec<Layer>,
+) -> Mlp {
+    Mlp {
+        features,
+        activation,
+        in_mean,
+        in_std,
+        out_mean,
+        out_std,
+        layers,
+        u_lower: None,
+        u_upper: None,
+        scenario_name: sc.name.clone(),
+        scenario_hash: sc.hash,
+        iteration: 0,
+        metrics: String::new(),
+    }
+}
+
+/// Trains on `data`; `warm` (a previous iteration's network) is the starting point
+/// when given. `on_epoch(epoch, train_loss, val_loss)` reports progress.
+pub fn train(
+    sc: &Model,
+    data: &Dataset,
+    cfg: &NnConfig,
+    warm: Option<&Mlp>,
+    seed: u64,
+    on_epoch: &mut dyn FnMut(usize, f64, f64),
+) -> Result<(Mlp, TrainReport)> {
+    if data.len() < 2 {
+        return Err(Error::Training(format!(
+            "needs at least 2 samples, got {}",
+            data.len()
+        )));
+    }
+    let dev = Device::Cpu;
+    let features = FeatureMap::configured(sc, cfg.features.as_deref())?;
+    let act = cfg.activation;
+    let (d, m) = (features.dim(), sc.system.m());
+    let n_all = data.len();
+    let Normalized {
+        feats,
+        labels,
+        inputs: (in_mean, in_std),
+        outputs: (out_mean, out_std),
+    } = normalized(&features, data, m, warm);
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
     let mut order: Vec<usize> = (0..n_all).collect();
     order.shuffle(&mut rng);
@@ -266,42 +393,7 @@ pub fn train(
     let mut widths = vec![d];
     widths.extend(&cfg.hidden);
     widths.push(m);
-    let mut params = Params {
-        w: vec![],
-        b: vec![],
-    };
-    for k in 0..widths.len() - 1 {
-        let (inp, out) = (widths[k], widths[k + 1]);
-        let (w, b): (Vec<f32>, Vec<f32>) = match warm {
-            Some(wm)
-                if wm.layers.len() == widths.len() - 1
-                    && wm.layers[k].inp == inp
-                    && wm.layers[k].out == out =>
-            {
-                (wm.layers[k].w.clone(), wm.layers[k].b.clone())
-            }
-            _ => {
-                // He (relu) or Glorot (tanh) uniform initialization, seeded.
-                let bound = match act {
-                    Activation::Relu => (6.0 / inp as f64).sqrt(),
-                    Activation::Tanh => (6.0 / (inp + out) as f64).sqrt(),
-                };
-                (
-                    (0..inp * out)
-                        .map(|_| rng.random_range(-bound..bound) as f32)
-                        .collect(),
-                    vec![0.0; out],
-                )
-            }
-        };
-        params.w.push(
-            Var::from_tensor(&Tensor::from_vec(w, (out, inp), &dev).map_err(terr)?)
-                .map_err(terr)?,
-        );
-        params
-            .b
-            .push(Var::from_tensor(&Tensor::from_vec(b, out, &dev).map_err(terr)?).map_err(terr)?);
-    }
+    let params = initial_params(&widths, warm, act, &mut rng, &dev)?;
     let vars: Vec<Var> = params.w.iter().chain(&params.b).cloned().collect();
     let mut opt = AdamW::new(
         vars,
@@ -313,18 +405,7 @@ pub fn train(
     )
     .map_err(terr)?;
     let huber = cfg.loss == Loss::Huber;
-    // Huber with delta = 1 standard deviation of the labels: quadratic for ordinary
-    // errors, linear for the expert's rare huge controls near singular states.
-    let imitation = |pred: &Tensor, y: &Tensor| -> candle_core::Result<Tensor> {
-        if !huber {
-            return candle_nn::loss::mse(pred, y);
-        }
-        let e = (pred - y)?;
-        let a = e.abs()?;
-        let quad = (e.sqr()? * 0.5)?;
-        let lin = (a.clone() - 0.5)?;
-        a.le(1.0)?.where_cond(&quad, &lin)?.mean_all()
-    };
+    let imitation = |pred: &Tensor, y: &Tensor| imitation_loss(huber, pred, y);
     // `relu(margin - dist)` per row; rows where no control meets them all are zero
     // rows with `b = -1`, which cost nothing.
     let row_penalty = |pred: &Tensor, (a, b): &(Tensor, Tensor)| -> candle_core::Result<Tensor> {
@@ -416,28 +497,17 @@ pub fn train(
         .enumerate()
         .map(|(k, (w, b))| Layer::new(widths[k], widths[k + 1], w, b))
         .collect();
-    let (u_lower, u_upper) = match &sc.system.u_box {
-        Some(b) => (
-            Some(b.lower()[..m].iter().map(|v| *v as f32).collect()),
-            Some(b.upper()[..m].iter().map(|v| *v as f32).collect()),
+    let mlp = saturated(
+        network_of(
+            sc,
+            features,
+            act,
+            (in_mean, in_std),
+            (out_mean, out_std),
+            layers,
         ),
-        None => (None, None),
-    };
-    let mlp = Mlp {
-        features,
-        activation: act,
-        in_mean,
-        in_std,
-        out_mean,
-        out_std,
-        layers,
-        u_lower,
-        u_upper,
-        scenario_name: sc.name.clone(),
-        scenario_hash: sc.hash,
-        iteration: 0,
-        metrics: String::new(),
-    };
+        sc,
+    );
     mlp.validate()?;
     Ok((
         mlp,
