@@ -533,9 +533,18 @@ impl Scenario {
                 one((&mut out[..], (&us.data[..], &ws.data[..])));
             } else {
                 py.detach(|| {
-                    out.par_chunks_mut(n)
-                        .zip(us.data.par_chunks(m).zip(ws.data.par_chunks(l.max(1))))
-                        .for_each(one)
+                    // Without disturbance channels `w` has no numbers to chunk: each
+                    // state gets the empty slice.
+                    let no_w: &[f64] = &[];
+                    if l == 0 {
+                        out.par_chunks_mut(n)
+                            .zip(us.data.par_chunks(m))
+                            .for_each(|(x, u)| one((x, (u, no_w))))
+                    } else {
+                        out.par_chunks_mut(n)
+                            .zip(us.data.par_chunks(m).zip(ws.data.par_chunks(l)))
+                            .for_each(one)
+                    }
                 });
             }
             Ok(per_state(py, out, &s, n))

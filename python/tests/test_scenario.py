@@ -95,6 +95,27 @@ def test_batched_calls_equal_looped_ones(config):
         assert np.array_equal(sc.step(x, us[i], ws[i]), steps[i])
 
 
+def test_a_scenario_without_disturbance_channels_steps_its_batches(tmp_path):
+    text = (ROOT / "config" / "water_vehicle.toml").read_text()
+    for old, new in [
+        ("matrix = [[1.0], [1.0], [0.0]]", "matrix = [[], [], []]"),
+        ("lower = [-0.1]", "lower = []"),
+        ("upper = [0.1]", "upper = []"),
+    ]:
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    path = tmp_path / "no_w.toml"
+    path.write_text(text)
+    sc = cbfd.Scenario(str(path))
+    assert len(sc.w_bounds[0]) == 0
+    xs = draw(sc, 20, seed=4)
+    us = np.random.default_rng(5).uniform(-1, 1, size=(20, sc.m))
+    steps = sc.step(xs, us, np.zeros((20, 0)))
+    assert not np.array_equal(steps, xs), "the batch was not stepped"
+    for i, x in enumerate(xs):
+        assert np.array_equal(sc.step(x, us[i], np.zeros(0)), steps[i])
+
+
 def test_the_scenario_describes_itself(root):
     sc = cbfd.Scenario(str(root / "config" / "water_vehicle_turn_limited.toml"))
     assert (sc.n, sc.m, sc.dt) == (3, 1, 0.01)
