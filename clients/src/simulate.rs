@@ -16,7 +16,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 /// Runs one policy serially from the same initial states and disturbance seeds as
-/// [`run`], handing every step and every episode's end to the callbacks.
+/// [`cbfd_core::matrix::run_cell`], handing every step and every episode's end to the
+/// callbacks.
 #[allow(clippy::too_many_arguments)]
 pub fn serial(
     scenario: &Scenario,

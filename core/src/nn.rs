@@ -555,8 +555,8 @@ impl Mlp {
 }
 
 /// The network kernel's name, the same on every CPU: f32, each multiply-add rounded
-/// twice (`acc + w * x`), inputs summed in order. Results that carry it
-/// (`bench.json`, the shard files, the certificate) can be mixed.
+/// twice (`acc + w * x`), inputs summed in order (`bench.json` names it). Being one,
+/// shards and certificates made on different CPUs need not record it to be mixed.
 pub const KERNEL: &str = "f32-mul-add-in-order";
 
 #[cfg(target_arch = "x86_64")]

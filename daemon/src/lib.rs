@@ -5,6 +5,7 @@
 pub mod children;
 pub mod controller;
 pub mod echo;
+pub mod pacing;
 pub mod plant;
 pub mod policies;
 pub mod rt;

@@ -4,6 +4,7 @@
 //! [`Stepper`] as `cbfd simulate`. Telemetry goes out on a service that no
 //! subscriber can stall.
 
+use crate::pacing::{Exchange, Pacing};
 use crate::rt;
 use crate::services::{self, topic, ControllerPorts, Instance, Pub, Sub};
 use crate::signals;
@@ -38,32 +39,7 @@ pub fn plant_client(index: usize) -> u64 {
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Clock {
-    /// Absolute-time grid at `dt`.
-    Realtime,
-    /// The next step as soon as the control arrives: as fast as possible, deterministic.
-    Lockstep,
-}
-
-impl Clock {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Clock::Realtime => "realtime",
-            Clock::Lockstep => "lockstep",
-        }
-    }
-}
-
-impl std::str::FromStr for Clock {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        [Clock::Realtime, Clock::Lockstep]
-            .into_iter()
-            .find(|c| c.as_str() == s)
-            .ok_or_else(|| format!("unknown clock `{s}` (realtime, lockstep)"))
-    }
-}
+pub use crate::pacing::Clock;
 
 #[derive(Clone, Debug)]
 pub enum Fallback {
@@ -584,9 +560,19 @@ impl Ctx<'_> {
             info: &info,
             episode,
             m,
-            period: Duration::from_secs_f64(*dt),
-            start_ns: now_ns(),
-            tick: 0,
+            pacing: Pacing::new(
+                opts.clock,
+                Duration::from_secs_f64(*dt),
+                opts.deadline_fraction,
+                opts.lockstep_timeout,
+                // Strict: sent again every lockstep timeout, for up to a minute.
+                if strict {
+                    STRICT_GIVE_UP
+                } else {
+                    opts.lockstep_timeout
+                },
+            ),
+            steps: 0,
             last_u: match &opts.fallback {
                 Fallback::Constant(c) => {
                     let mut u = [0.0; MAX_INPUTS];
@@ -701,13 +687,46 @@ struct RemotePolicy<'a> {
     info: &'a Cell<StepInfo>,
     episode: u64,
     m: usize,
-    period: Duration,
-    start_ns: u64,
-    tick: u64,
+    pacing: Pacing,
+    steps: u64,
     last_u: [f64; MAX_INPUTS],
     strict: bool,
     misses: u64,
     refused: u64,
+}
+
+/// One step's state and its reply over the controller's iceoryx2 services.
+struct IoxExchange<'b> {
+    ports: &'b Ports,
+    client: u64,
+    seq: u64,
+    episode: u64,
+    x: &'b [f64],
+    spin: bool,
+}
+
+impl Exchange for IoxExchange<'_> {
+    type Reply = ControlMsg;
+
+    fn send(&mut self) -> bool {
+        let req = StateMsg::new(self.client, self.seq, self.episode, self.x);
+        if services::send(&self.ports.controller.state, req).is_err() {
+            return false;
+        }
+        let _ = self.ports.controller.state_event.notify();
+        true
+    }
+
+    fn wait(&mut self, until_ns: u64) -> Option<ControlMsg> {
+        self.ports
+            .controller
+            .await_reply(self.client, self.seq, until_ns, self.spin)
+    }
+
+    fn before_resend(&mut self) {
+        // A controller started since may not know this plant yet.
+        let _ = self.ports.episodes.update_connections();
+    }
 }
 
 impl Policy for RemotePolicy<'_> {
@@ -717,56 +736,32 @@ impl Policy for RemotePolicy<'_> {
             policy: FALLBACK_CODE,
             ..StepInfo::default()
         };
-        let deadline_ns = if self.opts.clock == Clock::Realtime {
-            let due = self.start_ns + self.tick * self.period.as_nanos() as u64;
-            sleep_until(due);
-            info.lateness_ns = now_ns() as i64 - due as i64;
+        let due = self.pacing.next_step();
+        if self.opts.clock == Clock::Realtime {
+            info.lateness_ns = due.lateness_ns;
             self.stats
                 .lateness
                 .saturating_record(info.lateness_ns.max(0) as u64);
-            due + (self.period.as_nanos() as f64 * self.opts.deadline_fraction) as u64
-        } else {
-            now_ns() + self.opts.lockstep_timeout.as_nanos() as u64
-        };
-        self.tick += 1;
-        if self.tick % 16 == 1 {
+        }
+        self.steps += 1;
+        if self.steps % 16 == 1 {
             // Hands the episode history to subscribers that joined since (a
             // restarted controller learns the running episode from it).
             let _ = self.ports.episodes.update_connections();
         }
         *self.seq += 1;
         info.seq = *self.seq;
-        // Read the clock for it only when strict: not on every realtime tick.
-        let give_up_ns = if self.strict {
-            now_ns() + STRICT_GIVE_UP.as_nanos() as u64
-        } else {
-            0
-        };
-        let reply = loop {
-            let req = StateMsg::new(plant_client(self.opts.index), info.seq, self.episode, x);
-            if services::send(&self.ports.controller.state, req).is_err() {
-                break None;
-            }
-            let _ = self.ports.controller.state_event.notify();
-            let wait_until = if self.strict {
-                now_ns() + self.opts.lockstep_timeout.as_nanos() as u64
-            } else {
-                deadline_ns
-            };
-            let reply = self.ports.controller.await_reply(
-                plant_client(self.opts.index),
-                info.seq,
-                wait_until,
-                self.opts.spin,
-            );
-            match reply {
-                Some(r) => break Some(r),
-                None if self.strict && now_ns() < give_up_ns && !signals::stop_requested() => {
-                    let _ = self.ports.episodes.update_connections();
-                }
-                None => break None,
-            }
-        };
+        let reply = self.pacing.exchange(
+            &due,
+            &mut IoxExchange {
+                ports: self.ports,
+                client: plant_client(self.opts.index),
+                seq: info.seq,
+                episode: self.episode,
+                x,
+                spin: self.opts.spin,
+            },
+        );
         let mut control = Control::default();
         u[..m].copy_from_slice(&self.last_u[..m]);
         // A reply is applied only when it is well-formed: a controller that sends
@@ -828,17 +823,5 @@ fn episode_msg(
         refused_steps: refused,
         time: s.time,
         min_h: s.min_h,
-    }
-}
-
-/// Sleeps until `due` (monotonic ns): the kernel for all but the last 100 us, then a spin.
-fn sleep_until(due: u64) {
-    const SPIN_NS: u64 = 100_000;
-    let now = now_ns();
-    if due > now + SPIN_NS {
-        std::thread::sleep(Duration::from_nanos(due - now - SPIN_NS));
-    }
-    while now_ns() < due {
-        std::hint::spin_loop();
     }
 }

@@ -333,6 +333,95 @@ fn network_of(
     }
 }
 
+/// The data as tensors: a tenth for validation, the rest for training, each with its
+/// robust rows (in the normalized output) when the row loss is on.
+struct Split {
+    x_tr: Tensor,
+    y_tr: Tensor,
+    x_val: Tensor,
+    y_val: Tensor,
+    /// `((a, b) of training, (a, b) of validation)`.
+    rows: Option<((Tensor, Tensor), (Tensor, Tensor))>,
+    n_tr: usize,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn split(
+    sc: &Model,
+    data: &Dataset,
+    cfg: &NnConfig,
+    (feats, d): (&[f32], usize),
+    (labels, m): (&[f32], usize),
+    (out_mean, out_std): (&[f32], &[f32]),
+    rng: &mut Xoshiro256PlusPlus,
+    dev: &Device,
+) -> Result<Split> {
+    let n_all = data.len();
+    let mut order: Vec<usize> = (0..n_all).collect();
+    order.shuffle(rng);
+    let n_val = (n_all / 10).max(1);
+    let (val_idx, train_idx) = order.split_at(n_val);
+    let gather = |idx: &[usize], src: &[f32], w: usize| -> candle_core::Result<Tensor> {
+        let mut v = Vec::with_capacity(idx.len() * w);
+        for &i in idx {
+            v.extend_from_slice(&src[i * w..(i + 1) * w]);
+        }
+        Tensor::from_vec(v, (idx.len(), w), dev)
+    };
+    let x_tr = gather(train_idx, feats, d).map_err(terr)?;
+    let y_tr = gather(train_idx, labels, m).map_err(terr)?;
+    let x_val = gather(val_idx, feats, d).map_err(terr)?;
+    let y_val = gather(val_idx, labels, m).map_err(terr)?;
+    // The robust rows at every sample, in the normalized output, for the row loss.
+    let k = sc.barriers.len();
+    let rows = (cfg.row_loss > 0.0).then(|| {
+        let (a, b) = normalized_rows(sc, data, out_mean, out_std);
+        let rows_of = |idx: &[usize]| -> candle_core::Result<(Tensor, Tensor)> {
+            Ok((
+                gather(idx, &a, k * m)?.reshape((idx.len(), k, m))?,
+                gather(idx, &b, k)?,
+            ))
+        };
+        Ok::<_, candle_core::Error>((rows_of(train_idx)?, rows_of(val_idx)?))
+    });
+    let rows = rows.transpose().map_err(terr)?;
+    Ok(Split {
+        x_tr,
+        y_tr,
+        x_val,
+        y_val,
+        rows,
+        n_tr: train_idx.len(),
+    })
+}
+
+/// AdamW over every weight and bias, at the file's learning rate and weight decay.
+fn optimizer(params: &Params, cfg: &NnConfig) -> Result<AdamW> {
+    let vars: Vec<Var> = params.w.iter().chain(&params.b).cloned().collect();
+    AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: cfg.learning_rate,
+            weight_decay: cfg.weight_decay,
+            ..Default::default()
+        },
+    )
+    .map_err(terr)
+}
+
+/// The layers' weights and biases, copied out (the best epoch's are kept).
+fn snapshot(p: &Params) -> candle_core::Result<Vec<(Vec<f32>, Vec<f32>)>> {
+    p.w.iter()
+        .zip(&p.b)
+        .map(|(w, b)| {
+            Ok((
+                w.as_tensor().flatten_all()?.to_vec1()?,
+                b.as_tensor().to_vec1()?,
+            ))
+        })
+        .collect()
+}
+
 /// Trains on `data`; `warm` (a previous iteration's network) is the starting point
 /// when given. `on_epoch(epoch, train_loss, val_loss)` reports progress.
 pub fn train(
@@ -361,49 +450,29 @@ pub fn train(
         outputs: (out_mean, out_std),
     } = normalized(&features, data, m, warm);
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
-    let mut order: Vec<usize> = (0..n_all).collect();
-    order.shuffle(&mut rng);
-    let n_val = (n_all / 10).max(1);
-    let (val_idx, train_idx) = order.split_at(n_val);
-    let gather = |idx: &[usize], src: &[f32], w: usize| -> candle_core::Result<Tensor> {
-        let mut v = Vec::with_capacity(idx.len() * w);
-        for &i in idx {
-            v.extend_from_slice(&src[i * w..(i + 1) * w]);
-        }
-        Tensor::from_vec(v, (idx.len(), w), &dev)
-    };
-    let x_tr = gather(train_idx, &feats, d).map_err(terr)?;
-    let y_tr = gather(train_idx, &labels, m).map_err(terr)?;
-    let x_val = gather(val_idx, &feats, d).map_err(terr)?;
-    let y_val = gather(val_idx, &labels, m).map_err(terr)?;
-    // The robust rows at every sample, in the normalized output, for the row loss.
-    let k = sc.barriers.len();
-    let rows = (cfg.row_loss > 0.0).then(|| {
-        let (a, b) = normalized_rows(sc, data, &out_mean, &out_std);
-        let rows_of = |idx: &[usize]| -> candle_core::Result<(Tensor, Tensor)> {
-            Ok((
-                gather(idx, &a, k * m)?.reshape((idx.len(), k, m))?,
-                gather(idx, &b, k)?,
-            ))
-        };
-        Ok::<_, candle_core::Error>((rows_of(train_idx)?, rows_of(val_idx)?))
-    });
-    let rows = rows.transpose().map_err(terr)?;
+    let Split {
+        x_tr,
+        y_tr,
+        x_val,
+        y_val,
+        rows,
+        n_tr,
+    } = split(
+        sc,
+        data,
+        cfg,
+        (&feats, d),
+        (&labels, m),
+        (&out_mean, &out_std),
+        &mut rng,
+        &dev,
+    )?;
 
     let mut widths = vec![d];
     widths.extend(&cfg.hidden);
     widths.push(m);
     let params = initial_params(&widths, warm, act, &mut rng, &dev)?;
-    let vars: Vec<Var> = params.w.iter().chain(&params.b).cloned().collect();
-    let mut opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr: cfg.learning_rate,
-            weight_decay: cfg.weight_decay,
-            ..Default::default()
-        },
-    )
-    .map_err(terr)?;
+    let mut opt = optimizer(&params, cfg)?;
     let huber = cfg.loss == Loss::Huber;
     let imitation = |pred: &Tensor, y: &Tensor| imitation_loss(huber, pred, y);
     // `relu(margin - dist)` per row; rows where no control meets them all are zero
@@ -424,18 +493,6 @@ pub fn train(
             None => Ok(loss),
         }
     };
-    let snapshot = |p: &Params| -> candle_core::Result<Vec<(Vec<f32>, Vec<f32>)>> {
-        p.w.iter()
-            .zip(&p.b)
-            .map(|(w, b)| {
-                Ok((
-                    w.as_tensor().flatten_all()?.to_vec1()?,
-                    b.as_tensor().to_vec1()?,
-                ))
-            })
-            .collect()
-    };
-    let n_tr = train_idx.len();
     let mut best = (f64::INFINITY, snapshot(&params).map_err(terr)?, 0.0);
     let mut since_best = 0;
     let mut epochs = 0;

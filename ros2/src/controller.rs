@@ -283,22 +283,7 @@ pub fn control_of(d: &DiagnosticStatus) -> Option<Control> {
 
 /// The per-state record of `<ns>/control_status`, stamped with the state's stamp.
 fn record(stamp: Stamp, level: u8, message: String, values: &[(&str, String)]) -> DiagnosticArray {
-    health::array(
-        stamp,
-        DiagnosticStatus {
-            level,
-            name: NODE_NAME.into(),
-            message,
-            hardware_id: String::new(),
-            values: values
-                .iter()
-                .map(|(k, v)| KeyValue {
-                    key: (*k).into(),
-                    value: v.clone(),
-                })
-                .collect(),
-        },
-    )
+    health::array(stamp, health::status(NODE_NAME, level, message, values))
 }
 
 /// Why a state was refused, in words.

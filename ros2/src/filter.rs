@@ -413,19 +413,7 @@ impl Filter {
     }
 
     fn record(&self, stamp: Stamp, level: u8, message: &str, values: &[(&str, String)]) {
-        let status = DiagnosticStatus {
-            level,
-            name: NODE_NAME.into(),
-            message: message.to_string(),
-            hardware_id: String::new(),
-            values: values
-                .iter()
-                .map(|(k, v)| KeyValue {
-                    key: (*k).into(),
-                    value: v.clone(),
-                })
-                .collect(),
-        };
-        let _ = self.status.write(health::array(stamp, status));
+        let record = health::status(NODE_NAME, level, message.to_string(), values);
+        let _ = self.status.write(health::array(stamp, record));
     }
 }

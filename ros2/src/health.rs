@@ -51,12 +51,8 @@ impl Health {
 
     /// One event (a refused input): sent at once, the state unchanged.
     pub fn event(&mut self, level: u8, message: String, values: &[(&str, String)]) {
-        let values: Vec<(String, String)> = values
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.clone()))
-            .collect();
-        let status = self.status(level, message, &values);
-        let _ = self.writer.write(array(Stamp::now(), status));
+        let event = status(&self.name, level, message, values);
+        let _ = self.writer.write(array(Stamp::now(), event));
     }
 
     /// Sends the state if a period has passed since the last.
@@ -67,26 +63,37 @@ impl Health {
     }
 
     fn send(&mut self) {
-        let status = self.status(self.level, self.message.clone(), &self.values);
+        let values: Vec<(&str, String)> = self
+            .values
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.clone()))
+            .collect();
+        let now = status(&self.name, self.level, self.message.clone(), &values);
         // A lost status is sent again within a period.
-        let _ = self.writer.write(array(Stamp::now(), status));
+        let _ = self.writer.write(array(Stamp::now(), now));
         self.sent = Some(Instant::now());
     }
+}
 
-    fn status(&self, level: u8, message: String, values: &[(String, String)]) -> DiagnosticStatus {
-        DiagnosticStatus {
-            level,
-            name: self.name.clone(),
-            message,
-            hardware_id: String::new(),
-            values: values
-                .iter()
-                .map(|(k, v)| KeyValue {
-                    key: k.clone(),
-                    value: v.clone(),
-                })
-                .collect(),
-        }
+/// One status of node (or record) `name`.
+pub fn status(
+    name: &str,
+    level: u8,
+    message: String,
+    values: &[(&str, String)],
+) -> DiagnosticStatus {
+    DiagnosticStatus {
+        level,
+        name: name.to_string(),
+        message,
+        hardware_id: String::new(),
+        values: values
+            .iter()
+            .map(|(k, v)| KeyValue {
+                key: (*k).to_string(),
+                value: v.clone(),
+            })
+            .collect(),
     }
 }
 

@@ -16,8 +16,9 @@ use cbfd_core::policy::{Control, Policy};
 use cbfd_core::shard::episode_seed;
 use cbfd_core::simulate::{run_episode_while, trace_header, trace_line, Summary, Tally};
 use cbfd_core::Model;
-use cbfd_daemon::plant::Clock;
+use cbfd_daemon::pacing::{Clock, Exchange, Pacing};
 use cbfd_daemon::signals;
+use cbfd_daemon::wire::now_ns;
 use hdrhistogram::Histogram;
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 use std::io::Write;
@@ -142,9 +143,13 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
             ports: &mut ports,
             opts: &opts,
             m,
-            period: Duration::from_secs_f64(model.dt),
-            start: Instant::now(),
-            tick: 0,
+            pacing: Pacing::new(
+                opts.clock,
+                Duration::from_secs_f64(model.dt),
+                opts.deadline_fraction,
+                opts.resend,
+                opts.give_up,
+            ),
             last_u: vec![0.0; m],
             misses: 0,
             round_trip: &mut round_trip,
@@ -225,9 +230,7 @@ struct DdsPolicy<'a> {
     ports: &'a mut Ports,
     opts: &'a PlantOptions,
     m: usize,
-    period: Duration,
-    start: Instant,
-    tick: u32,
+    pacing: Pacing,
     last_u: Vec<f64>,
     misses: u64,
     round_trip: &'a mut Histogram<u64>,
@@ -252,31 +255,19 @@ impl Policy for DdsPolicy<'_> {
             return Control::default();
         }
         let lockstep = self.opts.clock == Clock::Lockstep;
-        let deadline = if lockstep {
-            Instant::now() + self.opts.give_up
-        } else {
-            let due = self.start + self.period * self.tick;
-            std::thread::sleep(due.saturating_duration_since(Instant::now()));
-            due + self.period.mul_f64(self.opts.deadline_fraction)
+        let due = self.pacing.next_step();
+        let mut exchange = DdsExchange {
+            ports: self.ports,
+            x,
+            m,
+            stamps: Vec::new(),
+            reply: Reply::default(),
         };
-        self.tick += 1;
-        // Every stamp this state went out with: a reply to any of them is its reply.
-        let mut stamps = Vec::new();
-        let mut reply = Reply::default();
-        while Instant::now() < deadline && !signals::stop_requested() {
-            match self.ports.state.write_labelled(x.to_vec()) {
-                Ok(s) => stamps.push(s),
-                Err(e) => eprintln!("[ros2 plant] {e:#}"),
-            }
-            let wait_until = if lockstep {
-                deadline.min(Instant::now() + self.opts.resend)
-            } else {
-                deadline
-            };
-            if self.ports.wait(&stamps, m, wait_until, &mut reply) {
-                break;
-            }
-        }
+        let reply = self
+            .pacing
+            .exchange(&due, &mut exchange)
+            .unwrap_or_default();
+        let stamps = exchange.stamps;
         match reply {
             Reply {
                 u: Some(v),
@@ -302,6 +293,36 @@ impl Policy for DdsPolicy<'_> {
                 Control::default()
             }
         }
+    }
+}
+
+/// One step's state and its reply over DDS: every stamp the state went out with
+/// (a reply to any of them is its reply), and the reply's parts as they arrive.
+struct DdsExchange<'b> {
+    ports: &'b mut Ports,
+    x: &'b [f64],
+    m: usize,
+    stamps: Vec<Stamp>,
+    reply: Reply,
+}
+
+impl Exchange for DdsExchange<'_> {
+    type Reply = Reply;
+
+    fn send(&mut self) -> bool {
+        match self.ports.state.write_labelled(self.x.to_vec()) {
+            Ok(s) => self.stamps.push(s),
+            // A lost write is a lost sample: the step waits, and sends again.
+            Err(e) => eprintln!("[ros2 plant] {e:#}"),
+        }
+        true
+    }
+
+    fn wait(&mut self, until_ns: u64) -> Option<Reply> {
+        let until = Instant::now() + Duration::from_nanos(until_ns.saturating_sub(now_ns()));
+        self.ports
+            .wait(&self.stamps, self.m, until, &mut self.reply)
+            .then(|| std::mem::take(&mut self.reply))
     }
 }
 
