@@ -160,7 +160,8 @@ impl EvaluateCommand {
             eprintln!(
                 "{} x {}: {} reached, {} collisions ({secs:.1} s)",
                 s.policy, s.disturbance, s.reached, s.collisions
-            )
+            );
+            Ok(())
         })?;
         write(&self.out, &cells)?;
         if self.json {

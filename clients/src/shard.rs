@@ -216,7 +216,7 @@ impl Run<'_> {
     /// `dir`; returns its path.
     pub fn run_shard(&self, shard: Shard, dir: &Path) -> anyhow::Result<PathBuf> {
         let id = self.id()?;
-        let tallies = self.matrix.tallies(shard, |_, _, _, _| {})?;
+        let tallies = self.matrix.tallies(shard, |_, _, _, _| Ok(()))?;
         Partial {
             tallies,
             ..Partial::new(id, shard)

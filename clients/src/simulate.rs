@@ -257,7 +257,7 @@ impl SimulateCommand {
             )?
             .finish()?;
         }
-        let out = matrix.summaries(|_, _| {})?;
+        let out = matrix.summaries(|_, _| Ok(()))?;
         if self.json {
             let v = if out.len() == 1 {
                 serde_json::to_value(&out[0])?

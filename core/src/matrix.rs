@@ -33,11 +33,12 @@ impl<'a> Matrix<'a> {
     }
 
     /// `shard`'s episodes of every cell, as tallies; `on_cell` hears of each cell as it
-    /// ends, with its seconds.
+    /// ends, with its seconds, and an error it returns ends the run there (Python's
+    /// Ctrl-C between cells).
     pub fn tallies(
         &self,
         shard: Shard,
-        mut on_cell: impl FnMut(PolicyKind, &DisturbanceSpec, &Tally, f64),
+        mut on_cell: impl FnMut(PolicyKind, &DisturbanceSpec, &Tally, f64) -> Result<()>,
     ) -> Result<Vec<Tally>> {
         self.cells()
             .map(|(policy, disturbance)| {
@@ -51,14 +52,18 @@ impl<'a> Matrix<'a> {
                     self.seed,
                     shard,
                 )?;
-                on_cell(policy, disturbance, &tally, t0.elapsed().as_secs_f64());
+                on_cell(policy, disturbance, &tally, t0.elapsed().as_secs_f64())?;
                 Ok(tally)
             })
             .collect()
     }
 
-    /// Every cell's summary of the whole run; `on_cell` hears of each as it ends.
-    pub fn summaries(&self, mut on_cell: impl FnMut(&Summary, f64)) -> Result<Vec<Summary>> {
+    /// Every cell's summary of the whole run; `on_cell` hears of each as it ends (and
+    /// may end the run, as in [`Matrix::tallies`]).
+    pub fn summaries(
+        &self,
+        mut on_cell: impl FnMut(&Summary, f64) -> Result<()>,
+    ) -> Result<Vec<Summary>> {
         let mut out = Vec::new();
         self.tallies(Shard::WHOLE, |policy, disturbance, tally, secs| {
             let s = Summary::from_tally(
@@ -68,8 +73,9 @@ impl<'a> Matrix<'a> {
                 self.scenario.model.dt,
                 tally,
             );
-            on_cell(&s, secs);
+            on_cell(&s, secs)?;
             out.push(s);
+            Ok(())
         })?;
         Ok(out)
     }
@@ -116,7 +122,7 @@ pub fn run_cell(
         episodes,
         seed,
     }
-    .summaries(|_, _| {})?;
+    .summaries(|_, _| Ok(()))?;
     // One policy under one disturbance: one cell.
     cells
         .pop()

@@ -771,19 +771,28 @@ fn evaluate_json(
         }
         let weights = network.map(|n| n.mlp.clone());
         let sc = &scenario.inner;
-        let cells = py
-            .detach(|| {
-                cbfd_core::matrix::Matrix {
-                    scenario: sc,
-                    weights: weights.as_ref(),
-                    policies: &kinds,
-                    disturbances: &specs,
-                    episodes,
-                    seed,
-                }
-                .summaries(|_, _| {})
+        // Between cells, the GIL is taken back for a moment to see a Ctrl-C.
+        let mut interrupt = None;
+        let cells = py.detach(|| {
+            cbfd_core::matrix::Matrix {
+                scenario: sc,
+                weights: weights.as_ref(),
+                policies: &kinds,
+                disturbances: &specs,
+                episodes,
+                seed,
+            }
+            .summaries(|_, _| {
+                Python::attach(|py| py.check_signals()).map_err(|e| {
+                    interrupt = Some(e);
+                    cbfd_core::Error::argument("evaluate", "interrupted")
+                })
             })
-            .map_err(|e| value_error(format!("{e:#}")))?;
+        });
+        if let Some(e) = interrupt {
+            return Err(e);
+        }
+        let cells = cells.map_err(|e| value_error(format!("{e:#}")))?;
         serde_json::to_string(&cells).map_err(value_error)
     })
 }

@@ -165,3 +165,25 @@ def test_evaluate_and_certify_equal_the_cli(cbfd_bin, root, trained_weights, tmp
     for key in ["verified", "proven_infeasible", "falsified", "undecided", "falsified_apart",
                 "falsified_gap", "lipschitz", "hold", "boxes", "witnesses"]:
         assert report[key] == cli[key], key
+
+
+def test_evaluate_sees_ctrl_c_between_cells(root):
+    import os
+    import signal
+    import threading
+    import time
+
+    sc = cbfd.Scenario(str(root / "config" / "water_vehicle.toml"))
+    # Twelve cells of 200 qp episodes: far longer than the half second before Ctrl-C.
+    policies, disturbances = ["qp", "exact", "nominal-qp"], ["none", "random", "worst", "constant:0.1"]
+    timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT))
+    t0 = time.monotonic()
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        cbfd.evaluate(sc, policies=policies, disturbances=disturbances, episodes=200, seed=1)
+    interrupted_after = time.monotonic() - t0
+    t0 = time.monotonic()
+    cbfd.evaluate(sc, policies=policies[:1], disturbances=disturbances[:1], episodes=200, seed=1)
+    one_cell = time.monotonic() - t0
+    # Seen at the end of the cell running at the signal, not after all twelve.
+    assert interrupted_after < 0.5 + 3 * one_cell + 1.0, (interrupted_after, one_cell)
