@@ -19,6 +19,15 @@ fn scenario(name: &str) -> Arc<Model> {
 
 /// Every policy on every shipped scenario, per state, rows included.
 fn policies(c: &mut Criterion) {
+    // What the figures below depend on, as `cbfd bench` prints it.
+    let m = cbfd_clients::bench::machine();
+    eprintln!(
+        "CPU {}; network kernel {} ({} lanes, no FMA); timer overhead {} ns (not in criterion's figures)",
+        m["cpu"].as_str().unwrap_or("?"),
+        m["nn_kernel"].as_str().unwrap_or("?"),
+        m["nn_lanes"].as_str().unwrap_or("?"),
+        cbfd_clients::bench::timer_overhead()
+    );
     let mlp: Option<Arc<Mlp>> = std::env::var("CBFD_WEIGHTS").ok().and_then(|p| {
         let bytes = std::fs::read(p).ok()?;
         Mlp::from_safetensors(&bytes).ok().map(Arc::new)

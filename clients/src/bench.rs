@@ -86,7 +86,9 @@ pub fn bench_states(scenario: &Scenario, count: usize, seed: u64) -> anyhow::Res
     Ok(states)
 }
 
-fn machine() -> Value {
+/// The host as the reports name it: the CPU, its cores, the OS kernel, and the
+/// network kernel (`cargo bench` prints it too).
+pub fn machine() -> Value {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|s| {
