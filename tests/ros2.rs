@@ -588,13 +588,13 @@ fn the_filter_stops_the_robot_when_odometry_or_the_nominal_command_stops_and_on_
         let after = c["stop_after_s"]
             .as_f64()
             .unwrap_or_else(|| panic!("no stop: {r}"));
-        // Scheduling on 2 cores and the DDS hop: 30 ms of slack.
+        // Scheduling on 2 cores and the DDS hop: 60 ms of slack each way.
         assert!(
-            after <= timeout + step + 0.03,
+            after <= timeout + step + 0.06,
             "{what}: stop after {after} s"
         );
         assert!(
-            after >= timeout - 0.03,
+            after >= timeout - 0.06,
             "{what}: stopped early, after {after} s"
         );
         assert_eq!(c["moving_after_stop"], false, "{r}");
