@@ -395,6 +395,14 @@ fn split(
     })
 }
 
+/// The network's widths: the features, the hidden layers, the inputs.
+fn layer_widths(features: usize, hidden: &[usize], inputs: usize) -> Vec<usize> {
+    let mut widths = vec![features];
+    widths.extend(hidden);
+    widths.push(inputs);
+    widths
+}
+
 /// AdamW over every weight and bias, at the file's learning rate and weight decay.
 fn optimizer(params: &Params, cfg: &NnConfig) -> Result<AdamW> {
     let vars: Vec<Var> = params.w.iter().chain(&params.b).cloned().collect();
@@ -468,9 +476,7 @@ pub fn train(
         &dev,
     )?;
 
-    let mut widths = vec![d];
-    widths.extend(&cfg.hidden);
-    widths.push(m);
+    let widths = layer_widths(d, &cfg.hidden, m);
     let params = initial_params(&widths, warm, act, &mut rng, &dev)?;
     let mut opt = optimizer(&params, cfg)?;
     let huber = cfg.loss == Loss::Huber;

@@ -109,14 +109,11 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
         &crate::controller::full_name(&s.namespace, &opts.node_name),
     )?;
     health.set(DiagnosticStatus::OK, "waiting for a controller", Vec::new());
-    let mut trace = match &opts.trace {
-        Some(p) => {
-            let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
-            writeln!(f, "{}", trace_header(n, m, l))?;
-            Some(f)
-        }
-        None => None,
-    };
+    let mut trace = opts
+        .trace
+        .as_ref()
+        .map(|p| open_trace(p, n, m, l))
+        .transpose()?;
     eprintln!(
         "[ros2 plant] domain {}, {:?} clock, dt = {} s, {}/state",
         node.domain(),
@@ -223,6 +220,18 @@ pub fn run(opts: PlantOptions) -> anyhow::Result<PlantReport> {
         round_trip_p99_ns: q(0.99),
         wall_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// The trace file with `simulate --trace`'s header.
+fn open_trace(
+    path: &std::path::Path,
+    n: usize,
+    m: usize,
+    l: usize,
+) -> std::io::Result<std::io::BufWriter<std::fs::File>> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(f, "{}", trace_header(n, m, l))?;
+    Ok(f)
 }
 
 /// The controller node as a [`Policy`].
