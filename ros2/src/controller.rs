@@ -211,12 +211,7 @@ fn answer(
     if let Err(e) = check_state(x, n, opts.state_limit) {
         let why = refusal(e, x, n, opts.state_limit);
         let values = [("error", refusal_code(e).into())];
-        ports
-            .health
-            .event(DiagnosticStatus::ERROR, why.clone(), &values);
-        return ports
-            .status
-            .write(record(stamp, DiagnosticStatus::ERROR, why, &values));
+        return refuse(ports, stamp, why, &values);
     }
     let mut u = vec![0.0; m];
     let t0 = Instant::now();
@@ -225,12 +220,7 @@ fn answer(
     if u.iter().any(|v| !v.is_finite()) {
         let why = "the policy produced a non-finite control".to_string();
         let values = [("error", "policy_failed".into())];
-        ports
-            .health
-            .event(DiagnosticStatus::ERROR, why.clone(), &values);
-        return ports
-            .status
-            .write(record(stamp, DiagnosticStatus::ERROR, why, &values));
+        return refuse(ports, stamp, why, &values);
     }
     let h_min = model
         .barriers
@@ -258,6 +248,21 @@ fn answer(
     );
     let d = record(stamp, level, control.status.as_str().into(), &values);
     ports.status.write(d)
+}
+
+/// A state the controller does not answer: an `ERROR` event and record, no control.
+fn refuse(
+    ports: &mut Ports,
+    stamp: Stamp,
+    why: String,
+    values: &[(&str, String)],
+) -> anyhow::Result<()> {
+    ports
+        .health
+        .event(DiagnosticStatus::ERROR, why.clone(), values);
+    ports
+        .status
+        .write(record(stamp, DiagnosticStatus::ERROR, why, values))
 }
 
 /// The diagnostic's values of an answered state.

@@ -5,6 +5,7 @@
 use crate::args;
 use crate::msgs::{RosMessage, Stamp};
 use crate::settings::{Reliability, Ros2Settings};
+use ros2_client::dds::rustdds::Topic;
 use ros2_client::qos::{Durability, History, WhenFull};
 pub use ros2_client::Subscription;
 use ros2_client::{
@@ -97,11 +98,7 @@ impl RosNode {
         args::remapped(&self.remaps, &self.namespace, &self.name, name)
     }
 
-    fn topic<M: RosMessage>(
-        &self,
-        name: &str,
-        qos: &QosProfile,
-    ) -> anyhow::Result<rustdds_topic::Topic> {
+    fn topic<M: RosMessage>(&self, name: &str, qos: &QosProfile) -> anyhow::Result<Topic> {
         let full = self.topic_name(name);
         let topic_name =
             Name::parse(&full).map_err(|e| anyhow::anyhow!("topic `{full}`: {e:?}"))?;
@@ -145,10 +142,6 @@ impl Writer<crate::msgs::Float64MultiArray> {
         self.write(crate::msgs::Float64MultiArray::vector(stamp.label(), data))?;
         Ok(stamp)
     }
-}
-
-mod rustdds_topic {
-    pub use ros2_client::dds::rustdds::Topic;
 }
 
 /// A publisher; its samples carry the time they are written as their source

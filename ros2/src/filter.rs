@@ -297,10 +297,7 @@ impl Filter {
         if let Err(e) = check_state(x, n, self.state_limit) {
             let why = refusal(e, x, n, self.state_limit);
             let values = [("error", refusal_code(e).to_string())];
-            self.send_stop(stamp);
-            self.record(stamp, DiagnosticStatus::ERROR, &why, &values);
-            self.health.event(DiagnosticStatus::ERROR, why, &values);
-            return;
+            return self.refuse(stamp, why, &values);
         }
         self.state_at = Instant::now();
         let fresh = self
@@ -327,10 +324,7 @@ impl Filter {
         if let Some(k) = u_ref[..m].iter().position(|v| !v.is_finite()) {
             let why = format!("the nominal command maps to input {k} = {}: stop", u_ref[k]);
             let values = [("error", "nominal_not_finite".to_string())];
-            self.send_stop(stamp);
-            self.record(stamp, DiagnosticStatus::ERROR, &why, &values);
-            self.health.event(DiagnosticStatus::ERROR, why, &values);
-            return;
+            return self.refuse(stamp, why, &values);
         }
         let mut u = [0.0; MAX_INPUTS];
         let t0 = Instant::now();
@@ -345,10 +339,7 @@ impl Filter {
         if u[..m].iter().chain(&twist).any(|v| !v.is_finite()) {
             let why = "the QP produced a non-finite control: stop".to_string();
             let values = [("error", "policy_failed".to_string())];
-            self.send_stop(stamp);
-            self.record(stamp, DiagnosticStatus::ERROR, &why, &values);
-            self.health.event(DiagnosticStatus::ERROR, why, &values);
-            return;
+            return self.refuse(stamp, why, &values);
         }
         let _ = self.twist.write(Twist::from_fields(twist), stamp);
         let _ = self
@@ -405,6 +396,13 @@ impl Filter {
         }
         let why = format!("no state for {} s: stop", self.s.state_timeout);
         self.health.set(DiagnosticStatus::WARN, &why, Vec::new());
+    }
+
+    /// A state the filter cannot answer: the stop command, an `ERROR` record and event.
+    fn refuse(&mut self, stamp: Stamp, why: String, values: &[(&str, String)]) {
+        self.send_stop(stamp);
+        self.record(stamp, DiagnosticStatus::ERROR, &why, values);
+        self.health.event(DiagnosticStatus::ERROR, why, values);
     }
 
     fn send_stop(&mut self, stamp: Stamp) {
