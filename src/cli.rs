@@ -59,6 +59,9 @@ pub enum Command {
     Certify(CertifyArgs),
     /// Searches initial states and disturbance signals for a policy's worst case.
     Falsify(FalsifyArgs),
+    /// Reads a network trained in PyTorch (an nn.Sequential's state_dict, saved with
+    /// safetensors) into a weights file for the scenario, which every command runs.
+    ImportTorch(ImportTorchArgs),
     /// The controller and the plant as ROS 2 nodes (DDS; no ROS installation needed).
     #[command(subcommand)]
     Ros2(Ros2Command),
@@ -625,6 +628,33 @@ pub struct MergeArgs {
     pub out: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(clap::Args)]
+pub struct ImportTorchArgs {
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The state_dict: `safetensors.torch.save_file(net.state_dict(), PATH)` of an
+    /// nn.Sequential of nn.Linear layers, f32.
+    #[arg(long)]
+    pub state_dict: PathBuf,
+    /// The activation between the layers (default: the scenario's nn.activation).
+    #[arg(long)]
+    pub activation: Option<String>,
+    /// The features' normalization, `(feature - mean) / std`, comma-separated
+    /// (default: identity).
+    #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
+    pub input_mean: Option<Floats>,
+    #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
+    pub input_std: Option<Floats>,
+    /// The control is `mean + std * output` (default: identity).
+    #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
+    pub output_mean: Option<Floats>,
+    #[arg(long, value_parser = parse_list, allow_hyphen_values = true)]
+    pub output_std: Option<Floats>,
+    /// The weights file written (atomically).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(clap::Args)]

@@ -45,6 +45,13 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Merge(a) => cbfd_clients::merge::run(&a.paths, a.out, a.json),
         Command::Certify(a) => certify(a),
         Command::Falsify(a) => falsify(a),
+        Command::ImportTorch(a) => cbfd_clients::weights::import_torch(
+            &a.config,
+            &a.state_dict,
+            a.activation.as_deref(),
+            [a.input_mean, a.input_std, a.output_mean, a.output_std].map(|v| v.map(|f| f.0)),
+            &a.out,
+        ),
         Command::Ros2(c) => ros2(c),
     }
 }

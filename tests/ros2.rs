@@ -691,7 +691,7 @@ fn an_rclpy_node_gets_the_controllers_controls_of_cbfd_eval() {
 
 #[test]
 #[ignore = "needs rclpy on Fast DDS (the ROS 2 wheels): .ci/run installs them"]
-fn rclpy_with_default_qos_echoes_the_lockstep_plant_s_states_and_controls() {
+fn rclpy_with_default_qos_echoes_every_state_and_control_of_the_real_time_plant() {
     let d = domain(11);
     let dir = std::env::temp_dir().join(format!("cbfd-ros2-echo-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -720,7 +720,7 @@ fn rclpy_with_default_qos_echoes_the_lockstep_plant_s_states_and_controls() {
         "--domain",
         &ds,
         "--clock",
-        "lockstep",
+        "realtime",
         "--episodes",
         "1",
         "--seed",
@@ -750,21 +750,22 @@ fn rclpy_with_default_qos_echoes_the_lockstep_plant_s_states_and_controls() {
         })
         .collect();
     let states: Vec<Vec<f64>> = serde_json::from_value(seen["states"].clone()).unwrap();
-    // Reliable, so rclpy with ROS's default QoS gets them all: every state it got is
-    // one the plant stepped, bit for bit, and it got one per step (resends aside).
+    // DDS delivers to a reader from the moment it is matched (discovery takes some of
+    // the plant's first steps at 100 Hz, more on busy cores); reliable from there on:
+    // what rclpy got, with ROS's default QoS, is the plant's steps from one on, every
+    // one, in order, bit for bit.
+    let first = states
+        .first()
+        .and_then(|x0| steps.iter().position(|x| x == x0))
+        .unwrap_or_else(|| panic!("rclpy got none of {} steps: {seen}", steps.len()));
     assert!(
-        states.len() >= steps.len(),
-        "{} states of {} steps",
-        states.len(),
+        first <= steps.len() / 2,
+        "rclpy was matched only at step {first} of {}",
         steps.len()
     );
-    for x in &states {
-        assert!(
-            steps.contains(x),
-            "rclpy saw {x:?}, which the plant never stepped"
-        );
-    }
-    assert!(seen["controls"].as_array().unwrap().len() >= steps.len());
+    assert_eq!(states, steps[first..], "a state lost, reordered or altered");
+    // The controller takes states best effort (the newest counts): most get a control.
+    assert!(seen["controls"].as_array().unwrap().len() >= (steps.len() - first) / 2);
     let statuses = seen["statuses"].to_string();
     for node in ["/cbfd/cbfd_plant", "/cbfd/cbfd_controller"] {
         assert!(

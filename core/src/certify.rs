@@ -42,6 +42,7 @@ use crate::symbolic::Scalar;
 use crate::system::BoxSet;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
+use rayon::prelude::*;
 use std::time::Instant;
 
 /// What a box came to.
@@ -387,7 +388,6 @@ pub fn certify_parts(
     settings: &CertifySettings,
     shard: Shard,
 ) -> Result<Vec<(usize, CertifyPart)>> {
-    use rayon::prelude::*;
     mlp.check_against(model)?;
     let n = model.system.n();
     if region.dim != n {
@@ -667,65 +667,112 @@ fn branch_and_bound(
         samples: settings.samples_per_box,
         everywhere: settings.everywhere,
     };
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(part.seed);
     let start = Instant::now();
     // Breadth first: boxes are refined generation by generation, so a budget that runs
     // out leaves the region evenly split, not one corner finely and the rest whole.
-    let mut queue: std::collections::VecDeque<(Vec<f64>, Vec<f64>)> =
-        std::collections::VecDeque::from([(lo, hi)]);
+    // Each generation is judged in chunks on every core; the fates are then settled
+    // in breadth-first order, and each box draws from its own seed (its ordinal), so
+    // the certificate is the same for any number of threads.
+    let mut level: Vec<(Vec<f64>, Vec<f64>)> = vec![(lo, hi)];
     let (mut boxes, mut dropped) = (0usize, 0usize);
     let mut leaves = Vec::new();
     let mut witnesses: Vec<Witness> = Vec::new();
     let mut infeasible_witnesses: Vec<Witness> = Vec::new();
     let mut lipschitz: Option<Vec<f64>> = Some(vec![0.0; n]);
-    while let Some((lo, hi)) = queue.pop_front() {
-        boxes += 1;
-        // A witness decides a small box; a large one is split further, so that the
-        // falsified volume is where the witnesses are, not the box they were found in.
-        let small = (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width);
-        let budget_left = boxes + queue.len() + 2 <= part.max_boxes;
-        let deciding = small || !budget_left;
-        let Some(mut judged) = judge.judge_box(&lo, &hi, deciding, &mut rng) else {
-            dropped += 1;
-            continue;
-        };
-        let verdict = match judged.verdict {
-            Some(Verdict::Falsified) => {
-                witnesses.extend(judged.witness.take());
-                Verdict::Falsified
+    let small = |lo: &[f64], hi: &[f64]| {
+        (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width)
+    };
+    while !level.is_empty() {
+        // Box k of the generation may still split (in breadth-first order) while
+        // `boxes + k + 1` judged and `q - k - 1 + 2 * splits` queued, plus its two
+        // halves, fit the budget: while `splits <= (max - boxes - q - 2) / 2`.
+        let q = level.len();
+        let splits_allowed = part
+            .max_boxes
+            .checked_sub(boxes + q + 2)
+            .map_or(0, |r| r / 2 + 1);
+        let mut splits = 0usize;
+        let mut next = Vec::new();
+        for (c, chunk) in level.chunks(JUDGED_AT_ONCE).enumerate() {
+            let first = boxes + c * JUDGED_AT_ONCE;
+            let budget_at_start = splits < splits_allowed;
+            let judged: Vec<(bool, Option<Judged>)> = chunk
+                .par_iter()
+                .enumerate()
+                .map(|(k, (lo, hi))| {
+                    // A witness decides a small box; a large one is split further, so
+                    // that the falsified volume is where the witnesses are, not the
+                    // box they were found in.
+                    let deciding = small(lo, hi) || !budget_at_start;
+                    let mut rng = box_rng(part.seed, first + k);
+                    (deciding, judge.judge_box(lo, hi, deciding, &mut rng))
+                })
+                .collect();
+            let mut new_leaves = Vec::new();
+            for (k, ((lo, hi), (deciding, judged))) in chunk.iter().zip(judged).enumerate() {
+                let budget_left = splits < splits_allowed;
+                // Judged as if the budget lasted, and it ran out within the chunk.
+                let judged = match judged {
+                    Some(j) if j.verdict.is_none() && !budget_left && !deciding => {
+                        judge.judge_box(lo, hi, true, &mut box_rng(part.seed, first + k))
+                    }
+                    j => j,
+                };
+                let Some(mut judged) = judged else {
+                    dropped += 1;
+                    continue;
+                };
+                let verdict = match judged.verdict {
+                    Some(Verdict::Falsified) => {
+                        witnesses.extend(judged.witness.take());
+                        Verdict::Falsified
+                    }
+                    Some(v) => v,
+                    None if budget_left => {
+                        splits += 1;
+                        let i = widest_side(lo, hi, width);
+                        let mid = 0.5 * (lo[i] + hi[i]);
+                        let (mut hi_left, mut lo_right) = (hi.clone(), lo.clone());
+                        hi_left[i] = mid;
+                        lo_right[i] = mid;
+                        next.push((lo.clone(), hi_left));
+                        next.push((lo_right, hi.clone()));
+                        continue;
+                    }
+                    None => {
+                        infeasible_witnesses.extend(judged.infeasible.take());
+                        Verdict::Undecided
+                    }
+                };
+                new_leaves.push(Leaf {
+                    lower: lo.clone(),
+                    upper: hi.clone(),
+                    verdict,
+                    bound: judged.bound,
+                    margin: judged.margin,
+                    safe_share: judged.layer_share,
+                    no_control_seen: judged.no_control_seen,
+                    layer_shares: judged.layer_shares,
+                    losses: judged.losses,
+                    rows_verified: judged.rows_verified,
+                });
             }
-            Some(v) => v,
-            None if budget_left => {
-                let i = widest_side(&lo, &hi, width);
-                let mid = 0.5 * (lo[i] + hi[i]);
-                let (mut hi_left, mut lo_right) = (hi.clone(), lo.clone());
-                hi_left[i] = mid;
-                lo_right[i] = mid;
-                queue.push_back((lo.clone(), hi_left));
-                queue.push_back((lo_right, hi.clone()));
-                continue;
-            }
-            None => {
-                infeasible_witnesses.extend(judged.infeasible.take());
-                Verdict::Undecided
-            }
-        };
-        if verdict != Verdict::Cleared {
-            let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
-            lipschitz = largest_each(lipschitz, mlp.gradient_bounds(&judge.features, &x));
+            // The largest of each is the same in any order.
+            let of_chunk = new_leaves
+                .par_iter()
+                .filter(|leaf| leaf.verdict != Verdict::Cleared)
+                .map(|leaf| {
+                    let x: Vec<Interval> = (0..n)
+                        .map(|i| Interval::new(leaf.lower[i], leaf.upper[i]))
+                        .collect();
+                    mlp.gradient_bounds(&judge.features, &x)
+                })
+                .reduce(|| Some(vec![0.0; n]), largest_each);
+            lipschitz = largest_each(lipschitz, of_chunk);
+            leaves.append(&mut new_leaves);
         }
-        leaves.push(Leaf {
-            lower: lo,
-            upper: hi,
-            verdict,
-            bound: judged.bound,
-            margin: judged.margin,
-            safe_share: judged.layer_share,
-            no_control_seen: judged.no_control_seen,
-            layer_shares: judged.layer_shares,
-            losses: judged.losses,
-            rows_verified: judged.rows_verified,
-        });
+        boxes += q;
+        level = next;
     }
     Ok(CertifyPart {
         region_lower: Vec::new(),
@@ -741,6 +788,15 @@ fn branch_and_bound(
         barriers: Vec::new(),
         rate_bounded: false,
     })
+}
+
+/// Boxes judged in parallel before their fates are settled: enough for every core,
+/// few enough that their verdicts stay small beside the generation.
+const JUDGED_AT_ONCE: usize = 4096;
+
+/// Box `ordinal`'s own draws (in breadth-first order within its part).
+fn box_rng(seed: u64, ordinal: usize) -> Xoshiro256PlusPlus {
+    Xoshiro256PlusPlus::seed_from_u64(seed ^ (ordinal as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
 /// What judging one box needs, fixed for a part.

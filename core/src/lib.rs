@@ -45,6 +45,7 @@ pub mod shard;
 pub mod simulate;
 pub mod symbolic;
 pub mod system;
+pub mod torch;
 
 pub use error::{Error, Result};
 pub use model::Model;

@@ -348,6 +348,17 @@ impl Mlp {
         Ok(())
     }
 
+    /// The network saturated to `model`'s `U` when it has one (unsaturated otherwise).
+    pub fn saturated_to(mut self, model: &Model) -> Mlp {
+        let m = model.system.m();
+        let bound = |v: &[f64]| v[..m].iter().map(|v| *v as f32).collect();
+        (self.u_lower, self.u_upper) = match &model.system.u_box {
+            Some(b) => (Some(bound(b.lower())), Some(bound(b.upper()))),
+            None => (None, None),
+        };
+        self
+    }
+
     /// Refuses a network trained for another model or of another shape.
     pub fn check_against(&self, sc: &Model) -> Result<()> {
         if self.scenario_hash != sc.hash {

@@ -1216,3 +1216,55 @@ fn the_certified_shield_never_collides_from_the_robust_safe_set() {
     assert!(network_steps > 1000, "{network_steps}");
     assert!(bare_collisions > 1000, "{bare_collisions}");
 }
+
+/// Each generation of boxes is judged on every core: the certificate (every leaf,
+/// witness and share) is the same on one thread, two and three, also when the budget
+/// runs out inside a chunk of a generation (here generations of more than 4096 boxes,
+/// cut by a budget that is not a power of two).
+#[test]
+fn the_certificate_is_the_same_on_one_thread_two_and_three() {
+    let sc = model("water_vehicle.toml");
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+    let features = FeatureMap::for_model(&sc);
+    let d = features.dim();
+    let mlp = network(
+        &sc,
+        features,
+        vec![
+            random_layer(&mut rng, d, 16, 0.5),
+            random_layer(&mut rng, 16, 1, 0.5),
+        ],
+        Activation::Relu,
+    );
+    let region = BoxSet::new(
+        &[0.0, 0.0, -std::f64::consts::PI],
+        &[10.0, 12.0, std::f64::consts::PI],
+    );
+    let settings = CertifySettings {
+        max_boxes: 30_001,
+        ..Default::default()
+    };
+    let on = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let mut r = pool.install(|| certify(&sc, &mlp, &region, &settings).unwrap());
+        r.seconds = 0.0;
+        r.boxes_per_second = 0.0;
+        let leaves: Vec<String> = r.leaves.iter().map(|l| format!("{l:?}")).collect();
+        (serde_json::to_string(&r).unwrap(), leaves)
+    };
+    let one = on(1);
+    assert!(one.1.len() > 4096, "{} leaves", one.1.len());
+    assert!(
+        one.0.contains("\"witnesses\":[{"),
+        "nothing falsified: {}",
+        one.0
+    );
+    for threads in [2, 3] {
+        let other = on(threads);
+        assert!(one.0 == other.0, "the report on {threads} threads differs");
+        assert!(one.1 == other.1, "the leaves on {threads} threads differ");
+    }
+}

@@ -44,7 +44,13 @@ pub fn build(
 pub fn read_weights(path: &Path) -> anyhow::Result<Mlp> {
     let named = |e: &dyn std::fmt::Display| anyhow::anyhow!("weights `{}`: {e}", path.display());
     let bytes = std::fs::read(path).map_err(|e| named(&e))?;
-    Mlp::from_safetensors(&bytes).map_err(|e| named(&e))
+    Mlp::from_safetensors(&bytes).map_err(|e| {
+        if cbfd_core::torch::is_state_dict(&bytes) {
+            named(&"a PyTorch state_dict, not cbfd weights: `cbfd import-torch` reads it")
+        } else {
+            named(&e)
+        }
+    })
 }
 
 /// A weights file, read ([`read_weights`]) and checked against `model`: the network

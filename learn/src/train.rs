@@ -292,21 +292,6 @@ fn imitation_loss(huber: bool, pred: &Tensor, y: &Tensor) -> candle_core::Result
     a.le(1.0)?.where_cond(&quad, &lin)?.mean_all()
 }
 
-/// The trained network, saturated to the scenario's `U` when it has one.
-fn saturated(mut mlp: Mlp, sc: &Model) -> Mlp {
-    let m = sc.system.m();
-    let (u_lower, u_upper) = match &sc.system.u_box {
-        Some(b) => (
-            Some(b.lower()[..m].iter().map(|v| *v as f32).collect()),
-            Some(b.upper()[..m].iter().map(|v| *v as f32).collect()),
-        ),
-        None => (None, None),
-    };
-    mlp.u_lower = u_lower;
-    mlp.u_upper = u_upper;
-    mlp
-}
-
 /// A network of `layers` for `sc`, with its normalization, unsaturated.
 fn network_of(
     sc: &Model,
@@ -560,17 +545,15 @@ pub fn train(
         .enumerate()
         .map(|(k, (w, b))| Layer::new(widths[k], widths[k + 1], w, b))
         .collect();
-    let mlp = saturated(
-        network_of(
-            sc,
-            features,
-            act,
-            (in_mean, in_std),
-            (out_mean, out_std),
-            layers,
-        ),
+    let mlp = network_of(
         sc,
-    );
+        features,
+        act,
+        (in_mean, in_std),
+        (out_mean, out_std),
+        layers,
+    )
+    .saturated_to(sc);
     mlp.validate()?;
     Ok((
         mlp,

@@ -581,6 +581,43 @@ impl Network {
         })
     }
 
+    /// A network trained in PyTorch: an nn.Sequential's state_dict saved with
+    /// safetensors (`cbfd import-torch` from Python), on the scenario's feature map,
+    /// with `activation` (default: the scenario's) and the given normalization.
+    #[staticmethod]
+    #[pyo3(signature = (path, scenario, activation=None, input_mean=None, input_std=None, output_mean=None, output_std=None))]
+    fn from_torch(
+        path: PathBuf,
+        scenario: &Scenario,
+        activation: Option<&str>,
+        input_mean: Option<Vec<f32>>,
+        input_std: Option<Vec<f32>>,
+        output_mean: Option<Vec<f32>>,
+        output_std: Option<Vec<f32>>,
+    ) -> PyResult<Network> {
+        guarded(|| {
+            use cbfd_core::torch::{from_state_dict, TorchImport};
+            let named = |e: &dyn std::fmt::Display| value_error(format!("{}: {e}", path.display()));
+            let mut import = TorchImport::for_scenario(&scenario.inner).map_err(|e| named(&e))?;
+            if let Some(a) = activation {
+                import.activation = cbfd_core::nn::Activation::parse(a)
+                    .map_err(|e| value_error(format!("activation: {e}")))?;
+            }
+            import.input_mean = input_mean;
+            import.input_std = input_std;
+            import.output_mean = output_mean;
+            import.output_std = output_std;
+            let bytes = std::fs::read(&path).map_err(|e| named(&e))?;
+            let mlp = from_state_dict(&bytes, scenario.model(), &import).map_err(|e| named(&e))?;
+            let (n, m, _) = scenario.dims();
+            Ok(Network {
+                mlp: Arc::new(mlp),
+                n,
+                m,
+            })
+        })
+    }
+
     /// The deployed `f32` kernel's control, saturated to `U`: `(m,)` or `(N, m)`.
     fn __call__<'py>(&self, py: Python<'py>, x: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         guarded(|| {
