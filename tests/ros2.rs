@@ -749,7 +749,9 @@ fn rclpy_with_default_qos_echoes_every_state_and_control_of_the_real_time_plant(
             xs.iter().map(|&i| f[i].parse().unwrap()).collect()
         })
         .collect();
-    let states: Vec<Vec<f64>> = serde_json::from_value(seen["states"].clone()).unwrap();
+    let mut states: Vec<Vec<f64>> = serde_json::from_value(seen["states"].clone()).unwrap();
+    // A state the plant sent again while it waited for the first reply, once.
+    states.dedup();
     // DDS delivers to a reader from the moment it is matched (discovery takes some of
     // the plant's first steps at 100 Hz, more on busy cores); reliable from there on:
     // what rclpy got, with ROS's default QoS, is the plant's steps from one on, every
