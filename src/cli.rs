@@ -672,6 +672,10 @@ pub struct CertifyArgs {
     /// barriers' layers (no box is cleared).
     #[arg(long)]
     pub everywhere: bool,
+    /// Also bound the network's Lipschitz constant per state over the leaves (JSON
+    /// `lipschitz`; about a third more work per box).
+    #[arg(long)]
+    pub lipschitz_bound: bool,
     /// Boxes to evaluate at most.
     #[arg(long, default_value_t = 20_000)]
     pub max_boxes: usize,

@@ -363,6 +363,7 @@ fn certify(a: CertifyArgs) -> anyhow::Result<()> {
         seed: a.seed,
         hold: a.hold,
         everywhere: a.everywhere,
+        lipschitz: a.lipschitz_bound,
         parts: a.parts.unwrap_or(a.shard.map_or(1, |s| s.count)),
         ..Default::default()
     };

@@ -279,6 +279,9 @@ pub struct CertifySettings {
     /// Ask every barrier's row in every box of `K`, not only in the barriers' layers
     /// (no box is cleared): a proof of the rows over the whole region.
     pub everywhere: bool,
+    /// Also bound the network's Lipschitz constant over the leaves (a third of the
+    /// work per box: off unless asked).
+    pub lipschitz: bool,
 }
 
 impl Default for CertifySettings {
@@ -292,6 +295,7 @@ impl Default for CertifySettings {
             parts: 1,
             hold: None,
             everywhere: false,
+            lipschitz: false,
         }
     }
 }
@@ -678,7 +682,7 @@ fn branch_and_bound(
     let mut leaves = Vec::new();
     let mut witnesses: Vec<Witness> = Vec::new();
     let mut infeasible_witnesses: Vec<Witness> = Vec::new();
-    let mut lipschitz: Option<Vec<f64>> = Some(vec![0.0; n]);
+    let mut lipschitz: Option<Vec<f64>> = settings.lipschitz.then(|| vec![0.0; n]);
     let small = |lo: &[f64], hi: &[f64]| {
         (0..n).all(|i| (hi[i] - lo[i]) / width[i] <= settings.falsified_width)
     };
@@ -758,17 +762,19 @@ fn branch_and_bound(
                 });
             }
             // The largest of each is the same in any order.
-            let of_chunk = new_leaves
-                .par_iter()
-                .filter(|leaf| leaf.verdict != Verdict::Cleared)
-                .map(|leaf| {
-                    let x: Vec<Interval> = (0..n)
-                        .map(|i| Interval::new(leaf.lower[i], leaf.upper[i]))
-                        .collect();
-                    mlp.gradient_bounds(&judge.features, &x)
-                })
-                .reduce(|| Some(vec![0.0; n]), largest_each);
-            lipschitz = largest_each(lipschitz, of_chunk);
+            let of_chunk = lipschitz.is_some().then(|| {
+                new_leaves
+                    .par_iter()
+                    .filter(|leaf| leaf.verdict != Verdict::Cleared)
+                    .map(|leaf| {
+                        let x: Vec<Interval> = (0..n)
+                            .map(|i| Interval::new(leaf.lower[i], leaf.upper[i]))
+                            .collect();
+                        mlp.gradient_bounds(&judge.features, &x)
+                    })
+                    .reduce(|| Some(vec![0.0; n]), largest_each)
+            });
+            lipschitz = largest_each(lipschitz, of_chunk.flatten());
             leaves.append(&mut new_leaves);
         }
         boxes += q;

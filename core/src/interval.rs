@@ -120,6 +120,19 @@ impl Interval {
         }
     }
 
+    /// `self * [w, w]`, bit for bit, with two products instead of four (the network's
+    /// bounds multiply by weights in their innermost loops).
+    #[inline]
+    pub fn scale(&self, w: f64) -> Interval {
+        if self.is_nan() || w.is_nan() {
+            return Interval::NAN;
+        }
+        // As in `mul`: a zero factor gives an exact 0, also against an infinity.
+        let p = |x: f64| if x == 0.0 || w == 0.0 { 0.0 } else { x * w };
+        let (a, b) = (p(self.lo), p(self.hi));
+        Interval::outward(a.min(b), a.max(b), 1)
+    }
+
     /// Widened by `r` on both sides (rounded outward).
     pub fn widen(&self, r: f64) -> Interval {
         Interval::outward(self.lo - r, self.hi + r, 1)
@@ -405,6 +418,41 @@ mod tests {
             };
         }
         (iv, pts)
+    }
+
+    // `scale` is `mul` by a point, bit for bit: random, zero, signed-zero and
+    // infinite ends and factors, and NaN.
+    #[test]
+    fn scale_is_mul_by_a_point() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(8);
+        let specials = [
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1e-310,
+            -3e300,
+        ];
+        let pick = |rng: &mut Xoshiro256PlusPlus| {
+            if rng.random_range(0..4) == 0 {
+                specials[rng.random_range(0..specials.len())]
+            } else {
+                rng.random_range(-1e3..1e3)
+            }
+        };
+        for _ in 0..100_000 {
+            let (a, b, w) = (pick(&mut rng), pick(&mut rng), pick(&mut rng));
+            let x = Interval::new(a.min(b), a.max(b));
+            let (want, got) = (x.mul(Interval::point(w)), x.scale(w));
+            assert!(
+                want.lo.to_bits() == got.lo.to_bits() && want.hi.to_bits() == got.hi.to_bits()
+                    || want.is_nan() && got.is_nan(),
+                "{x:?} * {w}: {want:?} against {got:?}"
+            );
+        }
+        assert!(Interval::NAN.scale(2.0).is_nan() && Interval::point(1.0).scale(f64::NAN).is_nan());
     }
 
     // Every operation contains the f64 result at every sampled point of its operands,

@@ -775,7 +775,7 @@ impl Mlp {
                 let mut magnitude = bj.abs();
                 for (i, ai) in a.iter().enumerate() {
                     let w = layer.w[j * layer.inp + i] as f64;
-                    y = y.add(Interval::point(w).mul(*ai));
+                    y = y.add(ai.scale(w));
                     magnitude += w.abs() * ai.mag();
                 }
                 // Each of the `inp` rounded products may also underflow, and the
@@ -926,10 +926,10 @@ impl Mlp {
                 if *l == Interval::point(0.0) {
                     continue;
                 }
-                c = c.add(l.mul(Interval::point(layer.b[o] as f64)));
+                c = c.add(l.scale(layer.b[o] as f64));
                 c = c.sub(Interval::point(l.mag() * rounding[k][o]));
                 for (i, bi) in back.iter_mut().enumerate() {
-                    *bi = bi.add(l.mul(Interval::point(layer.w[o * layer.inp + i] as f64)));
+                    *bi = bi.add(l.scale(layer.w[o * layer.inp + i] as f64));
                 }
             }
             if k == 0 {

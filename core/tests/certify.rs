@@ -1242,6 +1242,7 @@ fn the_certificate_is_the_same_on_one_thread_two_and_three() {
     );
     let settings = CertifySettings {
         max_boxes: 30_001,
+        lipschitz: true,
         ..Default::default()
     };
     let on = |threads: usize| {
