@@ -949,6 +949,13 @@ impl RowEnclosure {
         lower.next_down()
     }
 
+    /// [`RowEnclosure::row_lower`] with `a(x) . u` bounded below by `au_lower` (a joint
+    /// bound over the box, [`crate::nn::Mlp::linear_form_lower`]).
+    pub fn row_lower_given(&self, au_lower: f64, w_box: &BoxSet) -> f64 {
+        let v = self.psi_x.add(Interval::point(au_lower));
+        (v.lo + self.worst_disturbance_lower(w_box)).next_down()
+    }
+
     /// An upper bound over the box of `min(h, max_{w in W} psi_1)`
     /// ([`RobustRow::union_set_margin`]): below zero, the whole box lies outside every
     /// `C_1 n C_2(w)`, and no trajectory the theorem speaks of passes through it.

@@ -861,7 +861,7 @@ impl Judge<'_> {
             return None;
         }
         let mut u = [Interval::point(0.0); MAX_INPUTS];
-        self.mlp.output_bounds(&self.features, &x, &mut u[..m]);
+        let relaxation = self.mlp.output_relaxation(&self.features, &x, &mut u[..m]);
         nan |= u[..m].iter().any(Interval::is_nan);
         let losses = self.losses(&x, &enclosures, &u[..m], nan);
         let asked: Vec<usize> = (0..enclosures.len())
@@ -882,16 +882,24 @@ impl Judge<'_> {
                 infeasible: None,
             });
         }
-        // The rows the layers ask, at the network's control.
+        // The rows the layers ask, at the network's control; with several inputs also
+        // from one joint bound of `a . u`, the larger of the two.
         let rows: Vec<f64> = enclosures
             .iter()
-            .map(|e| {
-                let b = e.row_lower(&u[..m], w_box);
+            .enumerate()
+            .map(|(j, e)| {
+                let mut b = e.row_lower(&u[..m], w_box);
                 if b.is_nan() || !e.structure_holds() {
-                    f64::NEG_INFINITY
-                } else {
-                    b
+                    return f64::NEG_INFINITY;
                 }
+                if let (Some(r), true, true) = (&relaxation, m > 1, losses[j].is_some()) {
+                    let joint =
+                        e.row_lower_given(self.mlp.linear_form_lower(r, &e.a[..m], &u[..m]), w_box);
+                    if joint > b {
+                        b = joint;
+                    }
+                }
+                b
             })
             .collect();
         let continuous = asked.iter().map(|j| rows[*j]).fold(f64::INFINITY, f64::min);

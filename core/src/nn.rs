@@ -753,6 +753,18 @@ impl Mlp {
     /// each dense layer: `gamma_{inp + 1} (|b_j| + sum_i |w_ji| |a_i|)`; `tanh`: 4
     /// units), not assumed away.
     pub fn output_bounds(&self, fb: &FeatureBounds, x: &[Interval], u: &mut [Interval]) {
+        self.output_relaxation(fb, x, u);
+    }
+
+    /// [`Mlp::output_bounds`], keeping what a joint bound of a linear form of the
+    /// outputs needs ([`Mlp::linear_form_lower`]): `None` for tanh networks, which are
+    /// bounded by interval propagation alone.
+    pub fn output_relaxation(
+        &self,
+        fb: &FeatureBounds,
+        x: &[Interval],
+        u: &mut [Interval],
+    ) -> Option<OutputRelaxation> {
         let d = self.features.dim();
         let mut a = vec![Interval::point(0.0); d];
         self.features.enclose(fb, x, &mut a);
@@ -802,9 +814,14 @@ impl Mlp {
             rounding.push(eps);
         }
         if self.activation == Activation::Relu {
+            let unit = |j: usize, sign: f64| {
+                let mut lambda = vec![Interval::point(0.0); self.outputs()];
+                lambda[j] = Interval::point(sign);
+                lambda
+            };
             for (j, aj) in a.iter_mut().enumerate() {
-                let lower = self.linear_bound(j, 1.0, &input, &pre, &rounding);
-                let upper = -self.linear_bound(j, -1.0, &input, &pre, &rounding);
+                let lower = self.linear_bound(unit(j, 1.0), &input, &pre, &rounding);
+                let upper = -self.linear_bound(unit(j, -1.0), &input, &pre, &rounding);
                 let tight = Interval::new(aj.lo.max(lower), aj.hi.min(upper));
                 // A NaN stays NaN: `f64::max` would drop it.
                 if !aj.is_nan() && tight.lo <= tight.hi {
@@ -812,6 +829,7 @@ impl Mlp {
                 }
             }
         }
+        let mut errors = Vec::with_capacity(self.outputs());
         for j in 0..self.outputs() {
             // The kernel computes `fl(fl(o s) + m)`. With `p = fl(o s) = o s (1 + d1) + e1`
             // and `fl(p + m) = (p + m)(1 + d2)`, its distance from `v = o s + m` is
@@ -825,11 +843,49 @@ impl Mlp {
                 + (1.0 + F32_U) * F32_UNDERFLOW)
                 * (1.0 + 4.0 * F32_U);
             let mut v = exact.widen(error);
+            // Linear in the last layer's output where the saturation is idle all over
+            // the box.
+            let mut linear = !v.is_nan();
             if let (Some(lo), Some(hi)) = (&self.u_lower, &self.u_upper) {
+                linear &= lo[j] as f64 <= v.lo && v.hi <= hi[j] as f64;
                 v = v.clamp(lo[j] as f64, hi[j] as f64);
             }
             u[j] = v;
+            errors.push(linear.then_some(error));
         }
+        (self.activation == Activation::Relu).then_some(OutputRelaxation {
+            input,
+            pre,
+            rounding,
+            errors,
+        })
+    }
+
+    /// A lower bound over the box of `sum_j c_j u_j(x)`, the deployed kernel's
+    /// control `u` weighted by `c_j` (any value in its interval at each state), from
+    /// one backward pass of the linear relaxation through the layers for all outputs
+    /// at once: the outputs' shared neurons are counted once, where the sum of
+    /// per-output bounds takes each output at its own worst. An output whose
+    /// saturation may act in the box enters by its interval `u_j`. NaN when a bound
+    /// is NaN.
+    pub fn linear_form_lower(&self, r: &OutputRelaxation, c: &[Interval], u: &[Interval]) -> f64 {
+        let m = self.outputs();
+        let mut lambda = vec![Interval::point(0.0); m];
+        let mut rest = Interval::point(0.0);
+        for j in 0..m {
+            match r.errors[j] {
+                // `u_j = s_j o_j + mean_j + e_j`, `|e_j| <= error`.
+                Some(error) => {
+                    lambda[j] = c[j].scale(self.out_std[j] as f64);
+                    rest = rest
+                        .add(c[j].scale(self.out_mean[j] as f64))
+                        .sub(Interval::point(c[j].mag()).scale(error));
+                }
+                None => rest = rest.add(c[j].mul(u[j])),
+            }
+        }
+        let joint = self.linear_bound(lambda, &r.input, &r.pre, &r.rounding);
+        Interval::point(joint).add(rest).lo
     }
 
     /// Bounds of `|d u_j / d x_i|` over the box `x`, the largest over the outputs `j`,
@@ -908,15 +964,12 @@ impl Mlp {
     /// coefficient whose sign rounding leaves open takes the neuron's interval instead.
     fn linear_bound(
         &self,
-        j: usize,
-        sign: f64,
+        mut lambda: Vec<Interval>,
         input: &[Interval],
         pre: &[Vec<Interval>],
         rounding: &[Vec<f64>],
     ) -> f64 {
         let last = self.layers.len() - 1;
-        let mut lambda = vec![Interval::point(0.0); self.layers[last].out];
-        lambda[j] = Interval::point(sign);
         let mut c = Interval::point(0.0);
         for k in (0..=last).rev() {
             let layer = &self.layers[k];
@@ -970,6 +1023,16 @@ impl Mlp {
         }
         c.lo
     }
+}
+
+/// A ReLU network's bounds over one box, kept for [`Mlp::linear_form_lower`]: the
+/// normalized features, each layer's pre-activations and rounding bounds, and per
+/// output the denormalization's rounding bound (`None` where the saturation may act).
+pub struct OutputRelaxation {
+    input: Vec<Interval>,
+    pre: Vec<Vec<Interval>>,
+    rounding: Vec<Vec<f64>>,
+    errors: Vec<Option<f64>>,
 }
 
 /// The activation over a pre-activation interval `y` (exact arithmetic).

@@ -1269,3 +1269,77 @@ fn the_certificate_is_the_same_on_one_thread_two_and_three() {
         assert!(one.1 == other.1, "the leaves on {threads} threads differ");
     }
 }
+
+/// With several inputs, the joint bound of `a(x) . u(x)` (one backward pass of the
+/// relaxation for all outputs) holds at every sampled state, on unicycle_accel (2
+/// inputs) and robot_team (4, saturated to `U`), and it is tighter than the sum of
+/// per-output bounds on some boxes (else it would be work for nothing).
+#[test]
+fn the_joint_bound_of_several_inputs_holds_and_is_tighter() {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
+    let (mut points, mut tighter, mut asked) = (0, 0, 0);
+    for name in ["unicycle_accel.toml", "robot_team.toml"] {
+        let sc = model(name);
+        let (n, m) = (sc.system.n(), sc.system.m());
+        let features = FeatureMap::for_model(&sc);
+        let d = features.dim();
+        let mlp = network(
+            &sc,
+            features,
+            vec![
+                random_layer(&mut rng, d, 32, 1.0),
+                random_layer(&mut rng, 32, 32, 1.0),
+                random_layer(&mut rng, 32, m, 0.3),
+            ],
+            Activation::Relu,
+        );
+        let fb = mlp.features.bounds().unwrap();
+        let tape = RowsTape::new(&sc.system, &sc.barriers).unwrap();
+        let w_box = &sc.system.w_box;
+        for _ in 0..300 {
+            let (lo, hi): (Vec<f64>, Vec<f64>) = (0..n)
+                .map(|i| {
+                    let (a, b) = (sc.initial.lower[i] - 1.0, sc.initial.upper[i] + 1.0);
+                    let c = rng.random_range(a..b);
+                    let r = rng.random_range(0.0..0.05) * (b - a).max(1.0);
+                    (c - r, c + r)
+                })
+                .unzip();
+            let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
+            let mut u = [Interval::point(0.0); MAX_INPUTS];
+            let relaxation = mlp.output_relaxation(&fb, &x, &mut u[..m]).unwrap();
+            let mut enclosures = Vec::new();
+            tape.enclose(&sc.barriers, &x, |_, e| enclosures.push(e.clone()));
+            let joint: Vec<f64> = enclosures
+                .iter()
+                .map(|e| {
+                    let b = e.row_lower_given(
+                        mlp.linear_form_lower(&relaxation, &e.a[..m], &u[..m]),
+                        w_box,
+                    );
+                    asked += 1;
+                    tighter += (b > e.row_lower(&u[..m], w_box)) as usize;
+                    b
+                })
+                .collect();
+            for _ in 0..50 {
+                let s: Vec<f64> = (0..n).map(|i| rng.random_range(lo[i]..=hi[i])).collect();
+                let mut control = [0.0; MAX_INPUTS];
+                mlp.forward(&s, &mut control[..m]);
+                let rows = sc.rows(&s, true);
+                for (i, c) in rows.rows().iter().enumerate() {
+                    let value: f64 = (0..m).map(|j| c.a[j] * control[j]).sum::<f64>() - c.b;
+                    // The closed form and the tape round differently: a hair of slack.
+                    assert!(
+                        joint[i].is_nan() || value >= joint[i] - 1e-9 * (1.0 + value.abs()),
+                        "{name} barrier {i}: row {value} below the joint bound {} at {s:?}",
+                        joint[i]
+                    );
+                }
+                points += 1;
+            }
+        }
+    }
+    assert_eq!(points, 30_000);
+    assert!(tighter * 20 > asked, "tighter on {tighter} of {asked} rows");
+}
