@@ -113,8 +113,9 @@ pub fn write(
     certificate(
         &out.join("certify.png"),
         &format!(
-            "certificate: verified {:.2}%, falsified {:.2}%, proven infeasible {:.2}%, undecided {:.2}%",
+            "certificate: verified {:.2}%, best control {:.2}%, falsified {:.2}%, proven infeasible {:.2}%, undecided {:.2}%",
             100.0 * report.verified,
+            100.0 * report.best_control,
             100.0 * report.falsified,
             100.0 * report.proven_infeasible,
             100.0 * report.undecided
@@ -158,11 +159,12 @@ pub fn eval_command(config: &Path, state: &[f64]) -> String {
 /// The report for people.
 pub fn summary(config: &Path, r: &CertifyReport) -> String {
     let mut s = format!(
-        "| verified | proven infeasible | falsified | undecided | worst certified bound | largest held-step margin | boxes | outside K | cleared | time [s] | boxes/s |\n\
-         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n\
-         | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {} | {} | {} | {} | {} | {:.1} | {:.0} |\n",
+        "| verified | proven infeasible | best control | falsified | undecided | worst certified bound | largest held-step margin | boxes | outside K | cleared | time [s] | boxes/s |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n\
+         | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {} | {} | {} | {} | {} | {:.1} | {:.0} |\n",
         100.0 * r.verified,
         100.0 * r.proven_infeasible,
+        100.0 * r.best_control,
         100.0 * r.falsified,
         100.0 * r.undecided,
         r.worst_certified_bound
@@ -181,16 +183,17 @@ pub fn summary(config: &Path, r: &CertifyReport) -> String {
         r.region_lower, r.region_upper, r.hold
     );
     s += &format!("\n{}\n", disturbance_line(r));
-    s += "\n| barrier | epsilon | layer's share | verified | proven infeasible | falsified | undecided |\n\
-          | --- | --- | --- | --- | --- | --- | --- |\n";
+    s += "\n| barrier | epsilon | layer's share | verified | proven infeasible | best control | falsified | undecided |\n\
+          | --- | --- | --- | --- | --- | --- | --- | --- |\n";
     for b in &r.barriers {
         s += &format!(
-            "| {} | {} | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {:.3}% |\n",
+            "| {} | {} | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {:.3}% | {:.3}% |\n",
             b.barrier,
             b.epsilon.map_or("-".to_string(), |e| format!("{e:.4}")),
             100.0 * b.volume,
             100.0 * b.verified,
             100.0 * b.proven_infeasible,
+            100.0 * b.best_control,
             100.0 * b.falsified,
             100.0 * b.undecided
         );

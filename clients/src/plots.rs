@@ -289,7 +289,7 @@ fn trajectories_on(
 }
 
 /// The certificate on the map: each box of `cbfd certify` projected onto the map's
-/// first plane, green where verified, grey where undecided, orange where no control
+/// first plane, green where verified, blue where best control, grey where undecided, orange where no control
 /// meets every row, red where falsified (drawn in that order, translucent: a region's
 /// colour mixes the boxes above it).
 pub fn certificate(
@@ -305,6 +305,7 @@ pub fn certificate(
         let [a, b] = map.planes[0];
         for (verdict, colour, alpha) in [
             (Verdict::Verified, RGBColor(40, 170, 60), 0.25),
+            (Verdict::BestControl, RGBColor(40, 110, 220), 0.3),
             (Verdict::Undecided, RGBColor(120, 120, 120), 0.25),
             (Verdict::ProvenInfeasible, RGBColor(230, 140, 0), 0.5),
             (Verdict::Falsified, RGBColor(210, 0, 0), 0.7),

@@ -355,7 +355,7 @@ impl Recorder {
     }
 
     /// A certificate's boxes as a static layer of the map, projected onto its first
-    /// plane: `world/certificate/{verified,undecided,proven_infeasible,falsified}`, and the
+    /// plane: `world/certificate/{verified,best_control,undecided,proven_infeasible,falsified}`, and the
     /// witnesses.
     pub fn certificate(
         &self,
@@ -369,6 +369,11 @@ impl Recorder {
                 Verdict::Verified,
                 "verified",
                 rerun::Color::from_unmultiplied_rgba(40, 170, 60, 70),
+            ),
+            (
+                Verdict::BestControl,
+                "best_control",
+                rerun::Color::from_unmultiplied_rgba(40, 110, 220, 80),
             ),
             (
                 Verdict::Undecided,

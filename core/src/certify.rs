@@ -55,6 +55,12 @@ pub enum Verdict {
     #[serde(rename = "proven_infeasible")]
     ProvenInfeasible,
     Undecided,
+    /// Every row the box's layers ask is verified, or the network's held control is
+    /// that row's best in `U` at every state of the box (each input at the bound of
+    /// `U` that the row's coefficient points to): wherever some control meets the
+    /// row with the box's held-step margin, the network's does.
+    #[serde(rename = "best_control")]
+    BestControl,
     /// No barrier asks its row anywhere in the box: from every state of it, each
     /// `psi_1` stays `>= 0` over one hold under any control in `U` (outside every layer).
     Cleared,
@@ -108,6 +114,7 @@ pub struct BarrierShares {
     pub volume: f64,
     pub verified: f64,
     pub proven_infeasible: f64,
+    pub best_control: f64,
     pub falsified: f64,
     pub undecided: f64,
 }
@@ -220,6 +227,9 @@ pub struct CertifyReport {
     pub verified: f64,
     pub falsified: f64,
     pub proven_infeasible: f64,
+    /// Boxes where the network gives each unproven row its best control
+    /// ([`Verdict::BestControl`]).
+    pub best_control: f64,
     pub undecided: f64,
     /// The share of `K`'s volume in falsified boxes that neither hold nor touch a
     /// proven-infeasible box: the failures that the obstruction next to those states
@@ -599,6 +609,7 @@ impl CertifyReport {
                     proven_infeasible: part(&|l| {
                         !row_ok(l) && l.verdict == Verdict::ProvenInfeasible
                     }),
+                    best_control: part(&|l| !row_ok(l) && l.verdict == Verdict::BestControl),
                     falsified: part(&|l| !row_ok(l) && l.verdict == Verdict::Falsified),
                     undecided: part(&|l| !row_ok(l) && l.verdict == Verdict::Undecided),
                 }
@@ -615,6 +626,7 @@ impl CertifyReport {
             verified: share(Verdict::Verified),
             falsified: share(Verdict::Falsified),
             proven_infeasible: share(Verdict::ProvenInfeasible),
+            best_control: share(Verdict::BestControl),
             undecided: share(Verdict::Undecided),
             lipschitz,
             largest_margin: leaves
@@ -709,16 +721,17 @@ fn branch_and_bound(
                     // box they were found in.
                     let deciding = small(lo, hi) || !budget_at_start;
                     let mut rng = box_rng(part.seed, first + k);
-                    (deciding, judge.judge_box(lo, hi, deciding, &mut rng))
+                    let last = !budget_at_start;
+                    (last, judge.judge_box(lo, hi, deciding, last, &mut rng))
                 })
                 .collect();
             let mut new_leaves = Vec::new();
-            for (k, ((lo, hi), (deciding, judged))) in chunk.iter().zip(judged).enumerate() {
+            for (k, ((lo, hi), (last, judged))) in chunk.iter().zip(judged).enumerate() {
                 let budget_left = splits < splits_allowed;
                 // Judged as if the budget lasted, and it ran out within the chunk.
                 let judged = match judged {
-                    Some(j) if j.verdict.is_none() && !budget_left && !deciding => {
-                        judge.judge_box(lo, hi, true, &mut box_rng(part.seed, first + k))
+                    Some(j) if j.verdict.is_none() && !budget_left && !last => {
+                        judge.judge_box(lo, hi, true, true, &mut box_rng(part.seed, first + k))
                     }
                     j => j,
                 };
@@ -838,12 +851,14 @@ impl Judge<'_> {
     /// `None`: the box lies outside the union set `K` (dropped). Otherwise which
     /// barriers ask their row (the layers the box may meet), whether the network
     /// meets those rows over the box with the held-step margin, whether no control
-    /// can, and a witness from the states drawn in it.
+    /// can, and a witness from the states drawn in it. `deciding`: a witness decides
+    /// the box; `last`: the box will not be split (the budget is spent).
     fn judge_box(
         &self,
         lo: &[f64],
         hi: &[f64],
         deciding: bool,
+        last: bool,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<Judged> {
         let model = self.model;
@@ -902,10 +917,22 @@ impl Judge<'_> {
                 b
             })
             .collect();
-        let continuous = asked.iter().map(|j| rows[*j]).fold(f64::INFINITY, f64::min);
-        // The held step's margin, only where the rows themselves hold.
+        // Per asked row: the network's control is the row's best in `U` over the box.
+        let best: Vec<bool> = enclosures
+            .iter()
+            .enumerate()
+            .map(|(j, e)| {
+                losses[j].is_some()
+                    && !nan
+                    && !e.may_be_nan()
+                    && e.structure_holds()
+                    && gives_best_control(e, &u[..m], model.system.u_box.as_ref())
+            })
+            .collect();
+        // The held step's margin, only where each row holds or has the best control.
         let mut margins = vec![0.0; barriers];
-        if let (Some(h), true) = (self.held, continuous >= 0.0) {
+        let candidate = asked.iter().all(|j| rows[*j] >= 0.0 || best[*j]);
+        if let (Some(h), true) = (self.held, candidate) {
             h.margins(&x, &u[..m], &mut margins);
         }
         let mut rows_verified = vec![true; barriers];
@@ -920,11 +947,12 @@ impl Judge<'_> {
         let proven_infeasible = !nan
             && bound < 0.0
             && no_control_meets_the_rows(&asked_rows, model.system.u_box.as_ref(), w_box, m);
+        let best_control = !nan && candidate && asked.iter().all(|j| rows_verified[*j] || best[*j]);
         let drawn = self.draw(
             lo,
             hi,
             &losses,
-            bound >= 0.0 || proven_infeasible,
+            bound >= 0.0 || proven_infeasible || best_control,
             deciding,
             rng,
         );
@@ -932,6 +960,10 @@ impl Judge<'_> {
             Some(Verdict::Verified)
         } else if proven_infeasible {
             Some(Verdict::ProvenInfeasible)
+        } else if best_control && last {
+            // It decides a box only once the budget is spent: until then the box is
+            // refined into what is verified and what has no control.
+            Some(Verdict::BestControl)
         } else if drawn.witness.is_some() && deciding {
             Some(Verdict::Falsified)
         } else {
@@ -1108,6 +1140,26 @@ impl Judge<'_> {
             infeasible,
         }
     }
+}
+
+/// Whether the control in the intervals `u` is the best in `U` for the row
+/// `a(x) . u + d(x)` at every state of the box: each input at the bound of `U` its
+/// coefficient points to (`a_k > 0`: at or above `U`'s upper end; `a_k < 0`: at or
+/// below its lower end; `a_k = 0`: any). Then `a . u >= max_{v in U} a . v` there.
+fn gives_best_control(e: &RowEnclosure, u: &[Interval], u_box: Option<&BoxSet>) -> bool {
+    let Some(b) = u_box else {
+        return false;
+    };
+    u.iter().enumerate().all(|(k, uk)| {
+        let a = e.a[k];
+        if a.lo > 0.0 {
+            uk.lo >= b.upper[k]
+        } else if a.hi < 0.0 {
+            uk.hi <= b.lower[k]
+        } else {
+            a.lo == 0.0 && a.hi == 0.0
+        }
+    })
 }
 
 /// What the states drawn in a box showed.

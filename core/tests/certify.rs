@@ -12,7 +12,7 @@ use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 
 mod common;
-use common::{model, model_moved, network, random_layer};
+use common::{model, model_moved, network, random_layer, random_relu_network};
 
 // 10^5 random states inside 1000 random boxes, on every kind of system (built-in
 // with the paper's feature map, expression systems with one, two and four inputs) and
@@ -262,7 +262,8 @@ fn where_no_control_meets_the_rows_the_box_is_infeasible_not_falsified() {
         ..Default::default()
     };
     let u_box = sc.system.u_box.clone();
-    let best = certify(&sc, &constant(0.125), &region, &settings).unwrap();
+    // Beyond the top of `U`: saturated to it, whatever the rounding.
+    let best = certify(&sc, &constant(0.25), &region, &settings).unwrap();
     assert_eq!(best.falsified, 0.0, "{best:?}");
     assert!(
         best.proven_infeasible > 0.0 && best.verified > 0.0,
@@ -287,8 +288,30 @@ fn where_no_control_meets_the_rows_the_box_is_infeasible_not_falsified() {
             assert!(!admits_control(&rows, u_box.as_ref(), 1), "{l:?} at {s:?}");
         }
     }
+    // The top of `U` is the row's best control everywhere: what the budget leaves
+    // unproven, next to the states without a control, is decided as best control,
+    // and there the network's row is at least any control's.
+    assert!(best.best_control > 0.0 && best.undecided == 0.0, "{best:?}");
+    for l in best
+        .leaves
+        .iter()
+        .filter(|l| l.verdict == Verdict::BestControl)
+    {
+        for _ in 0..20 {
+            let s: Vec<f64> = (0..2)
+                .map(|i| rng.random_range(l.lower[i]..=l.upper[i]))
+                .collect();
+            let c = sc.rows(&s, true).rows()[0];
+            let mut u = [0.0];
+            constant(0.25).forward(&s, &mut u);
+            for v in [-0.125, 0.0, 0.125] {
+                assert!(c.a[0] * u[0] >= c.a[0] * v - 1e-12, "{l:?} at {s:?}");
+            }
+        }
+    }
     let worst = certify(&sc, &constant(-0.125), &region, &settings).unwrap();
     assert!(worst.falsified > 0.0, "{worst:?}");
+    assert_eq!(worst.best_control, 0.0, "{worst:?}");
     // The falsified states (where `0.125` meets the row) border the infeasible ones:
     // the boxes along the border touch them, those further off do not.
     assert!(
@@ -697,17 +720,7 @@ fn falsified_apart_counts_the_boxes_that_touch_no_proven_infeasible_box() {
 fn the_leaves_cover_the_union_set() {
     let sc = model("water_vehicle_turn_limited.toml");
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
-    let features = FeatureMap::for_model(&sc);
-    let d = features.dim();
-    let mlp = network(
-        &sc,
-        features,
-        vec![
-            random_layer(&mut rng, d, 16, 1.0),
-            random_layer(&mut rng, 16, 1, 1.0),
-        ],
-        Activation::Relu,
-    );
+    let mlp = random_relu_network(&sc, &mut rng, &[16], &[1.0, 1.0]);
     let region = cbfd_core::certify::default_region(&sc);
     let settings = CertifySettings {
         max_boxes: 4000,
@@ -1225,17 +1238,7 @@ fn the_certified_shield_never_collides_from_the_robust_safe_set() {
 fn the_certificate_is_the_same_on_one_thread_two_and_three() {
     let sc = model("water_vehicle.toml");
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
-    let features = FeatureMap::for_model(&sc);
-    let d = features.dim();
-    let mlp = network(
-        &sc,
-        features,
-        vec![
-            random_layer(&mut rng, d, 16, 0.5),
-            random_layer(&mut rng, 16, 1, 0.5),
-        ],
-        Activation::Relu,
-    );
+    let mlp = random_relu_network(&sc, &mut rng, &[16], &[0.5, 0.5]);
     let region = BoxSet::new(
         &[0.0, 0.0, -std::f64::consts::PI],
         &[10.0, 12.0, std::f64::consts::PI],
@@ -1281,18 +1284,7 @@ fn the_joint_bound_of_several_inputs_holds_and_is_tighter() {
     for name in ["unicycle_accel.toml", "robot_team.toml"] {
         let sc = model(name);
         let (n, m) = (sc.system.n(), sc.system.m());
-        let features = FeatureMap::for_model(&sc);
-        let d = features.dim();
-        let mlp = network(
-            &sc,
-            features,
-            vec![
-                random_layer(&mut rng, d, 32, 1.0),
-                random_layer(&mut rng, 32, 32, 1.0),
-                random_layer(&mut rng, 32, m, 0.3),
-            ],
-            Activation::Relu,
-        );
+        let mlp = random_relu_network(&sc, &mut rng, &[32, 32], &[1.0, 1.0, 0.3]);
         let fb = mlp.features.bounds().unwrap();
         let tape = RowsTape::new(&sc.system, &sc.barriers).unwrap();
         let w_box = &sc.system.w_box;

@@ -71,3 +71,23 @@ pub fn random_layer(rng: &mut Xoshiro256PlusPlus, inp: usize, out: usize, scale:
     let b = (0..out).map(|_| rng.random_range(-scale..scale)).collect();
     Layer::new(inp, out, w, b)
 }
+
+/// A ReLU network for `model` on its own feature map, with random layers of the
+/// given widths (inputs and outputs added) and scales.
+pub fn random_relu_network(
+    model: &Model,
+    rng: &mut Xoshiro256PlusPlus,
+    hidden: &[usize],
+    scales: &[f32],
+) -> Mlp {
+    let features = FeatureMap::for_model(model);
+    let mut widths = vec![features.dim()];
+    widths.extend(hidden);
+    widths.push(model.system.m());
+    let layers = widths
+        .windows(2)
+        .zip(scales)
+        .map(|(w, s)| random_layer(rng, w[0], w[1], *s))
+        .collect();
+    network(model, features, layers, Activation::Relu)
+}
