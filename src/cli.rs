@@ -682,6 +682,10 @@ pub struct CertifyArgs {
     /// States drawn per box (a witness, the box's share of the union set K).
     #[arg(long, default_value_t = 16)]
     pub samples_per_box: usize,
+    /// A box with a witness is falsified once every side is at most this share of
+    /// the region's; a wider one is split, to localize the witnesses.
+    #[arg(long, default_value_t = 1.0 / 32.0, value_parser = parse_share)]
+    pub falsified_width: f64,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Seconds the controller holds its control, whose sampled-data margin the
@@ -758,6 +762,14 @@ pub struct Floats(pub Vec<f64>);
 
 fn parse_list(s: &str) -> Result<Floats, String> {
     cbfd_core::disturbance::parse_numbers(s).map(Floats)
+}
+
+/// A share of a side: a number in (0, 1].
+fn parse_share(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= 1.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a number in (0, 1]")),
+    }
 }
 
 /// `LOWER..UPPER`, each a comma-separated list: a box of states.

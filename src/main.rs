@@ -364,6 +364,7 @@ fn certify(a: CertifyArgs) -> anyhow::Result<()> {
         hold: a.hold,
         everywhere: a.everywhere,
         lipschitz: a.lipschitz_bound,
+        falsified_width: a.falsified_width,
         parts: a.parts.unwrap_or(a.shard.map_or(1, |s| s.count)),
         ..Default::default()
     };
@@ -417,6 +418,7 @@ const FLAGS: &[(&str, &str)] = &[
     ("policy", "--policy"),
     ("disturbance", "--disturbance"),
     ("beta", "--beta"),
+    ("falsified width", "--falsified-width"),
 ];
 
 /// The message for the user: a library's argument error gets its flag.

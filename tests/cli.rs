@@ -177,6 +177,14 @@ fn bad_arguments_fail_cleanly_and_name_what_is_wrong() {
         ),
         ("falsify --config CFG --policy exact --elites 0", "--elites"),
         ("falsify --config CFG --policy teleport", "teleport"),
+        (
+            "certify --config CFG --weights CFG --falsified-width 0",
+            "--falsified-width",
+        ),
+        (
+            "import-torch --config CFG --state-dict CFG --out /tmp/cbfd-never-written",
+            "not a safetensors file",
+        ),
         ("dagger --config CFG --inproc", "--out"),
         (
             "dagger --config CFG --inproc --out /tmp/x --iterations 0",

@@ -113,11 +113,11 @@ pub fn write(
     certificate(
         &out.join("certify.png"),
         &format!(
-            "certificate: verified {:.2}%, best control {:.2}%, falsified {:.2}%, proven infeasible {:.2}%, undecided {:.2}%",
+            "verified {:.1}%, best control {:.1}%, infeasible {:.1}%, falsified {:.2}%, undecided {:.1}%",
             100.0 * report.verified,
             100.0 * report.best_control,
-            100.0 * report.falsified,
             100.0 * report.proven_infeasible,
+            100.0 * report.falsified,
             100.0 * report.undecided
         ),
         &sc.model,

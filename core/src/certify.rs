@@ -420,6 +420,13 @@ pub fn certify_parts(
             ),
         ));
     }
+    let fw = settings.falsified_width;
+    if !(fw > 0.0 && fw <= 1.0) {
+        return Err(Error::argument(
+            "falsified width",
+            format!("must be in (0, 1] (a share of the region's side), got {fw}"),
+        ));
+    }
     // The model's one tape of the rows, here over intervals.
     let tape = model.rows_tape();
     let hold = settings.hold.unwrap_or(model.dt);

@@ -60,6 +60,16 @@ class Scenario:
 class Network:
     @staticmethod
     def load(path: str, scenario: Scenario) -> Network: ...
+    @staticmethod
+    def from_torch(
+        path: str,
+        scenario: Scenario,
+        activation: Optional[str] = None,
+        input_mean: Optional[Sequence[float]] = None,
+        input_std: Optional[Sequence[float]] = None,
+        output_mean: Optional[Sequence[float]] = None,
+        output_std: Optional[Sequence[float]] = None,
+    ) -> Network: ...
     def __call__(self, x: ArrayLike) -> Array: ...
     @property
     def iteration(self) -> int: ...
