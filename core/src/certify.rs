@@ -21,12 +21,16 @@
 //!   meets every row (the witness: not a proof, a state to look at), once the box is
 //!   small (a larger box with a witness is split, to localize it);
 //! - otherwise split along its widest side (relative to the region), until the budget
-//!   of boxes is spent (*undecided*).
+//!   of boxes is spent: then *best control* when the network's held control is the
+//!   best in `U` for each row it does not prove (each input at the bound of `U` the
+//!   row's coefficient points to), so that it meets the row wherever any control
+//!   does; else *undecided*.
 //!
-//! Nothing whose value may be NaN is proven. Only *cleared*, *verified* and *proven
-//! infeasible* are proofs; with them, docs/math.md proves that no trajectory from
-//! `C(w(0))` collides while it stays in the workspace and its samples in the layers
-//! lie in verified boxes. Volumes are of the layers: each box counts the share of the
+//! Nothing whose value may be NaN is proven. Only *cleared*, *verified*, *best
+//! control* and *proven infeasible* are proofs; with them, docs/math.md proves that
+//! no trajectory from `C(w(0))` collides while it stays in the workspace and its
+//! samples in the layers lie in verified boxes (or in best-control boxes where some
+//! control meets the row). Volumes are of the layers: each box counts the share of the
 //! states drawn in it that lie in `K` and in some layer.
 
 use crate::barrier::{RowEnclosure, RowsTape};
