@@ -113,7 +113,7 @@ pub fn write(
     certificate(
         &out.join("certify.png"),
         &format!(
-            "verified {:.1}%, best control {:.1}%, infeasible {:.1}%, falsified {:.2}%, undecided {:.1}%",
+            "verified {:.0}%, best control {:.0}%, infeasible {:.0}%, falsified {:.2}%, undecided {:.1}%",
             100.0 * report.verified,
             100.0 * report.best_control,
             100.0 * report.proven_infeasible,

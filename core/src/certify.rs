@@ -946,11 +946,13 @@ impl Judge<'_> {
         if let (Some(h), true) = (self.held, candidate) {
             h.margins(&x, &u[..m], &mut margins);
         }
+        // Without its margin a row is not verified (its box is not either).
+        let margins_known = self.held.is_none() || candidate;
         let mut rows_verified = vec![true; barriers];
         let mut bound = f64::INFINITY;
         for &j in &asked {
             let b = Interval::point(rows[j]).sub(Interval::point(margins[j])).lo;
-            rows_verified[j] = !nan && b >= 0.0;
+            rows_verified[j] = !nan && margins_known && b >= 0.0;
             bound = bound.min(if nan { f64::NEG_INFINITY } else { b });
         }
         let margin = asked.iter().map(|j| margins[*j]).fold(0.0, f64::max);
