@@ -502,10 +502,7 @@ impl Mlp {
                     t.shape()
                 )));
             }
-            Ok(t.data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect())
+            Ok(f32_values(&t))
         };
         let hidden: Vec<usize> = get("hidden")?
             .split(',')
@@ -1056,6 +1053,14 @@ fn relu_interval(y: &Interval) -> Interval {
 
 /// Opens safetensors bytes of one of cbfd's own formats (`what` names the file in
 /// every error): the tensors and the metadata, its `format` tag checked.
+/// An `F32` tensor's values (safetensors stores them little-endian).
+pub(crate) fn f32_values(t: &safetensors::tensor::TensorView) -> Vec<f32> {
+    t.data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
 pub(crate) fn open_tagged<'a>(
     bytes: &'a [u8],
     what: &'static str,

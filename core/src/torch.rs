@@ -92,12 +92,7 @@ fn linear_layers(st: &safetensors::SafeTensors) -> Result<Vec<(String, Layer)>> 
                 t.shape()
             )));
         }
-        let v = t
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        Ok((t.shape().to_vec(), v))
+        Ok((t.shape().to_vec(), crate::nn::f32_values(&t)))
     };
     let mut layers = Vec::new();
     for (index, (weight, bias)) in found {
