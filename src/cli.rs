@@ -57,6 +57,9 @@ pub enum Command {
     Merge(MergeArgs),
     /// Proves (or refutes) the network's robust CBF condition over a region, box by box.
     Certify(CertifyArgs),
+    /// Proves a certificate's boxes again on an arithmetic of its own (a second
+    /// program sharing only the file formats); fails if a claimed proof does not hold.
+    CheckCertificate(CheckCertificateArgs),
     /// Searches initial states and disturbance signals for a policy's worst case.
     Falsify(FalsifyArgs),
     /// Reads a network trained in PyTorch (an nn.Sequential's state_dict, saved with
@@ -709,6 +712,26 @@ pub struct CertifyArgs {
     /// into --out, for `cbfd merge`.
     #[arg(long, value_parser = cbfd_clients::shard::parse, conflicts_with = "record")]
     pub shard: Option<Shard>,
+    /// Do not write leaves.jsonl (every box's claim, about 150 bytes a box), which
+    /// `cbfd check-certificate` reads.
+    #[arg(long)]
+    pub no_leaves: bool,
+}
+
+#[derive(clap::Args)]
+pub struct CheckCertificateArgs {
+    /// The folder `cbfd certify --out` wrote (its leaves.jsonl).
+    pub dir: PathBuf,
+    /// The scenario and the weights that were certified.
+    #[arg(long)]
+    pub config: PathBuf,
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// How many times a box may be halved to prove it again.
+    #[arg(long, default_value_t = 12)]
+    pub split_depth: u32,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(clap::Args)]

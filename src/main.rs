@@ -44,6 +44,7 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Evaluate(a) => evaluate(a),
         Command::Merge(a) => cbfd_clients::merge::run(&a.paths, a.out, a.json),
         Command::Certify(a) => certify(a),
+        Command::CheckCertificate(a) => check_certificate(a),
         Command::Falsify(a) => falsify(a),
         Command::ImportTorch(a) => cbfd_clients::weights::import_torch(
             &a.config,
@@ -377,8 +378,34 @@ fn certify(a: CertifyArgs) -> anyhow::Result<()> {
         record: a.record,
         json: a.json,
         shard: a.shard,
+        leaves: !a.no_leaves,
     }
     .run()
+}
+
+fn check_certificate(a: CheckCertificateArgs) -> anyhow::Result<()> {
+    let settings = cbfd_check::CheckSettings {
+        split_depth: a.split_depth,
+        ..Default::default()
+    };
+    let report = cbfd_check::check_folder(&a.dir, &a.config, &a.weights, &settings)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.summary());
+    }
+    if !report.holds() {
+        anyhow::bail!(
+            "{} of the boxes claimed proven were not proven again{}",
+            report.failed,
+            if report.tiling_error.is_some() {
+                ", and the boxes do not tile the region"
+            } else {
+                ""
+            }
+        );
+    }
+    Ok(())
 }
 
 fn falsify(a: FalsifyArgs) -> anyhow::Result<()> {

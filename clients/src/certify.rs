@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 
 /// Certifies `mlp` over `region` (default: the scenario's `[certify]` box, else `X0`
 /// widened to the obstacle field) and writes the report and the picture into `out`.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     config: &Path,
     sc: &Scenario,
@@ -23,10 +24,11 @@ pub fn run(
     settings: &CertifySettings,
     out: &Path,
     record: Option<&Path>,
+    leaves: bool,
 ) -> anyhow::Result<(CertifyReport, serde_json::Value)> {
     let region = region.unwrap_or_else(|| scenario_region(sc));
     let report = certify(&sc.model, mlp, &region, settings)?;
-    let v = write(config, sc, Some(mlp), &report, out, record)?;
+    let v = write(config, sc, Some(mlp), &report, out, record, leaves)?;
     Ok((report, v))
 }
 
@@ -70,12 +72,18 @@ pub fn run_shard(
     .write(dir)
 }
 
+/// The leaves file in a certificate's folder ([`cbfd_core::leaves`]).
+pub const LEAVES_FILE: &str = cbfd_core::leaves::FILE;
+
 /// Cells of the lookup in `certificate.safetensors`: `2^24`, 2 MiB of bits.
 pub const CERTIFICATE_BITS: u32 = 24;
 
 /// Writes `certify.{json,md,png}` of `report` into `out`, with `mlp` (the network it
 /// certifies) the lookup of its verified boxes, `certificate.safetensors`, that the
-/// `certified` policy reads (and the Rerun layer to `record`); returns the JSON.
+/// `certified` policy reads, and with `leaves` every box's claim, `leaves.jsonl`, that
+/// `cbfd check-certificate` proves again (and the Rerun layer to `record`); returns
+/// the JSON.
+#[allow(clippy::too_many_arguments)]
 pub fn write(
     config: &Path,
     sc: &Scenario,
@@ -83,6 +91,7 @@ pub fn write(
     report: &CertifyReport,
     out: &Path,
     record: Option<&Path>,
+    leaves: bool,
 ) -> anyhow::Result<serde_json::Value> {
     let mut v = serde_json::to_value(report)?;
     let witnesses: Vec<String> = report
@@ -109,6 +118,10 @@ pub fn write(
             &out.join("certificate.safetensors"),
             &lookup.to_safetensors()?,
         )?;
+        if leaves {
+            let text = cbfd_core::leaves::to_json_lines(report, &sc.model, mlp)?;
+            write_atomic(&out.join(LEAVES_FILE), text.as_bytes())?;
+        }
     }
     certificate(
         &out.join("certify.png"),
@@ -273,6 +286,8 @@ pub struct CertifyCommand {
     pub record: Option<PathBuf>,
     pub json: bool,
     pub shard: Option<Shard>,
+    /// Write `leaves.jsonl` (about 150 bytes a box).
+    pub leaves: bool,
 }
 
 impl CertifyCommand {
@@ -302,6 +317,7 @@ impl CertifyCommand {
             &self.settings,
             &self.out,
             self.record.as_deref(),
+            self.leaves,
         )?;
         print(&self.config, &report, &v, &self.out, true, self.json)
     }

@@ -77,7 +77,7 @@ pub fn run(paths: &[PathBuf], out: Option<PathBuf>, json: bool) -> anyhow::Resul
                     None
                 }
             };
-            let v = crate::certify::write(&config, &sc, mlp.as_deref(), &report, &out, None)?;
+            let v = crate::certify::write(&config, &sc, mlp.as_deref(), &report, &out, None, true)?;
             crate::certify::print(&config, &report, &v, &out, mlp.is_some(), json)?;
         }
     }

@@ -448,7 +448,7 @@ pub struct RowsTape {
 impl RowsTape {
     /// Outputs per barrier: `h`, `Lf h`, `LM h` (l), `Lg h` (m), `a` (m), `Psi`, `c` (l),
     /// `Q` (l x l), the coupling (m x l).
-    pub(crate) fn per_barrier(m: usize, l: usize) -> usize {
+    pub fn per_barrier(m: usize, l: usize) -> usize {
         3 + 2 * l + 2 * m + l * l + m * l
     }
 
@@ -487,8 +487,9 @@ impl RowsTape {
 }
 
 /// The rows' pieces as nodes of one expression graph, before they are compiled: what
-/// [`RowsTape`] compiles, and what [`crate::held_step`] differentiates once more.
-pub(crate) struct RowsGraph {
+/// [`RowsTape`] compiles, what [`crate::held_step`] differentiates once more, and what
+/// `cbfd check-certificate` evaluates on its own arithmetic.
+pub struct RowsGraph {
     pub graph: Graph,
     /// `f` (n nodes) and the columns of `g` (m x n nodes).
     pub f: Vec<NodeId>,

@@ -142,17 +142,17 @@ pub struct Witness {
 /// An `f64` that may be infinite or NaN, which JSON has no number for: those as the
 /// strings `"inf"`, `"-inf"` and `"nan"`, so that a shard's leaves read back bit for
 /// bit through `cbfd merge`.
-mod extended {
+pub(crate) mod extended {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
     #[derive(Serialize, Deserialize)]
     #[serde(untagged)]
-    pub(super) enum Number {
+    pub(crate) enum Number {
         Finite(f64),
         Named(String),
     }
 
-    pub(super) fn to_number(v: f64) -> Number {
+    pub(crate) fn to_number(v: f64) -> Number {
         if v.is_finite() {
             Number::Finite(v)
         } else if v.is_nan() {
@@ -164,7 +164,7 @@ mod extended {
         }
     }
 
-    pub(super) fn from_number<E: serde::de::Error>(n: Number) -> Result<f64, E> {
+    pub(crate) fn from_number<E: serde::de::Error>(n: Number) -> Result<f64, E> {
         match n {
             Number::Finite(v) => Ok(v),
             Number::Named(s) => match s.as_str() {
@@ -268,6 +268,12 @@ pub struct CertifyReport {
     pub infeasible_witnesses: Vec<Witness>,
     #[serde(skip)]
     pub leaves: Vec<Leaf>,
+    /// The boxes dropped outside `K`, and the parts' root boxes, in the parts' order:
+    /// what the leaves file needs to show that the boxes tile the region.
+    #[serde(skip)]
+    pub outside: Vec<(Vec<f64>, Vec<f64>)>,
+    #[serde(skip)]
+    pub roots: Vec<(Vec<f64>, Vec<f64>)>,
 }
 
 /// Settings of [`certify`].
@@ -383,6 +389,15 @@ pub struct CertifyPart {
     pub dropped_outside_union_set: usize,
     pub seconds: f64,
     pub leaves: Vec<Leaf>,
+    /// The boxes dropped outside the union set `K`: with the leaves, they tile the
+    /// part's root box.
+    #[serde(default)]
+    pub outside: Vec<(Vec<f64>, Vec<f64>)>,
+    /// The part's own box, where its splitting starts.
+    #[serde(default)]
+    pub root_lower: Vec<f64>,
+    #[serde(default)]
+    pub root_upper: Vec<f64>,
     pub witnesses: Vec<Witness>,
     pub infeasible_witnesses: Vec<Witness>,
     /// The largest local Lipschitz bound per state over the part's leaves.
@@ -661,6 +676,14 @@ impl CertifyReport {
             region_lower,
             region_upper,
             leaves,
+            outside: order
+                .iter()
+                .flat_map(|(_, r)| r.outside.iter().cloned())
+                .collect(),
+            roots: order
+                .iter()
+                .map(|(_, r)| (r.root_lower.clone(), r.root_upper.clone()))
+                .collect(),
         }
     }
 }
@@ -700,9 +723,11 @@ fn branch_and_bound(
     // Each generation is judged in chunks on every core; the fates are then settled
     // in breadth-first order, and each box draws from its own seed (its ordinal), so
     // the certificate is the same for any number of threads.
+    let (root_lower, root_upper) = (lo.clone(), hi.clone());
     let mut level: Vec<(Vec<f64>, Vec<f64>)> = vec![(lo, hi)];
     let (mut boxes, mut dropped) = (0usize, 0usize);
     let mut leaves = Vec::new();
+    let mut outside = Vec::new();
     let mut witnesses: Vec<Witness> = Vec::new();
     let mut infeasible_witnesses: Vec<Witness> = Vec::new();
     let mut lipschitz: Option<Vec<f64>> = settings.lipschitz.then(|| vec![0.0; n]);
@@ -748,6 +773,7 @@ fn branch_and_bound(
                 };
                 let Some(mut judged) = judged else {
                     dropped += 1;
+                    outside.push((lo.clone(), hi.clone()));
                     continue;
                 };
                 let verdict = match judged.verdict {
@@ -812,6 +838,9 @@ fn branch_and_bound(
         dropped_outside_union_set: dropped,
         seconds: start.elapsed().as_secs_f64(),
         leaves,
+        outside,
+        root_lower,
+        root_upper,
         witnesses,
         infeasible_witnesses,
         lipschitz,

@@ -32,6 +32,7 @@ pub mod falsify;
 pub mod held_step;
 pub mod interval;
 pub mod jit;
+pub mod leaves;
 pub mod limits;
 pub mod math;
 pub mod matrix;
