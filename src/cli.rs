@@ -420,6 +420,11 @@ pub struct ControllerArgs {
     /// Which controller of `up --controllers M` this is (its own services).
     #[arg(long, default_value_t = 0)]
     pub controller_index: usize,
+    /// With --policy certified: before serving, prove the certificate's claims again
+    /// (`cbfd check-certificate` on the leaves.jsonl beside it), and refuse to start
+    /// unless every one holds.
+    #[arg(long, requires = "certificate", requires = "weights")]
+    pub check: bool,
 }
 
 impl ControllerArgs {
@@ -728,7 +733,7 @@ pub struct CheckCertificateArgs {
     #[arg(long)]
     pub weights: PathBuf,
     /// How many times a box may be halved to prove it again.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = 18)]
     pub split_depth: u32,
     #[arg(long)]
     pub json: bool,

@@ -260,6 +260,18 @@ fn controller(a: ControllerArgs) -> anyhow::Result<()> {
     let sc = cbfd_clients::load_scenario(&a.common.config)?;
     cbfd_daemon::rt::apply(&a.rt.options(), "controller");
     let spec = a.spec();
+    if let (true, Some(cert), Some(weights)) = (a.check, &spec.certificate, &spec.weights) {
+        let dir = cert.parent().unwrap_or(std::path::Path::new("."));
+        let settings = cbfd_check::CheckSettings::default();
+        let report = cbfd_check::check_folder(dir, &a.common.config, weights, &settings)?;
+        eprint!("{}", report.summary());
+        if !report.holds() {
+            anyhow::bail!(
+                "--check: {} of the certificate's claimed proofs do not hold; not serving",
+                report.failed
+            );
+        }
+    }
     let factory = cbfd_daemon::policies::factory(
         sc.model.clone(),
         spec.certificate,

@@ -638,3 +638,101 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `cbfd check-certificate` as a user runs it on what `cbfd certify` wrote: every
+/// claim proven again (exit 0); a falsified box relabelled verified in leaves.jsonl
+/// is named and fails the command; other weights are refused.
+#[test]
+fn check_certificate_proves_the_leaves_again_and_fails_on_a_planted_one() {
+    use cbfd_core::nn::{Activation, FeatureMap, Layer, Mlp};
+    let sc = cbfd_core::Scenario::from_file(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/double_integrator.toml"
+    )))
+    .unwrap();
+    let model = &sc.model;
+    // Into the obstacle for x1 < 1.8, away from it beyond: u = 5 - 40 relu(1.8 - x1).
+    let mut mlp = Mlp {
+        features: FeatureMap::for_model(model),
+        activation: Activation::Relu,
+        in_mean: vec![0.0; 2],
+        in_std: vec![1.0; 2],
+        out_mean: vec![0.0],
+        out_std: vec![1.0],
+        layers: vec![
+            Layer::new(2, 1, vec![-1.0, 0.0], vec![1.8]),
+            Layer::new(1, 1, vec![-40.0], vec![5.0]),
+        ],
+        u_lower: Some(vec![-20.0]),
+        u_upper: Some(vec![20.0]),
+        scenario_name: model.name.clone(),
+        scenario_hash: model.hash,
+        iteration: 0,
+        metrics: String::new(),
+    };
+    let dir = std::env::temp_dir().join(format!("cbfd-check-certificate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let weights = dir.join("planted.safetensors");
+    std::fs::write(&weights, mlp.to_safetensors().unwrap()).unwrap();
+    let out = dir.join("out");
+    let (code, _, err) = cbfd(&[
+        "certify",
+        "--config",
+        "config/double_integrator.toml",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--region",
+        "1,-2..4,2",
+        "--max-boxes",
+        "4000",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let check = |w: &std::path::Path| {
+        cbfd(&[
+            "check-certificate",
+            out.to_str().unwrap(),
+            "--config",
+            "config/double_integrator.toml",
+            "--weights",
+            w.to_str().unwrap(),
+        ])
+    };
+    let (code, text, err) = check(&weights);
+    assert_eq!(code, 0, "{text}{err}");
+    assert!(
+        text.contains("proven again") && text.contains("the boxes tile the region"),
+        "{text}"
+    );
+    // A falsified box claimed verified.
+    let path = out.join("leaves.jsonl");
+    let leaves = std::fs::read_to_string(&path).unwrap();
+    let (at, line) = leaves
+        .lines()
+        .enumerate()
+        .find(|(_, l)| l.contains("\"claim\":\"falsified\""))
+        .unwrap();
+    let planted = line
+        .replace("\"claim\":\"falsified\"", "\"claim\":\"verified\"")
+        .replace(
+            &line[line.find("\"bound\":").unwrap()..line.find(",\"margin\"").unwrap()],
+            "\"bound\":0.0",
+        );
+    std::fs::write(&path, leaves.replace(line, &planted)).unwrap();
+    let (code, text, err) = check(&weights);
+    assert_ne!(code, 0, "{text}");
+    assert!(
+        text.contains(&format!("not proven: leaf {}", at - 1))
+            && err.contains("1 of the boxes claimed proven were not proven again"),
+        "{text}{err}"
+    );
+    // Weights one ulp away are another network.
+    mlp.layers[1].b[0] = mlp.layers[1].b[0].next_up();
+    let other = dir.join("other.safetensors");
+    std::fs::write(&other, mlp.to_safetensors().unwrap()).unwrap();
+    let (code, _, err) = check(&other);
+    assert_ne!(code, 0);
+    assert!(err.contains("not these weights"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -291,6 +291,48 @@ fn certified_runs_on_the_certificate_that_certify_writes() {
         assert_ne!(code, Some(0));
         assert!(err.contains("certificate"), "{err}");
     }
+    // The claims beside it proven again by the second program; with one planted
+    // (a falsified box claimed verified), `--check` refuses to serve.
+    let (code, text, err) = Proc::spawn(d.command(&[
+        "check-certificate",
+        cert_dir.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{text}{err}");
+    let leaves_path = cert_dir.join("leaves.jsonl");
+    let leaves = std::fs::read_to_string(&leaves_path).unwrap();
+    let falsified = leaves
+        .lines()
+        .find(|l| l.contains("\"claim\":\"falsified\""))
+        .expect("a falsified box");
+    let bound =
+        &falsified[falsified.find("\"bound\":").unwrap()..falsified.find(",\"margin\"").unwrap()];
+    let planted = falsified
+        .replace("\"claim\":\"falsified\"", "\"claim\":\"verified\"")
+        .replace(bound, "\"bound\":0.0");
+    std::fs::write(&leaves_path, leaves.replace(falsified, &planted)).unwrap();
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "controller",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--policy",
+        "certified",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--certificate",
+        lookup.to_str().unwrap(),
+        "--check",
+    ]))
+    .finish(Duration::from_secs(300));
+    assert_ne!(code, Some(0));
+    assert!(
+        err.contains("not proven: leaf") && err.contains("not serving"),
+        "{err}"
+    );
     // `up --rate 50` steps every 0.02 s, longer than the certificate's hold (the
     // scenario's dt): refused before any process starts, naming both.
     let (code, _, err) = Proc::spawn(d.command(&[
@@ -621,8 +663,9 @@ fn dagger_over_three_plants_and_two_controllers_equals_in_process() {
 
 /// The headline of docs/status.md: the paper-size DAgger (the shipped water vehicle,
 /// in process) trains a network that reaches the goal from all of 200 held-out
-/// initial states with no collision under `random` (the command of docs/dagger.md).
-/// About a minute of training: ignored by default, run by `.ci/run`.
+/// initial states with no collision under `random` (the command of docs/dagger.md),
+/// whose certificate of 50 000 boxes `cbfd check-certificate` proves again.
+/// About two minutes: ignored by default, run by `.ci/run`.
 #[test]
 #[ignore]
 fn paper_size_dagger_reaches_every_held_out_goal_without_collision() {
@@ -663,6 +706,38 @@ fn paper_size_dagger_reaches_every_held_out_goal_without_collision() {
         (v["reached"].as_u64(), v["collisions"].as_u64()),
         (Some(200), Some(0)),
         "{v}"
+    );
+    // Its certificate over the layers, proven again by the second program.
+    let cert = d.temp_dir().join("certificate");
+    let (code, _, err) = Proc::spawn(d.command(&[
+        "certify",
+        "--config",
+        "config/water_vehicle.toml",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--max-boxes",
+        "50000",
+        "--out",
+        cert.to_str().unwrap(),
+    ]))
+    .finish(Duration::from_secs(600));
+    assert_eq!(code, Some(0), "{err}");
+    let (code, text, err) = Proc::spawn(d.command(&[
+        "check-certificate",
+        cert.to_str().unwrap(),
+        "--config",
+        "config/water_vehicle.toml",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--json",
+    ]))
+    .finish(Duration::from_secs(1200));
+    assert_eq!(code, Some(0), "{text}{err}");
+    let checked: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(checked["claims"][0]["claim"], "verified");
+    assert!(
+        checked["claims"][0]["listed"].as_u64().unwrap() > 0,
+        "{checked}"
     );
     let _ = std::fs::remove_dir_all(d.temp_dir());
 }

@@ -471,6 +471,32 @@ fn certify_parts_sharded_merge_to_the_unsharded_certificate_bit_for_bit() {
     };
     assert_eq!(file(&merged_out), file(&whole_out));
     assert!(merged_out.join("certify.png").is_file());
+    // The leaves too, and a second program proves every claim of the merged ones
+    // again: three parts' root boxes, each split into its boxes.
+    let leaves = |d: &Path| std::fs::read(d.join("leaves.jsonl")).unwrap();
+    assert_eq!(leaves(&merged_out), leaves(&whole_out));
+    let checked = json(&run(
+        &with(
+            &[
+                "check-certificate",
+                merged_out.to_str().unwrap(),
+                "--json",
+                "--weights",
+            ],
+            &[
+                weights.to_str().unwrap(),
+                "--config",
+                "config/water_vehicle.toml",
+            ],
+        ),
+        &[],
+    ));
+    assert_eq!(checked["failed"], 0, "{checked}");
+    assert!(checked["tiling_error"].is_null(), "{checked}");
+    let verified = &checked["claims"][0];
+    assert_eq!(verified["claim"], "verified");
+    assert!(verified["listed"].as_u64().unwrap() > 0, "{checked}");
+    assert_eq!(verified["proven"], verified["listed"], "{checked}");
     // A falsifier's shard among them is refused, its file named.
     let falsify = scratch("certify-foreign");
     three_shards(

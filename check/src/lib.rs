@@ -59,7 +59,7 @@ pub struct CheckSettings {
 impl Default for CheckSettings {
     fn default() -> Self {
         CheckSettings {
-            split_depth: 12,
+            split_depth: 18,
             max_listed: 20,
         }
     }

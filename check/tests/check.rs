@@ -352,7 +352,11 @@ fn a_certificate_is_proven_again_and_its_mutations_are_refused() {
         "{report:?}"
     );
     let file = leaves::to_json_lines(&report, &model, &mlp).unwrap();
-    let settings = CheckSettings::default();
+    // (12 halvings: a planted box fails within 4096 pieces)
+    let settings = CheckSettings {
+        split_depth: 12,
+        ..Default::default()
+    };
     let r = check(&model, &mlp, &file, &settings).unwrap();
     assert!(r.holds(), "{}", r.summary());
     let proven = |r: &cbfd_check::CheckReport, c: Claim| {
