@@ -10,10 +10,11 @@
 //! split, by the certifier's rule, up to [`CheckSettings::split_depth`] times.
 //!
 //! Proven again: every verified box (each barrier clear, or its row at the network's
-//! control at least its held-step margin), every cleared box (each barrier clear)
-//! and every box dropped outside the union set `K`; and that the boxes tile the
-//! region ([`tiling`]). Best-control, proven-infeasible, falsified and undecided
-//! boxes are counted, not proven.
+//! control at least its held-step margin), every best-control box (the same, or the
+//! network's control the row's best in `U`), every cleared box (each barrier clear),
+//! every box dropped outside the union set `K`, every proven-infeasible box (no
+//! control of `U` meets the rows its layers ask); and that the boxes tile the region
+//! ([`tiling`]). Falsified and undecided boxes are counted: they claim no proof.
 
 pub mod enclosure;
 pub mod network;
@@ -93,7 +94,8 @@ pub struct CheckReport {
     pub hold: f64,
     pub leaves: usize,
     pub claims: Vec<ClaimCount>,
-    /// Boxes claimed proven (verified, cleared, outside) that were not proven again.
+    /// Boxes claimed proven (every claim but falsified and undecided) that were not
+    /// proven again.
     pub failed: usize,
     /// `None`: the boxes tile the region; else what is wrong.
     pub tiling_error: Option<String>,
@@ -142,9 +144,10 @@ impl Checker<'_> {
         Ok(u)
     }
 
-    /// Every barrier clear, else each that is not has its row with the margin at the
-    /// network's control (`verified`); or every barrier clear (`cleared`).
-    fn prove_rows(&self, x: &[Enclosure], asked_allowed: bool) -> Result<(), String> {
+    /// Each barrier clear (`cleared`); or, where one is not, its row at the network's
+    /// control at least its held-step margin (`verified`), or, failing that, the
+    /// network's control the row's best in `U` over the box (`best_control`).
+    fn prove_rows(&self, x: &[Enclosure], claim: Claim) -> Result<(), String> {
         let pieces = self.rows.pieces(x);
         if pieces.iter().any(rows::Pieces::may_be_nan) {
             return Err("a row's piece may be NaN".into());
@@ -174,7 +177,7 @@ impl Checker<'_> {
                 continue;
             }
             let name = &self.model.barriers[b].name;
-            if !asked_allowed {
+            if claim == Claim::Cleared {
                 return Err(format!("barrier `{name}` is not clear"));
             }
             if !self.rows.structure_holds(b, p) {
@@ -197,6 +200,9 @@ impl Checker<'_> {
             let row = self.rows.row(b, p, &u);
             let bound = Enclosure::point(row.lo).minus(Enclosure::point(margin));
             if row.nan || bound.nan || bound.lo.is_nan() || bound.lo < 0.0 {
+                if claim == Claim::BestControl && margin.is_finite() && self.best_control(p, &u) {
+                    continue;
+                }
                 return Err(format!(
                     "barrier `{name}`: row >= {:.3e}, held-step margin {margin:.3e}",
                     row.lo
@@ -204,6 +210,84 @@ impl Checker<'_> {
             }
         }
         Ok(())
+    }
+
+    /// Whether the network's control is the row's best in `U` over the box: each input
+    /// at the bound of `U` its coefficient's proven sign points to (a coefficient
+    /// exactly zero leaves it free), so `a . pi(x) >= a . u` for every `u` in `U`.
+    fn best_control(&self, p: &rows::Pieces, u: &[Enclosure]) -> bool {
+        let Some(bounds) = &self.u_box else {
+            return false;
+        };
+        u.iter().zip(&p.a).zip(bounds).all(|((u, a), b)| {
+            if a.nan {
+                false
+            } else if a.lo > 0.0 {
+                u.lo >= b.hi
+            } else if a.hi < 0.0 {
+                u.hi <= b.lo
+            } else {
+                a.is_zero()
+            }
+        })
+    }
+
+    /// No control in `U` meets the continuous-time rows that the box's layers ask
+    /// (`asked`, less any barrier proven clear): one row whose largest value over `U`
+    /// is below zero over the box, or, for one input, rows whose thresholds
+    /// `u >= -d/a` and `u <= -d/a` leave no room in `U` at any state.
+    fn prove_infeasible(&self, x: &[Enclosure], asked: &[bool]) -> Result<(), String> {
+        let pieces = self.rows.pieces(x);
+        if pieces.iter().any(rows::Pieces::may_be_nan) {
+            return Err("a row's piece may be NaN".into());
+        }
+        let m = self.model.system.m();
+        let u: Vec<Enclosure> = match &self.u_box {
+            Some(u) => u.clone(),
+            None => vec![Enclosure::new(f64::NEG_INFINITY, f64::INFINITY); m],
+        };
+        let reach = if self.hold > 0.0 {
+            self.rows
+                .held_states(x, &u, self.hold)
+                .map(|e| self.rows.pieces(&e))
+        } else {
+            None
+        };
+        let (mut at_least, mut at_most) = (u[0].lo, u[0].hi);
+        for (b, p) in pieces.iter().enumerate() {
+            if !asked.get(b).copied().unwrap_or(false)
+                || self.rows.clear(b, p, reach.as_deref(), &u, self.hold)
+            {
+                continue;
+            }
+            let d = self.rows.drift(b, p);
+            if d.nan {
+                return Err("a row's drift may be NaN".into());
+            }
+            let mut best = Enclosure::point(d.hi);
+            for (a, u) in p.a.iter().zip(&u) {
+                best = best.plus(a.times(*u));
+            }
+            if !best.nan && best.hi < 0.0 {
+                return Ok(());
+            }
+            if m == 1 {
+                let threshold = d.negated().divided_by(p.a[0]);
+                if threshold.nan {
+                    continue;
+                }
+                if p.a[0].lo > 0.0 {
+                    at_least = at_least.max(threshold.lo);
+                } else if p.a[0].hi < 0.0 {
+                    at_most = at_most.min(threshold.hi);
+                }
+            }
+        }
+        if m == 1 && at_least > at_most {
+            Ok(())
+        } else {
+            Err("some control of U may meet the rows somewhere in the box".into())
+        }
     }
 
     fn prove_outside(&self, x: &[Enclosure]) -> Result<(), String> {
@@ -219,19 +303,32 @@ impl Checker<'_> {
         }
     }
 
-    fn prove_once(&self, claim: Claim, lo: &[f64], hi: &[f64]) -> Result<(), String> {
+    fn prove_once(
+        &self,
+        claim: Claim,
+        lo: &[f64],
+        hi: &[f64],
+        asked: &[bool],
+    ) -> Result<(), String> {
         let x = Self::enclose(lo, hi);
         match claim {
-            Claim::Verified => self.prove_rows(&x, true),
-            Claim::Cleared => self.prove_rows(&x, false),
+            Claim::Verified | Claim::Cleared | Claim::BestControl => self.prove_rows(&x, claim),
             Claim::Outside => self.prove_outside(&x),
-            _ => Ok(()),
+            Claim::ProvenInfeasible => self.prove_infeasible(&x, asked),
+            Claim::Falsified | Claim::Undecided => Ok(()),
         }
     }
 
     /// The claim over `[lo, hi]`, whole or in halves (the certifier's split).
-    fn prove(&self, claim: Claim, lo: &[f64], hi: &[f64], depth: u32, max_depth: u32) -> Proof {
-        let why = match self.prove_once(claim, lo, hi) {
+    fn prove(
+        &self,
+        leaf: &LeafRecord,
+        lo: &[f64],
+        hi: &[f64],
+        depth: u32,
+        max_depth: u32,
+    ) -> Proof {
+        let why = match self.prove_once(leaf.claim, lo, hi, &leaf.asked) {
             Ok(()) => return Proof::Whole,
             Err(why) => why,
         };
@@ -250,7 +347,7 @@ impl Checker<'_> {
         hi_left[i] = mid;
         lo_right[i] = mid;
         for (a, b) in [(lo, &hi_left[..]), (&lo_right[..], hi)] {
-            if let Proof::Failed(w) = self.prove(claim, a, b, depth + 1, max_depth) {
+            if let Proof::Failed(w) = self.prove(leaf, a, b, depth + 1, max_depth) {
                 return Proof::Failed(w);
             }
         }
@@ -338,13 +435,7 @@ pub fn check(
                     leaf.bound
                 )));
             }
-            Some(checker.prove(
-                leaf.claim,
-                &leaf.lower,
-                &leaf.upper,
-                0,
-                settings.split_depth,
-            ))
+            Some(checker.prove(leaf, &leaf.lower, &leaf.upper, 0, settings.split_depth))
         })
         .collect();
     let claims = [

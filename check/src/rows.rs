@@ -156,15 +156,20 @@ impl<'a> Rows<'a> {
 
     /// `P(x, w) - sum_k L_k |L_{M_k} h|` over the box and `W`.
     fn disturbance(&self, b: usize, p: &Pieces) -> Enclosure {
-        let l = self.w.len();
+        self.disturbance_at(b, p, &self.w)
+    }
+
+    /// `P(x, w) - sum_k L_k |L_{M_k} h|` over the box and the disturbances `w`.
+    fn disturbance_at(&self, b: usize, p: &Pieces, w: &[Enclosure]) -> Enclosure {
+        let l = w.len();
         let mut v = Enclosure::point(0.0);
         for k in 0..l {
-            v = v.plus(p.c[k].times(self.w[k]));
+            v = v.plus(p.c[k].times(w[k]));
             for q in 0..l {
                 let ww = if k == q {
-                    self.w[k].power(2)
+                    w[k].power(2)
                 } else {
-                    self.w[k].times(self.w[q])
+                    w[k].times(w[q])
                 };
                 v = v.plus(p.q[k * l + q].times(ww));
             }
@@ -185,6 +190,37 @@ impl<'a> Rows<'a> {
             v = v.plus(a.times(*u));
         }
         v
+    }
+
+    /// `Psi + min_W P - rate term` over the box: the lower end from `P` over all of
+    /// `W`, the upper from `min_W P <= P(x, w0)` at the least of `W`'s vertices and
+    /// centre.
+    pub fn drift(&self, b: usize, p: &Pieces) -> Enclosure {
+        let l = self.w.len();
+        let lower = p.psi.plus(self.disturbance(b, p)).lo;
+        let mut least = f64::INFINITY;
+        // Vertex `v` takes `w_k` at its low or high end by bit `k`; `2^l` is the centre.
+        for v in 0..=(1usize << l) {
+            let w: Vec<Enclosure> = (0..l)
+                .map(|k| {
+                    let (lo, hi) = (self.w[k].lo, self.w[k].hi);
+                    // (any point of `W` serves: the rounded centre lies in it)
+                    Enclosure::point(if v == 1 << l {
+                        0.5 * (lo + hi)
+                    } else if v >> k & 1 == 1 {
+                        hi
+                    } else {
+                        lo
+                    })
+                })
+                .collect();
+            least = least.min(self.disturbance_at(b, p, &w).hi);
+        }
+        let upper = p.psi.plus(Enclosure::point(least)).hi;
+        if lower.is_nan() || upper.is_nan() || p.may_be_nan() {
+            return Enclosure::new(f64::NAN, 0.0);
+        }
+        Enclosure::new(lower, upper.max(lower))
     }
 
     /// `x' = f + g u + M w` over the states `x`, controls `u` and `W`.

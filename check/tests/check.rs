@@ -429,3 +429,74 @@ fn a_certificate_is_proven_again_and_its_mutations_are_refused() {
     let r = check(&model, &unsafe_net, &unparse(&forged, &all), &settings).unwrap();
     assert!(r.failed > 0 && !r.holds(), "{}", r.summary());
 }
+
+/// The double integrator with `U = [-0.125, 0.125]` and a network beyond the top of
+/// `U` (saturated to it): proven-infeasible and best-control boxes next to verified
+/// ones, each proven again; relabelled the other way round, none is.
+#[test]
+fn best_control_and_proven_infeasible_boxes_are_proven_again() {
+    let text = scenario_text("double_integrator.toml").replace(
+        "lower = [-20.0]\nupper = [20.0]",
+        "lower = [-0.125]\nupper = [0.125]",
+    );
+    let model = model_of(&text);
+    let constant = |u: f32| {
+        network(
+            &model,
+            FeatureMap::for_model(&model),
+            vec![
+                Layer::new(2, 1, vec![0.0, 0.0], vec![0.0]),
+                Layer::new(1, 1, vec![0.0], vec![u]),
+            ],
+            Activation::Relu,
+        )
+    };
+    let region = BoxSet::new(&[1.0, -2.0], &[4.0, 2.0]);
+    let certify_settings = CertifySettings {
+        max_boxes: 4000,
+        ..Default::default()
+    };
+    let settings = CheckSettings {
+        split_depth: 12,
+        ..Default::default()
+    };
+    let mlp = constant(0.25);
+    let report = certify(&model, &mlp, &region, &certify_settings).unwrap();
+    assert!(
+        report.best_control > 0.0 && report.proven_infeasible > 0.0,
+        "{report:?}"
+    );
+    let file = leaves::to_json_lines(&report, &model, &mlp).unwrap();
+    let r = check(&model, &mlp, &file, &settings).unwrap();
+    assert!(r.holds(), "{}", r.summary());
+    for c in [Claim::BestControl, Claim::ProvenInfeasible, Claim::Verified] {
+        let count = r.claims.iter().find(|k| k.claim == c).unwrap();
+        assert!(
+            count.listed > 0 && count.proven == Some(count.listed),
+            "{}",
+            r.summary()
+        );
+    }
+    // A verified box claimed infeasible (the network meets its rows there), and the
+    // bottom of `U` claimed the best control: neither is proven.
+    let (header, all) = lines(&file);
+    let mut swapped = all.clone();
+    let v = swapped
+        .iter()
+        .position(|l| l.claim == Claim::Verified)
+        .unwrap();
+    swapped[v].claim = Claim::ProvenInfeasible;
+    let r = check(&model, &mlp, &unparse(&header, &swapped), &settings).unwrap();
+    assert_eq!(r.failed, 1, "{}", r.summary());
+    let low = constant(-0.125);
+    let mut forged = header.clone();
+    forged.network_digest = format!("{:016x}", low.digest());
+    let r = check(&model, &low, &unparse(&forged, &all), &settings).unwrap();
+    // (a box whose rows hold at the bottom of `U` too, in pieces, still is one)
+    let best = r
+        .claims
+        .iter()
+        .find(|k| k.claim == Claim::BestControl)
+        .unwrap();
+    assert!(best.proven.unwrap() < best.listed / 10, "{}", r.summary());
+}

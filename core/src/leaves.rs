@@ -61,9 +61,9 @@ impl From<Verdict> for Claim {
 }
 
 impl Claim {
-    /// Whether the claim is a proof the checker proves again.
+    /// Whether the claim is a proof (falsified and undecided boxes claim none).
     pub fn is_checked(self) -> bool {
-        matches!(self, Claim::Verified | Claim::Cleared | Claim::Outside)
+        !matches!(self, Claim::Falsified | Claim::Undecided)
     }
 }
 
