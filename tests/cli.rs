@@ -513,24 +513,15 @@ fn certify_reports_fractions_writes_its_files_and_refuses_bad_regions() {
     )))
     .unwrap();
     let model = &sc.model;
-    let mlp = Mlp {
-        features: FeatureMap::for_model(model),
-        activation: Activation::Relu,
-        in_mean: vec![0.0; 2],
-        in_std: vec![1.0; 2],
-        out_mean: vec![0.0],
-        out_std: vec![1.0],
-        layers: vec![
+    let mlp = Mlp::for_model(
+        model,
+        FeatureMap::for_model(model),
+        Activation::Relu,
+        vec![
             Layer::new(2, 1, vec![0.0, 0.0], vec![0.0]),
             Layer::new(1, 1, vec![0.0], vec![1.0]),
         ],
-        u_lower: Some(vec![-20.0]),
-        u_upper: Some(vec![20.0]),
-        scenario_name: model.name.clone(),
-        scenario_hash: model.hash,
-        iteration: 0,
-        metrics: String::new(),
-    };
+    );
     let dir = std::env::temp_dir().join(format!("cbfd-certify-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let weights = dir.join("constant.safetensors");
@@ -652,24 +643,15 @@ fn check_certificate_proves_the_leaves_again_and_fails_on_a_planted_one() {
     .unwrap();
     let model = &sc.model;
     // Into the obstacle for x1 < 1.8, away from it beyond: u = 5 - 40 relu(1.8 - x1).
-    let mut mlp = Mlp {
-        features: FeatureMap::for_model(model),
-        activation: Activation::Relu,
-        in_mean: vec![0.0; 2],
-        in_std: vec![1.0; 2],
-        out_mean: vec![0.0],
-        out_std: vec![1.0],
-        layers: vec![
+    let mut mlp = Mlp::for_model(
+        model,
+        FeatureMap::for_model(model),
+        Activation::Relu,
+        vec![
             Layer::new(2, 1, vec![-1.0, 0.0], vec![1.8]),
             Layer::new(1, 1, vec![-40.0], vec![5.0]),
         ],
-        u_lower: Some(vec![-20.0]),
-        u_upper: Some(vec![20.0]),
-        scenario_name: model.name.clone(),
-        scenario_hash: model.hash,
-        iteration: 0,
-        metrics: String::new(),
-    };
+    );
     let dir = std::env::temp_dir().join(format!("cbfd-check-certificate-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let weights = dir.join("planted.safetensors");

@@ -27,30 +27,7 @@ fn model_of(text: &str) -> Model {
 }
 
 fn network(model: &Model, features: FeatureMap, layers: Vec<Layer>, act: Activation) -> Mlp {
-    let d = features.dim();
-    let m = model.system.m();
-    let (u_lower, u_upper) = match &model.system.u_box {
-        Some(b) => (
-            Some(b.lower()[..m].iter().map(|v| *v as f32).collect()),
-            Some(b.upper()[..m].iter().map(|v| *v as f32).collect()),
-        ),
-        None => (None, None),
-    };
-    Mlp {
-        features,
-        activation: act,
-        in_mean: vec![0.0; d],
-        in_std: vec![1.0; d],
-        out_mean: vec![0.0; m],
-        out_std: vec![1.0; m],
-        layers,
-        u_lower,
-        u_upper,
-        scenario_name: model.name.clone(),
-        scenario_hash: model.hash,
-        iteration: 0,
-        metrics: String::new(),
-    }
+    Mlp::for_model(model, features, act, layers)
 }
 
 // ---- the arithmetic ----

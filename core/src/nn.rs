@@ -348,6 +348,34 @@ impl Mlp {
         Ok(())
     }
 
+    /// A network for `model` of the given layers on `features`, with no normalization
+    /// (means 0, scales 1), saturated to `U`, and the model's provenance: what tests and
+    /// hand-written controllers build.
+    pub fn for_model(
+        model: &Model,
+        features: FeatureMap,
+        activation: Activation,
+        layers: Vec<Layer>,
+    ) -> Mlp {
+        let (d, m) = (features.dim(), model.system.m());
+        Mlp {
+            features,
+            activation,
+            in_mean: vec![0.0; d],
+            in_std: vec![1.0; d],
+            out_mean: vec![0.0; m],
+            out_std: vec![1.0; m],
+            layers,
+            u_lower: None,
+            u_upper: None,
+            scenario_name: model.name.clone(),
+            scenario_hash: model.hash,
+            iteration: 0,
+            metrics: String::new(),
+        }
+        .saturated_to(model)
+    }
+
     /// The network saturated to `model`'s `U` when it has one (unsaturated otherwise).
     pub fn saturated_to(mut self, model: &Model) -> Mlp {
         let m = model.system.m();
