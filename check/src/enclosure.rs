@@ -42,8 +42,9 @@ fn reliable(v: f64) -> bool {
 /// `a + b` rounded down (`up = false`) or up.
 fn add_directed(a: f64, b: f64, up: bool) -> f64 {
     let s = a + b;
+    // An overflow to an infinity: the exact sum lies beyond the largest finite value.
     if !s.is_finite() {
-        return if up { s } else { s.next_down() };
+        return if up { s.next_up() } else { s.next_down() };
     }
     // Two-sum: s + e == a + b exactly.
     let bb = s - a;
@@ -392,7 +393,10 @@ impl Enclosure {
         if b.ceil() == k && a > k - 1.0 + room && b < k - room {
             let tau = Enclosure::new(2.0 * PI, 2.0 * PI_ABOVE);
             let shifted = self.minus(tau.times(Enclosure::point(k)));
-            return Enclosure::new(down(shifted.lo, 2), up(shifted.hi, 2));
+            // The deployed `x - k TAU` rounds `k TAU` (half an ulp of it) and the
+            // difference.
+            let slack = 2.0 * f64::EPSILON * (k.abs() * 2.0 * PI_ABOVE);
+            return Enclosure::new(down(shifted.lo - slack, 2), up(shifted.hi + slack, 2));
         }
         range
     }

@@ -477,3 +477,26 @@ fn best_control_and_proven_infeasible_boxes_are_proven_again() {
         .unwrap();
     assert!(best.proven.unwrap() < best.listed / 10, "{}", r.summary());
 }
+
+#[test]
+fn wrap_holds_the_deployed_shift_by_whole_turns() {
+    use cbfd_core::expr::Func1;
+    use cbfd_core::symbolic::Scalar;
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(13);
+    for _ in 0..20_000 {
+        let c = rng.random_range(-1e4..1e4);
+        let w = 10f64.powi(rng.random_range(-12..0));
+        let e = Enclosure::new(c, c + w).wrap();
+        for k in 0..=8 {
+            let x = (c + w * k as f64 / 8.0).min(c + w);
+            let v = Scalar::call1(x, Func1::Wrap);
+            assert!(e.lo <= v && v <= e.hi, "wrap {x} = {v} not in {e:?}");
+        }
+    }
+    let sum = Enclosure::point(-f64::MAX).plus(Enclosure::point(-f64::MAX));
+    assert_eq!(
+        sum.hi,
+        -f64::MAX,
+        "an overflowed sum is bounded by the largest value"
+    );
+}
