@@ -32,7 +32,7 @@ use std::time::Instant;
 /// Why a leaves file is not about this scenario and network.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckError {
-    #[error("{0}")]
+    #[error(transparent)]
     Format(#[from] cbfd_core::error::Error),
     #[error("the leaves are for scenario {file}, not this one ({here})")]
     Scenario { file: String, here: String },
@@ -45,7 +45,7 @@ pub enum CheckError {
     },
     #[error("the leaves' {what} is malformed: {why}")]
     Malformed { what: &'static str, why: String },
-    #[error("the rows' expressions: {0}")]
+    #[error("the rows' expressions")]
     Symbolic(#[from] cbfd_core::symbolic::SymbolicError),
 }
 
@@ -507,7 +507,7 @@ pub fn check(
 pub enum CheckFolderError {
     #[error("{path}: {why}")]
     Read { path: String, why: String },
-    #[error("{0}")]
+    #[error(transparent)]
     Check(#[from] CheckError),
 }
 
