@@ -29,12 +29,24 @@ fn up_streams_its_recording_to_a_real_rerun_server() {
     let dir = d.temp_dir();
     let received = dir.join("received.rrd");
     let port = free_port();
-    let mut server = Command::new("rerun")
+    let mut command = Command::new("rerun");
+    command
         .args(["--bind", "127.0.0.1", "--port", &port.to_string(), "--save"])
         .arg(&received)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(Stdio::null());
+    // SAFETY: only signal(2), async-signal-safe, between fork and exec. A test run
+    // from a background job inherits SIGINT ignored; the server must hear the
+    // SIGINT that ends it below.
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        command.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            Ok(())
+        });
+    }
+    let mut server = command
         .spawn()
         .expect("the rerun CLI: pip install rerun-sdk==0.36.3");
     let end = Instant::now() + Duration::from_secs(30);
