@@ -291,14 +291,11 @@ fn network(dir: &Path) -> PathBuf {
     let features = FeatureMap::for_model(model);
     let (inp, hidden) = (features.dim(), 8);
     let w = |k: usize, a: f32| ((k as f32 * a).sin() * 0.8, (k as f32 * a).cos() * 0.5);
-    let mlp = Mlp {
+    let mlp = Mlp::for_model(
+        model,
         features,
-        activation: Activation::Relu,
-        in_mean: vec![0.0; inp],
-        in_std: vec![1.0; inp],
-        out_mean: vec![0.0],
-        out_std: vec![1.0],
-        layers: vec![
+        Activation::Relu,
+        vec![
             Layer::new(
                 inp,
                 hidden,
@@ -312,13 +309,7 @@ fn network(dir: &Path) -> PathBuf {
                 vec![0.1],
             ),
         ],
-        u_lower: None,
-        u_upper: None,
-        scenario_name: model.name.clone(),
-        scenario_hash: model.hash,
-        iteration: 0,
-        metrics: String::new(),
-    };
+    );
     let path = dir.join("net.safetensors");
     std::fs::write(&path, mlp.to_safetensors().unwrap()).unwrap();
     path
