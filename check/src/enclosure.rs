@@ -40,7 +40,7 @@ fn reliable(v: f64) -> bool {
 }
 
 /// `a + b` rounded down (`up = false`) or up.
-fn add_directed(a: f64, b: f64, up: bool) -> f64 {
+pub(crate) fn add_directed(a: f64, b: f64, up: bool) -> f64 {
     let s = a + b;
     // An overflow to an infinity: the exact sum lies beyond the largest finite value.
     if !s.is_finite() {

@@ -6,7 +6,7 @@
 //! lies inside its `f32`-rounded one). The order is the kernel's: per output, the bias,
 //! then the inputs in order.
 
-use crate::enclosure::Enclosure;
+use crate::enclosure::{add_directed, Enclosure};
 use cbfd_core::expr::{Func1, Func2, Op, Program};
 use cbfd_core::nn::{Activation, FeatureMap, Mlp};
 use cbfd_core::symbolic::Scalar;
@@ -62,6 +62,25 @@ fn f32_product(w: f32, a: Enclosure) -> Enclosure {
     debug_assert!(a.lo as f32 as f64 == a.lo && a.hi as f32 as f64 == a.hi);
     let w = w as f64;
     Enclosure::new(w * a.lo, w * a.hi)
+}
+
+/// The kernel's `b + w . a` over ranges `a` with finite `f32` ends: the same steps as
+/// [`f32_product`], [`to_f32`] and [`Enclosure::plus`] on the ends alone (the hot loop
+/// of the check).
+fn dot_finite(b: f32, w: &[f32], a: &[Enclosure]) -> Enclosure {
+    let (mut lo, mut hi) = (b as f64, b as f64);
+    for (w, a) in w.iter().zip(a) {
+        let w = *w as f64;
+        // Exact: both are f32 values.
+        let (p_lo, p_hi) = if w >= 0.0 {
+            (w * a.lo, w * a.hi)
+        } else {
+            (w * a.hi, w * a.lo)
+        };
+        lo = f32_below(add_directed(lo, f32_below(p_lo), false));
+        hi = f32_above(add_directed(hi, f32_above(p_hi), true));
+    }
+    Enclosure::new(lo, hi)
 }
 
 /// A postfix program over enclosures, in the order the kernel's `f64` evaluation runs
@@ -125,12 +144,21 @@ pub fn control(mlp: &Mlp, x: &[Enclosure]) -> Vec<Enclosure> {
     let last = mlp.layers.len() - 1;
     for (k, layer) in mlp.layers.iter().enumerate() {
         let mut next = Vec::with_capacity(layer.out);
+        let finite = a
+            .iter()
+            .all(|e| !e.nan && e.lo.is_finite() && e.hi.is_finite());
         for o in 0..layer.out {
-            let mut acc = f32_point(layer.b[o]);
-            for (i, ai) in a.iter().enumerate() {
-                let product = to_f32(f32_product(layer.w[o * layer.inp + i], *ai));
-                acc = to_f32(acc.plus(product));
-            }
+            let row = &layer.w[o * layer.inp..(o + 1) * layer.inp];
+            let acc = if finite {
+                dot_finite(layer.b[o], row, &a)
+            } else {
+                let mut acc = f32_point(layer.b[o]);
+                for (w, ai) in row.iter().zip(&a) {
+                    let product = to_f32(f32_product(*w, *ai));
+                    acc = to_f32(acc.plus(product));
+                }
+                acc
+            };
             next.push(if k == last {
                 acc
             } else {
