@@ -178,15 +178,13 @@ impl Enclosure {
         self.plus(b.negated())
     }
 
-    pub fn times(self, b: Enclosure) -> Enclosure {
-        if self.nan || b.nan {
-            return EVERYTHING;
-        }
+    /// The least and largest of `op` over the four pairs of ends, each rounded
+    /// outward by `op`'s direction; any NaN (0 times an unbounded end, say) may be one.
+    fn over_corners(self, b: Enclosure, op: fn(f64, f64, bool) -> f64) -> Enclosure {
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for x in [self.lo, self.hi] {
             for y in [b.lo, b.hi] {
-                let (l, h) = (mul_directed(x, y, false), mul_directed(x, y, true));
-                // 0 times an unbounded end: the product may be NaN.
+                let (l, h) = (op(x, y, false), op(x, y, true));
                 if l.is_nan() || h.is_nan() {
                     return EVERYTHING;
                 }
@@ -197,22 +195,18 @@ impl Enclosure {
         Enclosure { lo, hi, nan: false }
     }
 
+    pub fn times(self, b: Enclosure) -> Enclosure {
+        if self.nan || b.nan {
+            return EVERYTHING;
+        }
+        self.over_corners(b, mul_directed)
+    }
+
     pub fn divided_by(self, b: Enclosure) -> Enclosure {
         if self.nan || b.nan || b.contains_zero() {
             return EVERYTHING;
         }
-        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for x in [self.lo, self.hi] {
-            for y in [b.lo, b.hi] {
-                let (l, h) = (div_directed(x, y, false), div_directed(x, y, true));
-                if l.is_nan() || h.is_nan() {
-                    return EVERYTHING;
-                }
-                lo = lo.min(l);
-                hi = hi.max(h);
-            }
-        }
-        Enclosure { lo, hi, nan: false }
+        self.over_corners(b, div_directed)
     }
 
     pub fn abs(self) -> Enclosure {

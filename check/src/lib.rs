@@ -423,7 +423,7 @@ pub fn check(
     let proofs: Vec<Option<Proof>> = leaves
         .par_iter()
         .map(|leaf: &LeafRecord| {
-            if !leaf.claim.is_checked() {
+            if !leaf.claim.claims_proof() {
                 return None;
             }
             if leaf.lower.len() != n || leaf.upper.len() != n {
@@ -460,10 +460,10 @@ pub fn check(
             claim,
             listed: of.len(),
             proven: claim
-                .is_checked()
+                .claims_proof()
                 .then(|| count(|p| matches!(p, Proof::Whole | Proof::Split))),
             proven_split: claim
-                .is_checked()
+                .claims_proof()
                 .then(|| count(|p| matches!(p, Proof::Split))),
         }
     })

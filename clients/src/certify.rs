@@ -72,9 +72,6 @@ pub fn run_shard(
     .write(dir)
 }
 
-/// The leaves file in a certificate's folder ([`cbfd_core::leaves`]).
-pub const LEAVES_FILE: &str = cbfd_core::leaves::FILE;
-
 /// Cells of the lookup in `certificate.safetensors`: `2^24`, 2 MiB of bits.
 pub const CERTIFICATE_BITS: u32 = 24;
 
@@ -120,7 +117,7 @@ pub fn write(
         )?;
         if leaves {
             let text = cbfd_core::leaves::to_json_lines(report, &sc.model, mlp)?;
-            write_atomic(&out.join(LEAVES_FILE), text.as_bytes())?;
+            write_atomic(&out.join(cbfd_core::leaves::FILE), text.as_bytes())?;
         }
     }
     certificate(

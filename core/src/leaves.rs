@@ -62,7 +62,7 @@ impl From<Verdict> for Claim {
 
 impl Claim {
     /// Whether the claim is a proof (falsified and undecided boxes claim none).
-    pub fn is_checked(self) -> bool {
+    pub fn claims_proof(self) -> bool {
         !matches!(self, Claim::Falsified | Claim::Undecided)
     }
 }
