@@ -443,6 +443,10 @@ pub struct RowsTape {
     /// Per barrier: `Q` is diagonal by construction (its off-diagonal entries fold to
     /// the constant 0), so the worst `w` is each channel's own.
     separable: Vec<bool>,
+    /// Per barrier and channel: `-1 / (2 Q_kk)` where `Q_kk` is a constant whose
+    /// reciprocal is exact (a power of two), so that the worst `w`, `-c / (2 Q_kk)`, is a
+    /// product with the same bits as the quotient.
+    worst_w_scale: Vec<[Option<f64>; MAX_DISTURBANCES]>,
 }
 
 impl RowsTape {
@@ -476,8 +480,20 @@ impl RowsTape {
                 })
             })
             .collect();
+        let worst_w_scale = (0..barriers.len())
+            .map(|i| {
+                let mut scale = [None; MAX_DISTURBANCES];
+                for (k, s) in scale[..l].iter_mut().enumerate() {
+                    if let Node::Const(q) = rows.graph.node(rows.outputs[i * per + q_at + k * l + k]) {
+                        *s = exact_reciprocal(2.0 * q).map(|r| -r);
+                    }
+                }
+                scale
+            })
+            .collect();
         Ok(RowsTape {
             separable,
+            worst_w_scale,
             code: CompiledTape::new(rows.graph.tape(&rows.outputs)?),
             m: system.m(),
             l: system.l(),
@@ -756,7 +772,14 @@ impl RowsTape {
                     let mut p = 0.0;
                     for k in 0..l {
                         let (c, q) = (o(c_at + k), o(q_at + k * l + k));
-                        p += minimize_interval_quadratic(c, q, w_box.lower[k], w_box.upper[k]).1;
+                        let (lo, hi) = (w_box.lower[k], w_box.upper[k]);
+                        p += match self.worst_w_scale[i][k] {
+                            Some(scale) => {
+                                let w = (c * scale).clamp(lo, hi);
+                                c * w + q * w * w
+                            }
+                            None => minimize_interval_quadratic(c, q, lo, hi).1,
+                        };
                     }
                     p
                 } else {
@@ -1166,6 +1189,13 @@ pub fn minimize_box_quadratic(
 
 /// The one-channel case, `min c w + q w^2` over `[lo, hi]`: the clamped stationary
 /// point when convex, else the better end. Returns `(w_opt, P(w_opt))`.
+/// `1 / v` when it is exact (`v` a positive power of two, its reciprocal normal):
+/// then `c * (1 / v)` and `c / v` round the same real number, to the same bits.
+fn exact_reciprocal(v: f64) -> Option<f64> {
+    let r = 1.0 / v;
+    (v > 0.0 && v.is_normal() && r.is_normal() && v.to_bits() & ((1 << 52) - 1) == 0).then_some(r)
+}
+
 pub fn minimize_interval_quadratic(c: f64, q: f64, lo: f64, hi: f64) -> (f64, f64) {
     let at = |w: f64| c * w + q * w * w;
     let w = if q > 0.0 {
@@ -1203,4 +1233,28 @@ fn solve_small(
         x[i] = a[i][n] / a[i][i];
     }
     Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+
+    // The worst `w` as a product has the quotient's bits wherever the reciprocal is
+    // taken, subnormal and huge `c` included; other divisors get none.
+    #[test]
+    fn an_exact_reciprocal_gives_the_quotients_bits() {
+        let mut rng = rand::rngs::Xoshiro256PlusPlus::seed_from_u64(5);
+        for e in [-1000, -60, -3, -1, 0, 1, 3, 8, 60, 1000] {
+            let v = 2f64.powi(e);
+            let r = exact_reciprocal(v).expect("a power of two");
+            for _ in 0..20_000 {
+                let c = rng.random_range(-1.0..1.0) * 2f64.powi(rng.random_range(-1074..1023));
+                assert_eq!((-c / v).to_bits(), (c * -r).to_bits(), "{c:e} / {v:e}");
+            }
+        }
+        for v in [3.0, 0.1, -4.0, 0.0, f64::INFINITY, f64::NAN, 5e-324, 2f64.powi(1023)] {
+            assert_eq!(exact_reciprocal(v), None, "{v:e}");
+        }
+    }
 }

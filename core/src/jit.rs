@@ -13,7 +13,9 @@
 
 use crate::expr::{Func1, Func2};
 use crate::symbolic::{f64_call1, f64_call2, Instr, Tape};
-use cranelift_codegen::ir::{types, AbiParam, InstBuilder, MemFlags, Signature, Value};
+use cranelift_codegen::ir::{
+    types, AbiParam, InstBuilder, MemFlags, Signature, StackSlotData, StackSlotKind, Value,
+};
 use cranelift_codegen::settings::{self, Configurable};
 use cranelift_frontend::{FunctionBuilder, FunctionBuilderContext};
 use cranelift_jit::{JITBuilder, JITModule};
@@ -168,6 +170,23 @@ fn compile(tape: &Tape) -> Result<Native, String> {
     };
     let unary = b.import_signature(signature(&[types::F64]));
     let binary = b.import_signature(signature(&[types::F64, types::F64]));
+    let mut both = Signature::new(module.isa().default_call_conv());
+    both.params.extend([AbiParam::new(types::F64), AbiParam::new(pointer)]);
+    let sin_and_cos = b.import_signature(both);
+
+    // A sine and a cosine of one register are one `sincos` call (the same bits as the
+    // two calls: one argument reduction, the same kernels), written to this slot.
+    let mut wanted: std::collections::HashMap<u32, [bool; 2]> = Default::default();
+    for instr in &tape.code {
+        match *instr {
+            Instr::Call1(Func1::Sin, a) => wanted.entry(a).or_default()[0] = true,
+            Instr::Call1(Func1::Cos, a) => wanted.entry(a).or_default()[1] = true,
+            _ => {}
+        }
+    }
+    let paired = |a: u32| wanted.get(&a) == Some(&[true, true]);
+    let slot = b.create_sized_stack_slot(StackSlotData::new(StackSlotKind::ExplicitSlot, 16, 3));
+    let mut sin_cos_of: std::collections::HashMap<u32, (Value, Value)> = Default::default();
 
     let flags = MemFlags::trusted();
     let mut reg: Vec<Value> = Vec::with_capacity(tape.len());
@@ -195,6 +214,27 @@ fn compile(tape: &Tape) -> Result<Native, String> {
             }
             Instr::Div(a, c) => b.ins().fdiv(r(a), r(c)),
             Instr::Call1(Func1::Sqrt, a) => b.ins().sqrt(r(a)),
+            Instr::Call1(f @ (Func1::Sin | Func1::Cos), a) if paired(a) => {
+                let (sin, cos) = match sin_cos_of.get(&a) {
+                    Some(pair) => *pair,
+                    None => {
+                        let at = b.ins().stack_addr(pointer, slot, 0);
+                        let callee = b.ins().iconst(pointer, SIN_COS as usize as i64);
+                        b.ins().call_indirect(sin_and_cos, callee, &[r(a), at]);
+                        let pair = (
+                            b.ins().stack_load(types::F64, slot, 0),
+                            b.ins().stack_load(types::F64, slot, 8),
+                        );
+                        sin_cos_of.insert(a, pair);
+                        pair
+                    }
+                };
+                if f == Func1::Sin {
+                    sin
+                } else {
+                    cos
+                }
+            }
             Instr::Call1(f, a) => call(&mut b, unary, unary_fn(f) as usize, &[r(a)]),
             Instr::Call2(f, a, c) => call(&mut b, binary, binary_fn(f) as usize, &[r(a), r(c)]),
             Instr::PowI(a, n) => powi_inline(&mut b, r(a), n),
@@ -268,6 +308,18 @@ extern "C" fn powf(a: f64, b: f64) -> f64 {
     crate::math::powf(a, b)
 }
 const POWF: extern "C" fn(f64, f64) -> f64 = powf;
+
+/// Writes `sin a` and `cos a` to `out[0]` and `out[1]`: the interpreter's `sin` and
+/// `cos`, bit for bit (`libm::sincos` reduces once and runs their kernels).
+extern "C" fn sin_cos(a: f64, out: *mut f64) {
+    let (s, c) = crate::math::sin_cos(a);
+    // SAFETY: the generated code passes a 16-byte, 8-aligned stack slot of its own.
+    unsafe {
+        out.write(s);
+        out.add(1).write(c);
+    }
+}
+const SIN_COS: extern "C" fn(f64, *mut f64) = sin_cos;
 
 macro_rules! unary_fns {
     ($($name:ident => $f:ident),* $(,)?) => {

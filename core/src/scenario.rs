@@ -72,6 +72,10 @@ pub struct DaggerConfig {
     /// its falsified boxes, labelled by the expert, join `D` (counterexample-guided
     /// DAgger), and the verified share is reported per network.
     pub certify_boxes: usize,
+    /// States drawn in each certificate's layers (beyond its falsified boxes), labelled
+    /// by the expert, that join `D` (0: off; needs `certify_boxes`). DAgger's rollouts
+    /// from `X0` visit few of the approaches to the obstacles the certificate asks about.
+    pub layer_samples: usize,
     /// Which network is the run's best.
     pub select: Select,
     pub seed: u64,
@@ -91,6 +95,7 @@ impl Default for DaggerConfig {
             falsify_budget: 0,
             counterexamples: 8,
             certify_boxes: 0,
+            layer_samples: 0,
             select: Select::Validation,
             seed: 11,
         }
@@ -1230,6 +1235,12 @@ fn run_settings(raw: &ScenarioFile, horizon_s: f64, dt: f64, n: usize) -> Result
         return Err(Error::invalid(
             "dagger.falsify_budget",
             "must be 0 (off) or >= 2",
+        ));
+    }
+    if dagger.layer_samples > 0 && dagger.certify_boxes == 0 {
+        return Err(Error::invalid(
+            "dagger.layer_samples",
+            "needs dagger.certify_boxes > 0 (the states are drawn in the certificate's layers)",
         ));
     }
     if dagger.counterexamples == 0 {

@@ -156,3 +156,30 @@ fn libm_is_within_the_ulps_the_bounds_assume() {
         );
     }
 }
+
+// The JIT computes a sine and a cosine of one argument with one `sin_cos` call: it
+// must give the bits of the two calls the interpreter makes.
+#[test]
+fn sin_cos_is_sin_and_cos_bit_for_bit() {
+    use cbfd_core::math::{cos, sin, sin_cos};
+    let mut xs = arguments(300_000, -10.0, 10.0, 41);
+    xs.extend(arguments(100_000, -1e-7, 1e-7, 42));
+    xs.extend(arguments(100_000, -1e12, 1e12, 43));
+    xs.extend([
+        0.0,
+        -0.0,
+        f64::MIN_POSITIVE,
+        5e-324,
+        std::f64::consts::FRAC_PI_4,
+        1e300,
+        -1e300,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NAN,
+    ]);
+    for x in xs {
+        let (s, c) = sin_cos(x);
+        let same = |a: f64, b: f64| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan());
+        assert!(same(s, sin(x)) && same(c, cos(x)), "at {x:e}: {s}, {c}");
+    }
+}

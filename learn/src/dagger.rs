@@ -405,9 +405,10 @@ pub fn run(
             certified = Some(report.verified);
             falsified = Some(report.falsified);
             if i < cfg.iterations {
-                witness_samples = label_falsified_boxes(
+                witness_samples = label_certificate_states(
                     sc,
                     &report,
+                    cfg.layer_samples,
                     cfg.seed.wrapping_add(i as u64),
                     &mut state.dataset,
                 )?;
@@ -445,18 +446,23 @@ fn rollouts_teacher(sc: &Scenario) -> Result<Arc<Model>> {
 /// of thousands does not move the fit, a cluster where the rows are narrow does.
 pub const STATES_PER_FALSIFIED_BOX: usize = 16;
 
-/// Adds to `D` the witness of each falsified box and [`STATES_PER_FALSIFIED_BOX`]
-/// states of the safe set drawn in it, labelled by the teacher; where the teacher's
-/// rows (grown by `dagger.label_margin`) admit no control, by the model's own expert,
-/// whose rows are the ones the certificate checks. Returns the samples added.
-fn label_falsified_boxes(
+/// Adds to `D` the witness of each falsified box, [`STATES_PER_FALSIFIED_BOX`]
+/// states of `K` drawn in it, and `layer_samples` states of `K` drawn over the
+/// certificate's layers (a box chosen by its volume in the layers, then a state in it;
+/// never in a proven-infeasible box, where no label meets the rows), each labelled by
+/// the teacher; where the teacher's rows (grown by `dagger.label_margin`) admit no
+/// control, by the model's own expert, whose rows are the ones the certificate checks.
+/// Returns the samples added.
+fn label_certificate_states(
     sc: &Scenario,
     report: &cbfd_core::certify::CertifyReport,
+    layer_samples: usize,
     seed: u64,
     dataset: &mut Dataset,
 ) -> Result<usize> {
-    use cbfd_core::certify::Verdict;
+    use cbfd_core::certify::{Leaf, Verdict};
     use cbfd_core::qp::QpStatus;
+    use rand::distr::weighted::WeightedIndex;
     use rand::{RngExt, SeedableRng};
     let model = &sc.model;
     let m = model.system.m();
@@ -475,29 +481,51 @@ fn label_falsified_boxes(
         label(&w.state);
         added += 1;
     }
+    let draw = |leaf: &Leaf, rng: &mut rand::rngs::Xoshiro256PlusPlus| -> Vec<f64> {
+        leaf.lower
+            .iter()
+            .zip(&leaf.upper)
+            .map(|(lo, hi)| if lo < hi { rng.random_range(*lo..*hi) } else { *lo })
+            .collect()
+    };
+    // The certificate's set: the rows are asked on all of K.
+    let in_k = |x: &[f64]| model.union_set_margin(x) >= 0.0;
     for leaf in report
         .leaves
         .iter()
         .filter(|l| l.verdict == Verdict::Falsified)
     {
         for _ in 0..STATES_PER_FALSIFIED_BOX {
-            let x: Vec<f64> = leaf
-                .lower
-                .iter()
-                .zip(&leaf.upper)
-                .map(|(lo, hi)| {
-                    if lo < hi {
-                        rng.random_range(*lo..*hi)
-                    } else {
-                        *lo
-                    }
-                })
-                .collect();
-            // The certificate's set: the rows are asked on all of K.
-            if model.union_set_margin(&x) >= 0.0 {
+            let x = draw(leaf, &mut rng);
+            if in_k(&x) {
                 label(&x);
                 added += 1;
             }
+        }
+    }
+    if layer_samples > 0 {
+        let weight = |l: &Leaf| {
+            if l.verdict == Verdict::ProvenInfeasible {
+                return 0.0;
+            }
+            let volume: f64 = l.lower.iter().zip(&l.upper).map(|(lo, hi)| hi - lo).product();
+            volume * l.safe_share
+        };
+        // No box in the layers (all cleared or outside): nothing to draw.
+        if let Ok(pick) = WeightedIndex::new(report.leaves.iter().map(weight)) {
+            // Draws outside K are retried, up to a bound (K may be thin in a box).
+            let mut drawn = 0;
+            for _ in 0..4 * layer_samples {
+                if drawn == layer_samples {
+                    break;
+                }
+                let x = draw(&report.leaves[rng.sample(&pick)], &mut rng);
+                if in_k(&x) {
+                    label(&x);
+                    drawn += 1;
+                }
+            }
+            added += drawn;
         }
     }
     Ok(added)
