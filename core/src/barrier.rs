@@ -484,7 +484,9 @@ impl RowsTape {
             .map(|i| {
                 let mut scale = [None; MAX_DISTURBANCES];
                 for (k, s) in scale[..l].iter_mut().enumerate() {
-                    if let Node::Const(q) = rows.graph.node(rows.outputs[i * per + q_at + k * l + k]) {
+                    if let Node::Const(q) =
+                        rows.graph.node(rows.outputs[i * per + q_at + k * l + k])
+                    {
                         *s = exact_reciprocal(2.0 * q).map(|r| -r);
                     }
                 }
@@ -1253,7 +1255,16 @@ mod tests {
                 assert_eq!((-c / v).to_bits(), (c * -r).to_bits(), "{c:e} / {v:e}");
             }
         }
-        for v in [3.0, 0.1, -4.0, 0.0, f64::INFINITY, f64::NAN, 5e-324, 2f64.powi(1023)] {
+        for v in [
+            3.0,
+            0.1,
+            -4.0,
+            0.0,
+            f64::INFINITY,
+            f64::NAN,
+            5e-324,
+            2f64.powi(1023),
+        ] {
             assert_eq!(exact_reciprocal(v), None, "{v:e}");
         }
     }

@@ -171,7 +171,8 @@ fn compile(tape: &Tape) -> Result<Native, String> {
     let unary = b.import_signature(signature(&[types::F64]));
     let binary = b.import_signature(signature(&[types::F64, types::F64]));
     let mut both = Signature::new(module.isa().default_call_conv());
-    both.params.extend([AbiParam::new(types::F64), AbiParam::new(pointer)]);
+    both.params
+        .extend([AbiParam::new(types::F64), AbiParam::new(pointer)]);
     let sin_and_cos = b.import_signature(both);
 
     // A sine and a cosine of one register are one `sincos` call (the same bits as the

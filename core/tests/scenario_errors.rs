@@ -143,6 +143,10 @@ fn each_bad_field_is_named() {
             replaced("p = 0.5", "p = 0.5\nselect = \"certified\""),
             "dagger.select",
         ),
+        (
+            replaced("p = 0.5", "p = 0.5\nlayer_samples = 100"),
+            "dagger.layer_samples",
+        ),
     ];
     for (text, key) in cases {
         let e = err_of(&text);

@@ -485,7 +485,13 @@ fn label_certificate_states(
         leaf.lower
             .iter()
             .zip(&leaf.upper)
-            .map(|(lo, hi)| if lo < hi { rng.random_range(*lo..*hi) } else { *lo })
+            .map(|(lo, hi)| {
+                if lo < hi {
+                    rng.random_range(*lo..*hi)
+                } else {
+                    *lo
+                }
+            })
             .collect()
     };
     // The certificate's set: the rows are asked on all of K.
@@ -508,7 +514,12 @@ fn label_certificate_states(
             if l.verdict == Verdict::ProvenInfeasible {
                 return 0.0;
             }
-            let volume: f64 = l.lower.iter().zip(&l.upper).map(|(lo, hi)| hi - lo).product();
+            let volume: f64 = l
+                .lower
+                .iter()
+                .zip(&l.upper)
+                .map(|(lo, hi)| hi - lo)
+                .product();
             volume * l.safe_share
         };
         // No box in the layers (all cleared or outside): nothing to draw.

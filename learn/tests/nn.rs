@@ -333,6 +333,54 @@ fn a_small_dagger_run_keeps_the_algorithms_promises() {
     assert!(r[best].validation.reach_rate() >= 0.5, "{:?}", r[best]);
 }
 
+// `dagger.layer_samples`: after each certificate but the last, that many states of
+// `K`, drawn over its layers (not only near `X0`), join `D` with the expert's labels.
+#[test]
+fn layer_samples_join_d_from_the_certificates_layers() {
+    let mut sc = scenario("water_vehicle.toml");
+    let cfg = &mut sc.run.dagger;
+    cfg.iterations = 1;
+    cfg.initial_states = 6;
+    cfg.validation_states = 4;
+    cfg.subsample = 4;
+    cfg.falsify_budget = 0;
+    cfg.certify_boxes = 4000;
+    cfg.layer_samples = 3000;
+    // The teacher is then the model's own expert, whose labels are checked below.
+    cfg.label_margin = 0.0;
+    sc.run.nn.epochs = 5;
+    let mut env = InProcessEnv::new(&sc).unwrap();
+    let state = dagger::run(&sc, &mut env, None, &mut Quiet).unwrap();
+    let r = &state.reports;
+    let (n, m) = (sc.model.system.n(), sc.model.system.m());
+    // The first certificate's states close iteration 0's part of D.
+    assert!(r[0].witness_samples >= 3000, "{}", r[0].witness_samples);
+    assert_eq!(
+        r[1].witness_samples, 0,
+        "the last network's certificate adds nothing"
+    );
+    let end = r[0].dataset_size;
+    let mut expert =
+        build_policy(PolicyKind::Exact, sc.model.clone(), None, None, 1.0, 0.0).unwrap();
+    let x0 = &sc.model.initial;
+    let mut outside_x0 = 0;
+    for k in end - 3000..end {
+        let x = &state.dataset.states[k * n..(k + 1) * n];
+        assert!(sc.model.union_set_margin(x) >= 0.0, "{x:?} is not in K");
+        let mut u = [0.0; 1];
+        expert.control(x, &mut u);
+        let label = state.dataset.labels[k * m];
+        assert!(
+            (label - u[0]).abs() <= 1e-9 * (1.0 + u[0].abs()),
+            "{x:?}: {label} vs {}",
+            u[0]
+        );
+        outside_x0 += (0..n).any(|i| x[i] < x0.lower[i] || x[i] > x0.upper[i]) as usize;
+    }
+    // The layers ring every obstacle of the workspace; X0 holds few of them.
+    assert!(outside_x0 > 2000, "{outside_x0} of 3000 outside X0");
+}
+
 /// `best` follows the stated order on reports made to disagree on each criterion.
 #[test]
 fn best_follows_collisions_then_reach_then_imitation() {
