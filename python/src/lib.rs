@@ -89,7 +89,11 @@ fn states(py: Python<'_>, x: &Bound<'_, PyAny>, name: &str, n: usize) -> PyResul
             )))
         }
     };
-    let data: Vec<f64> = array.as_array().iter().copied().collect();
+    // A C-contiguous array is one copy; any other layout goes element by element.
+    let data: Vec<f64> = match array.as_slice() {
+        Ok(contiguous) => contiguous.to_vec(),
+        Err(_) => array.as_array().iter().copied().collect(),
+    };
     if let Some(i) = data.iter().position(|v| !v.is_finite()) {
         let at = if batched {
             format!("[{}, {}]", i / n, i % n)
@@ -127,6 +131,9 @@ fn per_state<'py>(
 
 /// Runs `f` on every state (in parallel, without the GIL, for a batch), each writing
 /// `width` numbers.
+/// The fewest states a parallel task of a batch takes.
+const STATES_PER_TASK: usize = 256;
+
 fn map_states(
     py: Python<'_>,
     s: &States,
@@ -143,8 +150,10 @@ fn map_states(
         return out;
     }
     py.detach(|| {
+        // A few hundred states per task: the split costs less than the states.
         out.par_chunks_mut(width)
             .zip(s.data.par_chunks(n))
+            .with_min_len(STATES_PER_TASK)
             .for_each(|(o, x)| f(x, &mut o[..width]));
     });
     out
@@ -196,6 +205,52 @@ impl Scenario {
             )));
         }
         Ok(Some(u))
+    }
+
+    /// The expert's QP at every state (in parallel, the GIL released, for a batch),
+    /// against `u_ref` or the scenario's reference: per state `u` (m values), and with
+    /// `details` its status code and slack.
+    fn solved(
+        &self,
+        py: Python<'_>,
+        s: &States,
+        u_ref: Option<&States>,
+        expert: &ExpertPolicy,
+        details: bool,
+    ) -> Vec<f64> {
+        let model = self.model();
+        let (n, m) = (model.system.n(), model.system.m());
+        let width = if details { m + 2 } else { m };
+        let solve_one = |x: &[f64], r: Option<&[f64]>, o: &mut [f64]| {
+            let mut nominal = [0.0; MAX_INPUTS];
+            match r {
+                Some(r) => nominal[..m].copy_from_slice(r),
+                None => model.reference.control(x, &mut nominal),
+            }
+            let (status, rows) = expert.solve(x, &nominal[..m], &mut o[..m]);
+            if details {
+                o[m] = cbfd_daemon::wire::status_code(status) as f64;
+                o[m + 1] = rows.violation(&o[..m]);
+            }
+        };
+        match u_ref {
+            None => map_states(py, s, n, width, |x, o| solve_one(x, None, o)),
+            Some(r) => {
+                let mut out = vec![0.0; s.count * width];
+                let body = |(o, (x, r)): (&mut [f64], (&[f64], &[f64]))| solve_one(x, Some(r), o);
+                if s.count == 1 {
+                    body((&mut out[..], (&s.data[..], &r.data[..])));
+                } else {
+                    py.detach(|| {
+                        out.par_chunks_mut(width)
+                            .zip(s.data.par_chunks(n).zip(r.data.par_chunks(m)))
+                            .with_min_len(STATES_PER_TASK)
+                            .for_each(body)
+                    });
+                }
+                out
+            }
+        }
     }
 }
 
@@ -393,8 +448,14 @@ impl Scenario {
         x: &Bound<'py, PyAny>,
         u_ref: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let solution = self.solve(py, x, u_ref, "exact", true)?;
-        Ok(solution.u.into_bound(py))
+        guarded(|| {
+            let (n, m, _) = self.dims();
+            let s = states(py, x, "x", n)?;
+            let u_ref = self.u_ref(py, u_ref, &s)?;
+            // The controls alone: no status names or slacks made only to be dropped.
+            let u = self.solved(py, &s, u_ref.as_ref(), &self.exact, false);
+            Ok(per_state(py, u, &s, m))
+        })
     }
 
     /// The expert QP with its status and slack. `solver`: `exact` (closed form, the
@@ -428,39 +489,13 @@ impl Scenario {
             };
             let s = states(py, x, "x", n)?;
             let u_ref = self.u_ref(py, u_ref, &s)?;
-            let model = self.model();
-            // Per state: u (m), status code, slack.
+            let out = self.solved(py, &s, u_ref.as_ref(), expert, true);
             let width = m + 2;
-            let solve_one = |x: &[f64], r: Option<&[f64]>, o: &mut [f64]| {
-                let mut nominal = [0.0; MAX_INPUTS];
-                match r {
-                    Some(r) => nominal[..m].copy_from_slice(r),
-                    None => model.reference.control(x, &mut nominal),
-                }
-                let (status, rows) = expert.solve(x, &nominal[..m], &mut o[..m]);
-                o[m] = cbfd_daemon::wire::status_code(status) as f64;
-                o[m + 1] = rows.violation(&o[..m]);
-            };
-            let out = match &u_ref {
-                None => map_states(py, &s, n, width, |x, o| solve_one(x, None, o)),
-                Some(r) => {
-                    let mut out = vec![0.0; s.count * width];
-                    let body =
-                        |(o, (x, r)): (&mut [f64], (&[f64], &[f64]))| solve_one(x, Some(r), o);
-                    if s.count == 1 {
-                        body((&mut out[..], (&s.data[..], &r.data[..])));
-                    } else {
-                        py.detach(|| {
-                            out.par_chunks_mut(width)
-                                .zip(s.data.par_chunks(n).zip(r.data.par_chunks(m)))
-                                .for_each(body)
-                        });
-                    }
-                    out
-                }
-            };
             let status_name = |code: f64| cbfd_daemon::wire::status_from_code(code as u32).as_str();
-            let u: Vec<f64> = out.chunks(width).flat_map(|c| c[..m].to_vec()).collect();
+            let u: Vec<f64> = out
+                .chunks(width)
+                .flat_map(|c| c[..m].iter().copied())
+                .collect();
             let slack: Vec<f64> = out.chunks(width).map(|c| c[m + 1]).collect();
             let statuses: Vec<&str> = out.chunks(width).map(|c| status_name(c[m])).collect();
             let (status, slack_obj): (Py<PyAny>, Py<PyAny>) = if s.batched {
