@@ -5,7 +5,9 @@
 //! It computes what [`Tape::eval`] computes, bit for bit: the same operations in the
 //! same order, a fused product still rounded twice, and every function other than the
 //! square root (correctly rounded on both sides) called through the one Rust function
-//! that the interpreter calls. Tests hold the two equal on every shipped scenario.
+//! that the interpreter calls; a sine and a cosine of one register are one `sincos`
+//! call, whose bits are those of the two (`core/tests/libm.rs`). Tests hold the two
+//! equal on every shipped scenario.
 //!
 //! All of the JIT's `unsafe` code is here: the call into the generated code and the
 //! release of its memory. A host that Cranelift does not target keeps the
