@@ -34,30 +34,39 @@ fn ulp32(v: f32) -> f32 {
 
 /// The largest error among `args`, in ulps of the computed value, as the largest of
 /// the thresholds `[0.5, 1, 2, 4, 8]` it exceeds (0 when it exceeds none); and the
-/// worst argument.
+/// worst argument (the first of the largest). Chunks of arguments run on every core.
 fn worst_ulps(
     args: &[f64],
-    computed: impl Fn(f64) -> (f64, f64),
-    exact: impl Fn(f64, &mut Consts) -> BigFloat,
+    computed: impl Fn(f64) -> (f64, f64) + Sync,
+    exact: impl Fn(f64, &mut Consts) -> BigFloat + Sync,
 ) -> (f64, f64) {
-    let mut cc = Consts::new().expect("constants cache");
-    let mut worst = (0.0, f64::NAN);
-    for x in args {
-        let (value, ulp) = computed(*x);
-        let reference = exact(*x, &mut cc);
-        let error = BigFloat::from_f64(value, PRECISION).sub(&reference, PRECISION, RM);
-        for t in [8.0, 4.0, 2.0, 1.0, 0.5] {
-            if t <= worst.0 {
-                break;
-            }
-            let allowance = BigFloat::from_f64(t * ulp, PRECISION);
-            if error.abs_cmp(&allowance) == Some(1) {
-                worst = (t, *x);
-                break;
+    use rayon::prelude::*;
+    let chunk_worst = |chunk: &[f64]| {
+        let mut cc = Consts::new().expect("constants cache");
+        let mut worst = (0.0, f64::NAN);
+        for x in chunk {
+            let (value, ulp) = computed(*x);
+            let reference = exact(*x, &mut cc);
+            let error = BigFloat::from_f64(value, PRECISION).sub(&reference, PRECISION, RM);
+            for t in [8.0, 4.0, 2.0, 1.0, 0.5] {
+                if t <= worst.0 {
+                    break;
+                }
+                let allowance = BigFloat::from_f64(t * ulp, PRECISION);
+                if error.abs_cmp(&allowance) == Some(1) {
+                    worst = (t, *x);
+                    break;
+                }
             }
         }
-    }
-    worst
+        worst
+    };
+    let per_chunk: Vec<(f64, f64)> = args.par_chunks(8192).map(chunk_worst).collect();
+    // The first chunk with the largest threshold, as one pass in order would find.
+    per_chunk.into_iter().fold(
+        (0.0, f64::NAN),
+        |best, w| if w.0 > best.0 { w } else { best },
+    )
 }
 
 fn big(x: f64) -> BigFloat {
