@@ -1189,8 +1189,6 @@ pub fn minimize_box_quadratic(
     (best, best_p)
 }
 
-/// The one-channel case, `min c w + q w^2` over `[lo, hi]`: the clamped stationary
-/// point when convex, else the better end. Returns `(w_opt, P(w_opt))`.
 /// `1 / v` when it is exact (`v` a positive power of two, its reciprocal normal):
 /// then `c * (1 / v)` and `c / v` round the same real number, to the same bits.
 fn exact_reciprocal(v: f64) -> Option<f64> {
@@ -1198,6 +1196,8 @@ fn exact_reciprocal(v: f64) -> Option<f64> {
     (v > 0.0 && v.is_normal() && r.is_normal() && v.to_bits() & ((1 << 52) - 1) == 0).then_some(r)
 }
 
+/// The one-channel case, `min c w + q w^2` over `[lo, hi]`: the clamped stationary
+/// point when convex, else the better end. Returns `(w_opt, P(w_opt))`.
 pub fn minimize_interval_quadratic(c: f64, q: f64, lo: f64, hi: f64) -> (f64, f64) {
     let at = |w: f64| c * w + q * w * w;
     let w = if q > 0.0 {
