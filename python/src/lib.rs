@@ -129,11 +129,11 @@ fn per_state<'py>(
     }
 }
 
-/// Runs `f` on every state (in parallel, without the GIL, for a batch), each writing
-/// `width` numbers.
 /// The fewest states a parallel task of a batch takes.
 const STATES_PER_TASK: usize = 256;
 
+/// Runs `f` on every state (in parallel, without the GIL, for a batch), each writing
+/// `width` numbers.
 fn map_states(
     py: Python<'_>,
     s: &States,
