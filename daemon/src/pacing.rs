@@ -184,12 +184,13 @@ mod tests {
             answer_on: 3,
         };
         assert_eq!(p.exchange(&due, &mut late), Some(3));
+        // Before the step begins: the give-up counts from the step's start.
+        let t0 = now_ns();
         let due = p.next_step();
         let mut never = Counting {
             sends: 0,
             answer_on: 0,
         };
-        let t0 = now_ns();
         assert_eq!(p.exchange(&due, &mut never), None);
         // 32 ms at 5 ms a send: the seventh send's wait ends at the give-up.
         assert_eq!(never.sends, 7);
