@@ -39,6 +39,9 @@ pub enum Command {
     Controller(ControllerArgs),
     /// Algorithm 1 of the paper: trains the NN to imitate the expert with DAgger.
     Dagger(DaggerArgs),
+    /// Trains one network on a dataset (a DAgger run's `dataset.safetensors`) with the
+    /// scenario's `[nn]` settings, from fresh weights or from `--warm`.
+    Train(TrainArgs),
     /// Latency bench: compute cost per policy and round trips over iceoryx2.
     Bench(BenchArgs),
     /// Records the plant's telemetry of an instance to Rerun (never on the real-time path).
@@ -634,6 +637,24 @@ pub struct MergeArgs {
     /// (none by default).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// The scenario: its model and its `[nn]` table (layers, loss, epochs, seed).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The states and the expert's labels (`dataset.safetensors` of `cbfd dagger`).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Start from this network's weights and scaling (its layers must be `[nn]`'s).
+    #[arg(long)]
+    pub warm: Option<PathBuf>,
+    /// The weights file written.
+    #[arg(long)]
+    pub out: PathBuf,
     #[arg(long)]
     pub json: bool,
 }

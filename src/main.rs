@@ -29,6 +29,9 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Echo(a) => cbfd_daemon::echo::run(&instance(&a.common)?, a.spin),
         Command::Controller(a) => controller(a),
         Command::Dagger(a) => dagger(a),
+        Command::Train(a) => {
+            cbfd_clients::train::command(&a.config, &a.dataset, a.warm.as_deref(), &a.out, a.json)
+        }
         Command::Bench(a) => bench(a),
         Command::Record(a) => record(a),
         Command::Plot(a) => cbfd_clients::demo::plot(&a.run, &a.config),

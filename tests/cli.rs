@@ -718,3 +718,124 @@ fn check_certificate_proves_the_leaves_again_and_fails_on_a_planted_one() {
     assert!(err.contains("not these weights"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `cbfd train` is DAgger's training call on the given data: the network it writes is
+/// `train(model, D, [nn], warm, nn.seed)`'s, bit for bit, from fresh weights or from
+/// `--warm`; a dataset of another system and a warm start of other layers are refused.
+#[test]
+fn train_writes_the_training_calls_network_and_refuses_mismatches() {
+    use cbfd_core::nn::Mlp;
+    use cbfd_learn::train::{train, Dataset};
+    let dir = std::env::temp_dir().join(format!("cbfd-train-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = "config/water_vehicle.toml";
+    let sc = cbfd_core::Scenario::from_file(&common::root().join(config)).unwrap();
+    let mut data = Dataset::new(3, 1);
+    for x0 in sc.model.sample_initial_states(600, 5) {
+        data.push(&x0, &[(x0[0] - x0[1]).sin() + x0[2].cos()]);
+    }
+    let dataset = dir.join("dataset.safetensors");
+    std::fs::write(&dataset, data.to_safetensors().unwrap()).unwrap();
+    let parameters = |mlp: &Mlp| -> Vec<u32> {
+        let layers = mlp.layers.iter().flat_map(|l| [&l.w, &l.b]);
+        [&mlp.in_mean, &mlp.in_std, &mlp.out_mean, &mlp.out_std]
+            .into_iter()
+            .chain(layers)
+            .flatten()
+            .map(|v| v.to_bits())
+            .collect()
+    };
+    let read =
+        |path: &std::path::Path| Mlp::from_safetensors(&std::fs::read(path).unwrap()).unwrap();
+    let (cold, warm) = (dir.join("cold.safetensors"), dir.join("warm.safetensors"));
+    let path = |p: &std::path::Path| p.to_str().unwrap().to_owned();
+    let (code, out, err) = cbfd(&[
+        "train",
+        "--config",
+        config,
+        "--dataset",
+        &path(&dataset),
+        "--out",
+        &path(&cold),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["samples"], 600);
+    assert!(v["epochs"].as_u64().unwrap() >= 1 && v["val_loss"].as_f64().unwrap().is_finite());
+    let nn = &sc.run.nn;
+    let (expected, _) = train(&sc.model, &data, nn, None, nn.seed, &mut |_, _, _| {}).unwrap();
+    assert!(
+        parameters(&read(&cold)) == parameters(&expected),
+        "not the training call's network"
+    );
+    let (code, _, err) = cbfd(&[
+        "train",
+        "--config",
+        config,
+        "--dataset",
+        &path(&dataset),
+        "--warm",
+        &path(&cold),
+        "--out",
+        &path(&warm),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (expected, _) = train(
+        &sc.model,
+        &data,
+        nn,
+        Some(&read(&cold)),
+        nn.seed,
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    assert!(
+        parameters(&read(&warm)) == parameters(&expected),
+        "not the warm start's network"
+    );
+    assert!(parameters(&read(&warm)) != parameters(&read(&cold)));
+    // Another system's data (4 states), and a warm start of other layers.
+    let mut other = Dataset::new(4, 1);
+    other.push(&[0.0; 4], &[0.0]);
+    other.push(&[1.0; 4], &[1.0]);
+    let other_path = dir.join("other.safetensors");
+    std::fs::write(&other_path, other.to_safetensors().unwrap()).unwrap();
+    let (code, _, err) = cbfd(&[
+        "train",
+        "--config",
+        config,
+        "--dataset",
+        &path(&other_path),
+        "--out",
+        &path(&warm),
+    ]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("other.safetensors") && err.contains("4 states"),
+        "{err}"
+    );
+    let mut narrow = sc.run.nn.clone();
+    narrow.hidden = vec![8];
+    let (small, _) = train(&sc.model, &data, &narrow, None, 1, &mut |_, _, _| {}).unwrap();
+    std::fs::write(
+        dir.join("small.safetensors"),
+        small.to_safetensors().unwrap(),
+    )
+    .unwrap();
+    let (code, _, err) = cbfd(&[
+        "train",
+        "--config",
+        config,
+        "--dataset",
+        &path(&dataset),
+        "--warm",
+        &path(&dir.join("small.safetensors")),
+        "--out",
+        &path(&warm),
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("--warm") && err.contains("[8]"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -16,6 +16,7 @@ pub mod record;
 pub mod shard;
 pub mod simulate;
 pub mod table;
+pub mod train;
 pub mod up;
 pub mod weights;
 

@@ -76,6 +76,11 @@ pub struct DaggerConfig {
     /// by the expert, that join `D` (0: off; needs `certify_boxes`). DAgger's rollouts
     /// from `X0` visit few of the approaches to the obstacles the certificate asks about.
     pub layer_samples: usize,
+    /// Whether network `i + 1` starts training from network `i`'s weights and scaling
+    /// (`true`), or from the seeded initialization on `D` alone (`false`, Algorithm 1
+    /// as printed). A warm start converges in fewer epochs, but it can hold a network
+    /// in the basin of an earlier, smaller `D` (docs/dagger.md).
+    pub warm_start: bool,
     /// Which network is the run's best.
     pub select: Select,
     pub seed: u64,
@@ -96,6 +101,7 @@ impl Default for DaggerConfig {
             counterexamples: 8,
             certify_boxes: 0,
             layer_samples: 0,
+            warm_start: true,
             select: Select::Validation,
             seed: 11,
         }

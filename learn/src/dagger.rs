@@ -363,7 +363,7 @@ pub fn run(
                 model,
                 &state.dataset,
                 &sc.run.nn,
-                nn.as_deref(),
+                nn.as_deref().filter(|_| cfg.warm_start),
                 seed,
                 &mut cb,
             )?

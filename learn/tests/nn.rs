@@ -333,6 +333,71 @@ fn a_small_dagger_run_keeps_the_algorithms_promises() {
     assert!(r[best].validation.reach_rate() >= 0.5, "{:?}", r[best]);
 }
 
+/// A network's numbers, bit for bit: scaling, weights and biases.
+fn parameters(mlp: &Mlp) -> Vec<u32> {
+    let scaling = [&mlp.in_mean, &mlp.in_std, &mlp.out_mean, &mlp.out_std];
+    let layers = mlp.layers.iter().flat_map(|l| [&l.w, &l.b]);
+    scaling
+        .into_iter()
+        .chain(layers)
+        .flatten()
+        .map(|v| v.to_bits())
+        .collect()
+}
+
+/// Keeps every network DAgger trains.
+#[derive(Default)]
+struct Networks(Vec<Mlp>);
+impl Observer for Networks {
+    fn on_network(&mut self, _: &dagger::DaggerState, mlp: &Mlp) -> cbfd_core::Result<()> {
+        self.0.push(mlp.clone());
+        Ok(())
+    }
+}
+
+// `dagger.warm_start`: network 2 is trained on D from network 1's weights (`true`),
+// or from the seeded initialization on D alone (`false`); each is that training
+// call, bit for bit, and the two differ.
+#[test]
+fn warm_start_says_where_each_network_starts() {
+    let mut sc = scenario("water_vehicle.toml");
+    sc.run.dagger.iterations = 1;
+    sc.run.dagger.initial_states = 6;
+    sc.run.dagger.validation_states = 4;
+    sc.run.dagger.subsample = 4;
+    sc.run.nn.epochs = 8;
+    // D is then only the rollouts' (no falsifier, no certificate after the last network).
+    sc.run.dagger.falsify_budget = 0;
+    sc.run.dagger.certify_boxes = 0;
+    sc.run.dagger.layer_samples = 0;
+    let mut second = Vec::new();
+    for warm in [true, false] {
+        sc.run.dagger.warm_start = warm;
+        let mut env = InProcessEnv::new(&sc).unwrap();
+        let mut networks = Networks::default();
+        let state = dagger::run(&sc, &mut env, None, &mut networks).unwrap();
+        let [first, trained] = &networks.0[..] else {
+            panic!("{} networks", networks.0.len())
+        };
+        let start = warm.then_some(first);
+        let (again, _) = train(
+            &sc.model,
+            &state.dataset,
+            &sc.run.nn,
+            start,
+            sc.run.nn.seed + 1,
+            &mut |_, _, _| {},
+        )
+        .unwrap();
+        assert!(
+            parameters(&again) == parameters(trained),
+            "warm_start = {warm}: network 2 is not its training call's"
+        );
+        second.push(parameters(trained));
+    }
+    assert!(second[0] != second[1], "a warm start changes nothing");
+}
+
 // `dagger.layer_samples`: after each certificate but the last, that many states of
 // `K`, drawn over its layers (not only near `X0`), join `D` with the expert's labels.
 #[test]
