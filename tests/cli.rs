@@ -749,16 +749,25 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
         |path: &std::path::Path| Mlp::from_safetensors(&std::fs::read(path).unwrap()).unwrap();
     let (cold, warm) = (dir.join("cold.safetensors"), dir.join("warm.safetensors"));
     let path = |p: &std::path::Path| p.to_str().unwrap().to_owned();
-    let (code, out, err) = cbfd(&[
-        "train",
-        "--config",
-        config,
-        "--dataset",
-        &path(&dataset),
-        "--out",
-        &path(&cold),
-        "--json",
-    ]);
+    let cbfd_train = |dataset: &std::path::Path, warm: Option<&std::path::Path>, out| {
+        let (dataset, out) = (path(dataset), path(out));
+        let mut args = vec![
+            "train",
+            "--config",
+            config,
+            "--dataset",
+            &dataset,
+            "--out",
+            &out,
+        ];
+        let warm = warm.map(path);
+        if let Some(w) = &warm {
+            args.extend(["--warm", w]);
+        }
+        args.push("--json");
+        cbfd(&args)
+    };
+    let (code, out, err) = cbfd_train(&dataset, None, &cold);
     assert_eq!(code, 0, "{err}");
     let v: Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["samples"], 600);
@@ -769,18 +778,7 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
         parameters(&read(&cold)) == parameters(&expected),
         "not the training call's network"
     );
-    let (code, _, err) = cbfd(&[
-        "train",
-        "--config",
-        config,
-        "--dataset",
-        &path(&dataset),
-        "--warm",
-        &path(&cold),
-        "--out",
-        &path(&warm),
-        "--json",
-    ]);
+    let (code, _, err) = cbfd_train(&dataset, Some(&cold), &warm);
     assert_eq!(code, 0, "{err}");
     let (expected, _) = train(
         &sc.model,
@@ -802,15 +800,7 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
     other.push(&[1.0; 4], &[1.0]);
     let other_path = dir.join("other.safetensors");
     std::fs::write(&other_path, other.to_safetensors().unwrap()).unwrap();
-    let (code, _, err) = cbfd(&[
-        "train",
-        "--config",
-        config,
-        "--dataset",
-        &path(&other_path),
-        "--out",
-        &path(&warm),
-    ]);
+    let (code, _, err) = cbfd_train(&other_path, None, &warm);
     assert_ne!(code, 0);
     assert!(
         err.contains("other.safetensors") && err.contains("4 states"),
@@ -824,17 +814,7 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
         small.to_safetensors().unwrap(),
     )
     .unwrap();
-    let (code, _, err) = cbfd(&[
-        "train",
-        "--config",
-        config,
-        "--dataset",
-        &path(&dataset),
-        "--warm",
-        &path(&dir.join("small.safetensors")),
-        "--out",
-        &path(&warm),
-    ]);
+    let (code, _, err) = cbfd_train(&dataset, Some(&dir.join("small.safetensors")), &warm);
     assert_ne!(code, 0);
     assert!(err.contains("--warm") && err.contains("[8]"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
