@@ -794,7 +794,7 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
         "not the warm start's network"
     );
     assert!(parameters(&read(&warm)) != parameters(&read(&cold)));
-    // Another system's data (4 states), and a warm start of other layers.
+    // Another system's data (4 states), a NaN label, and a warm start of other layers.
     let mut other = Dataset::new(4, 1);
     other.push(&[0.0; 4], &[0.0]);
     other.push(&[1.0; 4], &[1.0]);
@@ -806,6 +806,13 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
         err.contains("other.safetensors") && err.contains("4 states"),
         "{err}"
     );
+    let mut nan = Dataset::new(3, 1);
+    nan.push(&[7.0, 4.0, 0.5], &[f64::NAN]);
+    nan.push(&[7.0, 4.0, 0.6], &[0.0]);
+    std::fs::write(&other_path, nan.to_safetensors().unwrap()).unwrap();
+    let (code, _, err) = cbfd_train(&other_path, None, &warm);
+    assert_ne!(code, 0);
+    assert!(err.contains("`labels` has a non-finite value (NaN)"), "{err}");
     let mut narrow = sc.run.nn.clone();
     narrow.hidden = vec![8];
     let (small, _) = train(&sc.model, &data, &narrow, None, 1, &mut |_, _, _| {}).unwrap();

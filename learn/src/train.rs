@@ -85,11 +85,14 @@ impl Dataset {
             if t.dtype() != safetensors::Dtype::F64 || t.shape().len() != 2 {
                 return Err(bad(format!("`{name}` is not a 2-D f64 tensor")));
             }
-            let v = t
+            let v: Vec<f64> = t
                 .data()
                 .chunks_exact(8)
                 .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
                 .collect();
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(bad(format!("`{name}` has a non-finite value ({})", v[i])));
+            }
             Ok((t.shape().to_vec(), v))
         };
         let (ss, states) = read("states")?;
