@@ -812,7 +812,10 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
     std::fs::write(&other_path, nan.to_safetensors().unwrap()).unwrap();
     let (code, _, err) = cbfd_train(&other_path, None, &warm);
     assert_ne!(code, 0);
-    assert!(err.contains("`labels` has a non-finite value (NaN)"), "{err}");
+    assert!(
+        err.contains("`labels` has a non-finite value (NaN)"),
+        "{err}"
+    );
     let mut narrow = sc.run.nn.clone();
     narrow.hidden = vec![8];
     let (small, _) = train(&sc.model, &data, &narrow, None, 1, &mut |_, _, _| {}).unwrap();
