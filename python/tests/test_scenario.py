@@ -177,11 +177,20 @@ def test_evaluate_sees_ctrl_c_between_cells(root):
     # Twelve cells of 200 qp episodes: far longer than the half second before Ctrl-C.
     policies, disturbances = ["qp", "exact", "nominal-qp"], ["none", "random", "worst", "constant:0.1"]
     timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT))
-    t0 = time.monotonic()
-    timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        cbfd.evaluate(sc, policies=policies, disturbances=disturbances, episodes=200, seed=1)
-    interrupted_after = time.monotonic() - t0
+    # A shell starts background jobs with SIGINT ignored, and Python keeps that: put
+    # Python's own handler in place, as an interactive session has it.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        t0 = time.monotonic()
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            cbfd.evaluate(sc, policies=policies, disturbances=disturbances, episodes=200, seed=1)
+        interrupted_after = time.monotonic() - t0
+    finally:
+        timer.cancel()
+        # None: the handler was set outside Python, which Python cannot put back.
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     t0 = time.monotonic()
     cbfd.evaluate(sc, policies=policies[:1], disturbances=disturbances[:1], episodes=200, seed=1)
     one_cell = time.monotonic() - t0
