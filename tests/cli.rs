@@ -827,5 +827,26 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
     let (code, _, err) = cbfd_train(&dataset, Some(&dir.join("small.safetensors")), &warm);
     assert_ne!(code, 0);
     assert!(err.contains("--warm") && err.contains("[8]"), "{err}");
+    // The same layers with another activation, or reading other inputs.
+    let mut tanh = read(&cold);
+    tanh.activation = cbfd_core::nn::Activation::Tanh;
+    std::fs::write(dir.join("tanh.safetensors"), tanh.to_safetensors().unwrap()).unwrap();
+    let (code, _, err) = cbfd_train(&dataset, Some(&dir.join("tanh.safetensors")), &warm);
+    assert_ne!(code, 0);
+    assert!(err.contains("--warm") && err.contains("Tanh"), "{err}");
+    let mut inputs = read(&cold);
+    let four: Vec<String> = ["x1", "x2", "x3", "cos(x3)"].map(String::from).into();
+    inputs.features = cbfd_core::nn::FeatureMap::configured(&sc.model, Some(&four)).unwrap();
+    std::fs::write(
+        dir.join("inputs.safetensors"),
+        inputs.to_safetensors().unwrap(),
+    )
+    .unwrap();
+    let (code, _, err) = cbfd_train(&dataset, Some(&dir.join("inputs.safetensors")), &warm);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("--warm") && err.contains("nn.features"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
