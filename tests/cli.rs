@@ -794,7 +794,7 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
         "not the warm start's network"
     );
     assert!(parameters(&read(&warm)) != parameters(&read(&cold)));
-    // Another system's data (4 states), a NaN label, and a warm start of other layers.
+    // Another system's data (4 states) and a NaN label.
     let mut other = Dataset::new(4, 1);
     other.push(&[0.0; 4], &[0.0]);
     other.push(&[1.0; 4], &[1.0]);
@@ -819,34 +819,21 @@ fn train_writes_the_training_calls_network_and_refuses_mismatches() {
     let mut narrow = sc.run.nn.clone();
     narrow.hidden = vec![8];
     let (small, _) = train(&sc.model, &data, &narrow, None, 1, &mut |_, _, _| {}).unwrap();
-    std::fs::write(
-        dir.join("small.safetensors"),
-        small.to_safetensors().unwrap(),
-    )
-    .unwrap();
-    let (code, _, err) = cbfd_train(&dataset, Some(&dir.join("small.safetensors")), &warm);
-    assert_ne!(code, 0);
-    assert!(err.contains("--warm") && err.contains("[8]"), "{err}");
-    // The same layers with another activation, or reading other inputs.
+    // A warm start of other layers, another activation, or other inputs.
+    let refused_warm = |mlp: &Mlp, says: &str| {
+        let file = dir.join("other_warm.safetensors");
+        std::fs::write(&file, mlp.to_safetensors().unwrap()).unwrap();
+        let (code, _, err) = cbfd_train(&dataset, Some(&file), &warm);
+        assert_ne!(code, 0);
+        assert!(err.contains("--warm") && err.contains(says), "{err}");
+    };
+    refused_warm(&small, "[8]");
     let mut tanh = read(&cold);
     tanh.activation = cbfd_core::nn::Activation::Tanh;
-    std::fs::write(dir.join("tanh.safetensors"), tanh.to_safetensors().unwrap()).unwrap();
-    let (code, _, err) = cbfd_train(&dataset, Some(&dir.join("tanh.safetensors")), &warm);
-    assert_ne!(code, 0);
-    assert!(err.contains("--warm") && err.contains("Tanh"), "{err}");
+    refused_warm(&tanh, "Tanh");
     let mut inputs = read(&cold);
     let four: Vec<String> = ["x1", "x2", "x3", "cos(x3)"].map(String::from).into();
     inputs.features = cbfd_core::nn::FeatureMap::configured(&sc.model, Some(&four)).unwrap();
-    std::fs::write(
-        dir.join("inputs.safetensors"),
-        inputs.to_safetensors().unwrap(),
-    )
-    .unwrap();
-    let (code, _, err) = cbfd_train(&dataset, Some(&dir.join("inputs.safetensors")), &warm);
-    assert_ne!(code, 0);
-    assert!(
-        err.contains("--warm") && err.contains("nn.features"),
-        "{err}"
-    );
+    refused_warm(&inputs, "nn.features");
     std::fs::remove_dir_all(&dir).unwrap();
 }
