@@ -649,7 +649,8 @@ pub struct TrainArgs {
     /// The states and the expert's labels (`dataset.safetensors` of `cbfd dagger`).
     #[arg(long)]
     pub dataset: PathBuf,
-    /// Start from this network's weights and scaling (its layers must be `[nn]`'s).
+    /// Start from this network's weights and scaling (its layers, activation and
+    /// inputs must be `[nn]`'s).
     #[arg(long)]
     pub warm: Option<PathBuf>,
     /// The weights file written.

@@ -3,8 +3,7 @@
 //! data with other layers, losses or budgets without running DAgger again.
 
 use crate::weights;
-use cbfd_core::nn::FeatureMap;
-use cbfd_learn::train::{train, Dataset};
+use cbfd_learn::train::{train, warm_start_mismatch, Dataset};
 use std::path::Path;
 use std::time::Instant;
 
@@ -32,25 +31,8 @@ pub fn command(
     }
     let warm = weights::load_opt(warm, &sc.model)?;
     if let Some(w) = &warm {
-        // Training takes a warm network's weights as they are: they must mean the same
-        // function of the same inputs.
-        let nn = &sc.run.nn;
-        if w.hidden() != nn.hidden {
-            anyhow::bail!(
-                "argument `--warm`: its hidden layers {:?} are not nn.hidden {:?}",
-                w.hidden(),
-                nn.hidden
-            );
-        }
-        if w.activation != nn.activation {
-            anyhow::bail!(
-                "argument `--warm`: its activation {:?} is not nn.activation {:?}",
-                w.activation,
-                nn.activation
-            );
-        }
-        if w.features != FeatureMap::configured(&sc.model, nn.features.as_deref())? {
-            anyhow::bail!("argument `--warm`: its inputs are not nn.features");
+        if let Some(why) = warm_start_mismatch(&sc.model, &sc.run.nn, w)? {
+            anyhow::bail!("argument `--warm`: its {why}");
         }
     }
     let start = Instant::now();

@@ -235,8 +235,8 @@ fn normalized(features: &FeatureMap, data: &Dataset, m: usize, warm: Option<&Mlp
     }
 }
 
-/// The layers' starting weights: the warm start's where its shapes match, else He
-/// (ReLU) or Glorot (tanh) uniform, seeded.
+/// The layers' starting weights: the warm start's (checked by [`warm_start_mismatch`]),
+/// else He (ReLU) or Glorot (tanh) uniform, seeded.
 fn initial_params(
     widths: &[usize],
     warm: Option<&Mlp>,
@@ -251,14 +251,8 @@ fn initial_params(
     for k in 0..widths.len() - 1 {
         let (inp, out) = (widths[k], widths[k + 1]);
         let (w, b): (Vec<f32>, Vec<f32>) = match warm {
-            Some(wm)
-                if wm.layers.len() == widths.len() - 1
-                    && wm.layers[k].inp == inp
-                    && wm.layers[k].out == out =>
-            {
-                (wm.layers[k].w.clone(), wm.layers[k].b.clone())
-            }
-            _ => {
+            Some(wm) => (wm.layers[k].w.clone(), wm.layers[k].b.clone()),
+            None => {
                 // He (relu) or Glorot (tanh) uniform initialization, seeded.
                 let bound = match act {
                     Activation::Relu => (6.0 / inp as f64).sqrt(),
@@ -418,8 +412,38 @@ fn snapshot(p: &Params) -> candle_core::Result<Vec<(Vec<f32>, Vec<f32>)>> {
         .collect()
 }
 
+/// Why `warm` cannot start the training `cfg` asks for, if it cannot: its weights are
+/// taken as they are, so it must be the same function of the same inputs (`[nn]`'s
+/// layers, activation and feature map, and the model's inputs).
+pub fn warm_start_mismatch(model: &Model, cfg: &NnConfig, warm: &Mlp) -> Result<Option<String>> {
+    let features = FeatureMap::configured(model, cfg.features.as_deref())?;
+    Ok(if warm.hidden() != cfg.hidden {
+        Some(format!(
+            "hidden layers {:?} are not nn.hidden {:?}",
+            warm.hidden(),
+            cfg.hidden
+        ))
+    } else if warm.activation != cfg.activation {
+        Some(format!(
+            "activation {:?} is not nn.activation {:?}",
+            warm.activation, cfg.activation
+        ))
+    } else if warm.features != features {
+        Some("inputs are not nn.features".into())
+    } else if warm.outputs() != model.system.m() {
+        Some(format!(
+            "{} outputs are not the model's {} inputs",
+            warm.outputs(),
+            model.system.m()
+        ))
+    } else {
+        None
+    })
+}
+
 /// Trains on `data`; `warm` (a previous iteration's network) is the starting point
-/// when given. `on_epoch(epoch, train_loss, val_loss)` reports progress.
+/// when given, and must fit (`warm_start_mismatch`). `on_epoch(epoch, train_loss,
+/// val_loss)` reports progress.
 pub fn train(
     sc: &Model,
     data: &Dataset,
@@ -433,6 +457,13 @@ pub fn train(
             "needs at least 2 samples, got {}",
             data.len()
         )));
+    }
+    if let Some(why) = warm
+        .map(|w| warm_start_mismatch(sc, cfg, w))
+        .transpose()?
+        .flatten()
+    {
+        return Err(Error::Training(format!("the warm start's {why}")));
     }
     let dev = Device::Cpu;
     let features = FeatureMap::configured(sc, cfg.features.as_deref())?;
