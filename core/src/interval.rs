@@ -46,6 +46,70 @@ fn up(v: f64, ulps: usize) -> f64 {
     v
 }
 
+/// An enclosure of `b + sum_i w_i a_i` (points `b`, `w_i`; intervals `a_i`) for the
+/// network's innermost loops: each end is summed in plain round-to-nearest `f64`
+/// (`min(w lo, w hi)` is the rounded `w x` at the end the sign of `w` picks, since
+/// rounding is monotone), then moved out by a bound of all its rounding. A dot product
+/// of `k` terms, summed in any order, is within `gamma_k sum |w_i| |x_i|` of the exact
+/// one (Higham 2002, eq. 3.5), plus `2^-1074` a term for products that underflow;
+/// `|b| + sum |w_i| mag(a_i)` bounds that sum for both ends, and its own rounding
+/// (a nonnegative sum: at most `gamma_k` below) and the bound's four operations cost
+/// under `1e-15` of it, so twice `k u (mag + 2^-1074)` covers it all while `k u < 1e-3`
+/// (`gamma_k / (1 - gamma_k) <= 1.01 k u`). One outward step of the ends covers their
+/// last subtraction. The same enclosure as one outward rounding per operation, at a
+/// fraction of the cost; a NaN, an infinity or `0 * inf` anywhere gives `None`, and the
+/// caller takes [`Interval`]'s own operations, which define those cases.
+#[derive(Clone, Copy, Debug)]
+pub struct DotSum {
+    lo: f64,
+    hi: f64,
+    mag: f64,
+    /// `+ w lo + w hi` of every term: NaN or infinite when some term is.
+    probe: f64,
+    terms: usize,
+}
+
+impl DotSum {
+    /// The sum `b` (one term, exact).
+    #[inline]
+    pub fn new(b: f64) -> DotSum {
+        DotSum {
+            lo: b,
+            hi: b,
+            mag: b.abs(),
+            probe: b,
+            terms: 1,
+        }
+    }
+
+    /// Adds `w a`.
+    #[inline]
+    pub fn add(&mut self, w: f64, a: Interval) {
+        let (p, q) = (w * a.lo, w * a.hi);
+        self.lo += p.min(q);
+        self.hi += p.max(q);
+        self.mag += w.abs() * a.mag();
+        self.probe += p + q;
+        self.terms += 1;
+    }
+
+    /// The enclosure of the sum, or `None` where a term is not finite.
+    #[inline]
+    pub fn enclosure(&self) -> Option<Interval> {
+        if !(self.probe.is_finite() && self.mag.is_finite() && self.lo <= self.hi) {
+            return None;
+        }
+        let k = self.terms as f64;
+        let err = 2.0 * k * (F64_U * self.mag + F64_SUBNORMAL);
+        Some(Interval::outward(self.lo - err, self.hi + err, 1))
+    }
+}
+
+/// The unit roundoff of `f64`.
+const F64_U: f64 = f64::EPSILON / 2.0;
+/// The smallest positive subnormal `f64`, `2^-1074`.
+const F64_SUBNORMAL: f64 = f64::from_bits(1);
+
 impl Interval {
     pub const ENTIRE: Interval = Interval {
         lo: f64::NEG_INFINITY,
@@ -687,5 +751,75 @@ mod tests {
         let r = Interval::new(1.0, 2.0).call1(Func1::Sin);
         assert_eq!(r.hi, 1.0);
         assert!(r.lo <= math::sin(1.0));
+    }
+
+    /// `DotSum` against the exact sum (astro-float at 4096 bits holds every sum of
+    /// products of doubles exactly): 20 000 dot products of up to 65 terms with `f32`
+    /// weights, over intervals of mixed scales, near cancellation and subnormal.
+    #[test]
+    fn a_dot_sum_encloses_the_exact_sum() {
+        use astro_float::{BigFloat, RoundingMode};
+        const BITS: usize = 4096;
+        let rm = RoundingMode::None;
+        let big = |v: f64| BigFloat::from_f64(v, BITS);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(34);
+        let mut cancelled = 0;
+        for case in 0..20_000 {
+            let k = rng.random_range(0..=64usize);
+            let scale = |rng: &mut Xoshiro256PlusPlus| match case % 4 {
+                0 => 1.0,
+                1 => 2f64.powi(rng.random_range(-60..60)),
+                2 => 2f64.powi(rng.random_range(-1074..-1000)),
+                _ => 2f64.powi(rng.random_range(-30..30)),
+            };
+            let b = rng.random_range(-1.0..1.0f32) as f64;
+            let mut terms = Vec::new();
+            for _ in 0..k {
+                let w = (rng.random_range(-2.0..2.0) * scale(&mut rng)) as f32 as f64;
+                let c = rng.random_range(-3.0..3.0) * scale(&mut rng);
+                let r = rng.random_range(0.0..1.0) * c.abs();
+                terms.push((w, Interval::new(c - r, c + r)));
+            }
+            // Near cancellation: the last term brings the low end close to zero.
+            if case % 3 == 0 && k > 0 {
+                let partial: f64 = b + terms[..k - 1]
+                    .iter()
+                    .map(|(w, a)| (w * a.lo).min(w * a.hi))
+                    .sum::<f64>();
+                let lo = -partial;
+                terms[k - 1] = (1.0, Interval::new(lo, lo + lo.abs() * 1e-9));
+                cancelled += 1;
+            }
+            let mut sum = DotSum::new(b);
+            for (w, a) in &terms {
+                sum.add(*w, *a);
+            }
+            let e = sum.enclosure().expect("finite terms");
+            let (mut lo, mut hi) = (big(b), big(b));
+            for (w, a) in &terms {
+                let (p, q) = (
+                    big(*w).mul(&big(a.lo), BITS, rm),
+                    big(*w).mul(&big(a.hi), BITS, rm),
+                );
+                let (small, large) = if *w >= 0.0 { (p, q) } else { (q, p) };
+                lo = lo.add(&small, BITS, rm);
+                hi = hi.add(&large, BITS, rm);
+            }
+            assert!(
+                big(e.lo) <= lo && hi <= big(e.hi),
+                "case {case}: {terms:?} + {b}: {e:?}"
+            );
+        }
+        assert!(cancelled > 6000);
+        // What is not finite is left to the interval operations.
+        for a in [
+            Interval::NAN,
+            Interval::ENTIRE,
+            Interval::new(0.0, f64::INFINITY),
+        ] {
+            let mut sum = DotSum::new(0.5);
+            sum.add(0.0, a);
+            assert!(sum.enclosure().is_none(), "{a:?}");
+        }
     }
 }

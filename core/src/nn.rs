@@ -4,7 +4,7 @@
 
 use crate::error::{Error, Result};
 use crate::expr::{Names, Program, Smoothness};
-use crate::interval::Interval;
+use crate::interval::{DotSum, Interval};
 use crate::limits::*;
 use crate::model::Model;
 use crate::symbolic::Scalar;
@@ -808,13 +808,19 @@ impl Mlp {
             let (mut z, mut eps) = (Vec::with_capacity(layer.out), Vec::with_capacity(layer.out));
             for j in 0..layer.out {
                 let bj = layer.b[j] as f64;
-                let mut y = Interval::point(bj);
+                let row = &layer.w[j * layer.inp..(j + 1) * layer.inp];
+                let mut sum = DotSum::new(bj);
                 let mut magnitude = bj.abs();
-                for (i, ai) in a.iter().enumerate() {
-                    let w = layer.w[j * layer.inp + i] as f64;
-                    y = y.add(ai.scale(w));
+                for (w, ai) in row.iter().zip(&a) {
+                    let w = *w as f64;
+                    sum.add(w, *ai);
                     magnitude += w.abs() * ai.mag();
                 }
+                let y = sum.enclosure().unwrap_or_else(|| {
+                    row.iter()
+                        .zip(&a)
+                        .fold(Interval::point(bj), |y, (w, ai)| y.add(ai.scale(*w as f64)))
+                });
                 // Each of the `inp` rounded products may also underflow, and the
                 // sums carry that error on (the bound holds with a fused multiply-add
                 // too, whose product is exact).
@@ -998,18 +1004,35 @@ impl Mlp {
         let mut c = Interval::point(0.0);
         for k in (0..=last).rev() {
             let layer = &self.layers[k];
-            // Through the affine map (and its rounding) of layer k.
-            let mut back = vec![Interval::point(0.0); layer.inp];
+            // Through the affine map (and its rounding) of layer k: `back = W' lambda`.
+            let mut sums = vec![DotSum::new(0.0); layer.inp];
             for (o, l) in lambda.iter().enumerate() {
                 if *l == Interval::point(0.0) {
                     continue;
                 }
                 c = c.add(l.scale(layer.b[o] as f64));
                 c = c.sub(Interval::point(l.mag() * rounding[k][o]));
-                for (i, bi) in back.iter_mut().enumerate() {
-                    *bi = bi.add(l.scale(layer.w[o * layer.inp + i] as f64));
+                let row = &layer.w[o * layer.inp..(o + 1) * layer.inp];
+                for (sum, w) in sums.iter_mut().zip(row) {
+                    sum.add(*w as f64, *l);
                 }
             }
+            let back: Vec<Interval> = (0..layer.inp)
+                .map(|i| {
+                    sums[i].enclosure().unwrap_or_else(|| {
+                        lambda
+                            .iter()
+                            .enumerate()
+                            .fold(Interval::point(0.0), |b, (o, l)| {
+                                if *l == Interval::point(0.0) {
+                                    b
+                                } else {
+                                    b.add(l.scale(layer.w[o * layer.inp + i] as f64))
+                                }
+                            })
+                    })
+                })
+                .collect();
             if k == 0 {
                 for (l, x) in back.iter().zip(input) {
                     c = c.add(l.mul(*x));
