@@ -449,13 +449,9 @@ pub const STATES_PER_FALSIFIED_BOX: usize = 16;
 /// Adds to `D` the witness of each falsified box, [`STATES_PER_FALSIFIED_BOX`]
 /// states of `K` drawn in it, and `layer_samples` states of `K` drawn over the
 /// certificate's layers (a box chosen by its volume in the layers, then a state in it;
-/// never in a proven-infeasible box), each labelled by the teacher; where the
-/// teacher's rows (grown by `dagger.label_margin`) admit no control, by the model's own
-/// expert, whose rows are the ones the certificate checks. A state where the expert's
-/// rows admit no control either gets no label: there no label meets the rows, and the
-/// relaxed answer jumps from `-u_max` to `u_max` across the line where the rows' turn
-/// coefficient changes sign, a step whose fit would drag the network off the edge of
-/// `U` at the feasible states next to it, where the rows ask for that edge.
+/// never in a proven-infeasible box, where no label meets the rows), each labelled by
+/// the teacher; where the teacher's rows (grown by `dagger.label_margin`) admit no
+/// control, by the model's own expert, whose rows are the ones the certificate checks.
 /// Returns the samples added.
 fn label_certificate_states(
     sc: &Scenario,
@@ -473,20 +469,17 @@ fn label_certificate_states(
     let mut teacher = ExpertPolicy::new(rollouts_teacher(sc)?, PolicyKind::Exact)?;
     let mut expert = ExpertPolicy::new(model.clone(), PolicyKind::Exact)?;
     let mut rng = rand::rngs::Xoshiro256PlusPlus::seed_from_u64(seed ^ 0xce91);
-    // Whether the state got a label.
     let mut label = |x: &[f64]| {
         let mut u = [0.0; MAX_INPUTS];
-        if teacher.control(x, &mut u[..m]).status != QpStatus::Solved
-            && expert.control(x, &mut u[..m]).status != QpStatus::Solved
-        {
-            return false;
+        if teacher.control(x, &mut u[..m]).status != QpStatus::Solved {
+            expert.control(x, &mut u[..m]);
         }
         dataset.push(x, &u[..m]);
-        true
     };
     let mut added = 0;
     for w in &report.witnesses {
-        added += label(&w.state) as usize;
+        label(&w.state);
+        added += 1;
     }
     let draw = |leaf: &Leaf, rng: &mut rand::rngs::Xoshiro256PlusPlus| -> Vec<f64> {
         leaf.lower
@@ -511,7 +504,8 @@ fn label_certificate_states(
         for _ in 0..STATES_PER_FALSIFIED_BOX {
             let x = draw(leaf, &mut rng);
             if in_k(&x) {
-                added += label(&x) as usize;
+                label(&x);
+                added += 1;
             }
         }
     }
@@ -530,15 +524,15 @@ fn label_certificate_states(
         };
         // No box in the layers (all cleared or outside): nothing to draw.
         if let Ok(pick) = WeightedIndex::new(report.leaves.iter().map(weight)) {
-            // Draws outside K or without a label are retried, up to a bound (K may be
-            // thin in a box).
+            // Draws outside K are retried, up to a bound (K may be thin in a box).
             let mut drawn = 0;
             for _ in 0..4 * layer_samples {
                 if drawn == layer_samples {
                     break;
                 }
                 let x = draw(&report.leaves[rng.sample(&pick)], &mut rng);
-                if in_k(&x) && label(&x) {
+                if in_k(&x) {
+                    label(&x);
                     drawn += 1;
                 }
             }

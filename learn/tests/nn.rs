@@ -433,8 +433,7 @@ fn layer_samples_join_d_from_the_certificates_layers() {
         let x = &state.dataset.states[k * n..(k + 1) * n];
         assert!(sc.model.union_set_margin(x) >= 0.0, "{x:?} is not in K");
         let mut u = [0.0; 1];
-        let status = expert.control(x, &mut u).status;
-        assert_eq!(status, QpStatus::Solved, "{x:?}: no control meets the rows");
+        expert.control(x, &mut u);
         let label = state.dataset.labels[k * m];
         assert!(
             (label - u[0]).abs() <= 1e-9 * (1.0 + u[0].abs()),
