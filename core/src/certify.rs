@@ -522,6 +522,63 @@ struct PartSettings {
     seed: u64,
 }
 
+/// The proven-infeasible leaves in an R*-tree of their boxes (padded to
+/// [`MAX_STATES`] coordinates), so that the report finds the ones near a falsified box
+/// without comparing every pair.
+struct ProvenIndex<'a> {
+    tree: rstar::RTree<
+        rstar::primitives::GeomWithData<rstar::primitives::Rectangle<[f64; MAX_STATES]>, usize>,
+    >,
+    leaves: Vec<&'a Leaf>,
+}
+
+impl<'a> ProvenIndex<'a> {
+    fn new(leaves: impl Iterator<Item = &'a Leaf>) -> ProvenIndex<'a> {
+        use rstar::primitives::{GeomWithData, Rectangle};
+        let leaves: Vec<&Leaf> = leaves.collect();
+        let rectangles = leaves
+            .iter()
+            .enumerate()
+            .map(|(k, l)| {
+                let (lo, hi) = (padded(&l.lower, &[], -1.0), padded(&l.upper, &[], 1.0));
+                GeomWithData::new(Rectangle::from_corners(lo, hi), k)
+            })
+            .collect();
+        ProvenIndex {
+            tree: rstar::RTree::bulk_load(rectangles),
+            leaves,
+        }
+    }
+
+    /// The leaves that meet the box `lower..upper` widened by `by` on each side
+    /// (closed boxes: a shared face or corner meets), and maybe a few more.
+    fn within(&self, lower: &[f64], upper: &[f64], by: &[f64]) -> Vec<&'a Leaf> {
+        // One ulp more, so that no rounding of the widening loses a box; the callers
+        // test each leaf exactly.
+        let envelope = rstar::AABB::from_corners(
+            padded(lower, by, -1.0).map(f64::next_down),
+            padded(upper, by, 1.0).map(f64::next_up),
+        );
+        self.tree
+            .locate_in_envelope_intersecting(&envelope)
+            .map(|r| self.leaves[r.data])
+            .collect()
+    }
+
+    fn all<'s>(&'s self) -> impl Iterator<Item = &'a Leaf> + 's {
+        self.leaves.iter().copied()
+    }
+}
+
+/// `v` moved by `sign * by` (where given), then padded with zeros.
+fn padded(v: &[f64], by: &[f64], sign: f64) -> [f64; MAX_STATES] {
+    let mut p = [0.0; MAX_STATES];
+    for (i, x) in v.iter().enumerate() {
+        p[i] = x + sign * by.get(i).copied().unwrap_or(0.0);
+    }
+    p
+}
+
 impl CertifyReport {
     /// The parts of one certificate, in their order, as one report: shares of the
     /// safe volume of all their leaves, counts added, the worst `max_witnesses` of
@@ -565,13 +622,35 @@ impl CertifyReport {
         let touches = |a: &Leaf, b: &Leaf| {
             (0..n).all(|i| a.lower[i] <= b.upper[i] && b.lower[i] <= a.upper[i])
         };
-        let proven: Vec<&Leaf> = leaves
+        let proven = ProvenIndex::new(
+            leaves
+                .iter()
+                .filter(|l| l.verdict == Verdict::ProvenInfeasible),
+        );
+        let falsified: Vec<&Leaf> = leaves
             .iter()
-            .filter(|l| l.verdict == Verdict::ProvenInfeasible)
+            .filter(|l| l.verdict == Verdict::Falsified)
             .collect();
-        let falsified_apart = share_of(&|l: &Leaf| {
-            l.verdict == Verdict::Falsified && !proven.iter().any(|b| touches(l, b))
-        });
+        let apart: Vec<bool> = falsified
+            .par_iter()
+            .map(|l| {
+                !proven
+                    .within(&l.lower, &l.upper, &vec![0.0; n])
+                    .into_iter()
+                    .any(|b| touches(l, b))
+            })
+            .collect();
+        let apart_volume: f64 = falsified
+            .iter()
+            .zip(&apart)
+            .filter(|(_, a)| **a)
+            .map(|(l, _)| volume(l))
+            .sum();
+        let falsified_apart = if total > 0.0 {
+            apart_volume / total + 0.0
+        } else {
+            0.0
+        };
         // 0 where boxes touch (or overlap), the widest gap between them otherwise.
         let gap = |a: &Leaf, b: &Leaf| {
             (0..n)
@@ -583,11 +662,28 @@ impl CertifyReport {
                 })
                 .fold(0.0, f64::max)
         };
-        let falsified_gap = leaves
-            .iter()
-            .filter(|l| l.verdict == Verdict::Falsified)
-            .map(|l| proven.iter().map(|b| gap(l, b)).fold(1.0, f64::min))
-            .reduce(f64::max);
+        // The nearest proven box (1 when none is nearer): searched in envelopes
+        // widened by doubling shares `d` of each side; once one holds a box, every box
+        // within `d` lies in the envelope widened by `2 d`, and the nearest is among them.
+        let nearest = |l: &Leaf| -> f64 {
+            let mut d = 1.0 / 1024.0;
+            while d < 1.0 {
+                let widened = |d: f64| width.iter().map(|w| d * w).collect::<Vec<f64>>();
+                if !proven.within(&l.lower, &l.upper, &widened(d)).is_empty() {
+                    return proven
+                        .within(&l.lower, &l.upper, &widened(2.0 * d))
+                        .into_iter()
+                        .map(|b| gap(l, b))
+                        .fold(1.0, f64::min);
+                }
+                d *= 2.0;
+            }
+            proven.all().map(|b| gap(l, b)).fold(1.0, f64::min)
+        };
+        let falsified_gap = falsified
+            .par_iter()
+            .map(|l| nearest(l))
+            .reduce_with(f64::max);
         let worst = |pick: fn(&CertifyPart) -> &Vec<Witness>| {
             let mut w: Vec<Witness> = order.iter().flat_map(|(_, r)| pick(r).clone()).collect();
             w.sort_by(|a, b| a.row_value.total_cmp(&b.row_value));
