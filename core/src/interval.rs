@@ -46,63 +46,30 @@ fn up(v: f64, ulps: usize) -> f64 {
     v
 }
 
-/// An enclosure of `b + sum_i w_i a_i` (points `b`, `w_i`; intervals `a_i`) for the
-/// network's innermost loops: each end is summed in plain round-to-nearest `f64`
-/// (`min(w lo, w hi)` is the rounded `w x` at the end the sign of `w` picks, since
-/// rounding is monotone), then moved out by a bound of all its rounding. A dot product
-/// of `k` terms, summed in any order, is within `gamma_k sum |w_i| |x_i|` of the exact
-/// one (Higham 2002, eq. 3.5), plus `2^-1074` a term for products that underflow;
-/// `|b| + sum |w_i| mag(a_i)` bounds that sum for both ends, and its own rounding
-/// (a nonnegative sum: at most `gamma_k` below) and the bound's four operations cost
-/// under `1e-15` of it, so twice `k u (mag + 2^-1074)` covers it all while `k u < 1e-3`
-/// (`gamma_k / (1 - gamma_k) <= 1.01 k u`). One outward step of the ends covers their
-/// last subtraction. The same enclosure as one outward rounding per operation, at a
-/// fraction of the cost; a NaN, an infinity or `0 * inf` anywhere gives `None`, and the
-/// caller takes [`Interval`]'s own operations, which define those cases.
-#[derive(Clone, Copy, Debug)]
-pub struct DotSum {
-    lo: f64,
-    hi: f64,
-    mag: f64,
-    /// `+ w lo + w hi` of every term: NaN or infinite when some term is.
-    probe: f64,
-    terms: usize,
-}
-
-impl DotSum {
-    /// The sum `b` (one term, exact).
-    #[inline]
-    pub fn new(b: f64) -> DotSum {
-        DotSum {
-            lo: b,
-            hi: b,
-            mag: b.abs(),
-            probe: b,
-            terms: 1,
-        }
+/// The enclosure of `b + sum_i w_i a_i` (points `b`, `w_i`; intervals `a_i`) from
+/// sums accumulated in plain round-to-nearest `f64`, in midpoint-radius form, for the
+/// network's innermost loops: with `a_i` within `m_i +- r_i` ([`Interval::mid_rad`]),
+/// the caller sums `mid = b + sum w_i m_i`, `rad = sum |w_i| r_i` and
+/// `mag = |b| + sum |w_i| |m_i|` (`terms` summands each, `b` one of them, in any
+/// order), and the sum lies in `[mid - rad, mid + rad]` moved out by a bound of all the
+/// rounding. A sum of `k` products, in any order, is within `gamma_k` times the sum
+/// of their magnitudes of the exact one (Higham 2002, eq. 3.5), plus `2^-1074` a
+/// product for underflow; `mag + rad` bounds those magnitudes for `mid` and `rad`
+/// together, and is itself at most `gamma_k` below its exact value (a nonnegative
+/// sum). With `gamma_k <= 1.01 k u` while `k u < 1e-3`, twice `(k + 1) u (mag + rad)`
+/// covers both sums, the rounding of `rad + err` and the bound's own operations; one
+/// outward step of each end covers its last operation. A NaN or an infinity anywhere
+/// gives `None`, and the caller takes [`Interval`]'s own operations, which define
+/// those cases.
+#[inline]
+pub fn sum_enclosure(mid: f64, rad: f64, mag: f64, terms: usize) -> Option<Interval> {
+    if !(mid.is_finite() && rad.is_finite() && mag.is_finite()) {
+        return None;
     }
-
-    /// Adds `w a`.
-    #[inline]
-    pub fn add(&mut self, w: f64, a: Interval) {
-        let (p, q) = (w * a.lo, w * a.hi);
-        self.lo += p.min(q);
-        self.hi += p.max(q);
-        self.mag += w.abs() * a.mag();
-        self.probe += p + q;
-        self.terms += 1;
-    }
-
-    /// The enclosure of the sum, or `None` where a term is not finite.
-    #[inline]
-    pub fn enclosure(&self) -> Option<Interval> {
-        if !(self.probe.is_finite() && self.mag.is_finite() && self.lo <= self.hi) {
-            return None;
-        }
-        let k = self.terms as f64;
-        let err = 2.0 * k * (F64_U * self.mag + F64_SUBNORMAL);
-        Some(Interval::outward(self.lo - err, self.hi + err, 1))
-    }
+    let k = (terms + 1) as f64;
+    let err = 2.0 * k * (F64_U * (mag + rad) + 2.0 * F64_SUBNORMAL);
+    let r = rad + err;
+    Some(Interval::outward(mid - r, mid + r, 1))
 }
 
 /// The unit roundoff of `f64`.
@@ -172,6 +139,16 @@ impl Interval {
     /// The largest magnitude in the interval.
     pub fn mag(&self) -> f64 {
         self.lo.abs().max(self.hi.abs())
+    }
+
+    /// `(m, r)` with the interval inside `[m - r, m + r]`, `m` its rounded midpoint;
+    /// NaN or infinite parts where the interval is NaN or has an infinite end.
+    #[inline]
+    pub fn mid_rad(&self) -> (f64, f64) {
+        let m = 0.5 * (self.lo + self.hi);
+        // Rounded up by one step: `m - lo` and `hi - m` are rounded to nearest.
+        let r = (m - self.lo).max(self.hi - m).next_up();
+        (m, if self.is_nan() { f64::NAN } else { r })
     }
 
     fn outward(lo: f64, hi: f64, ulps: usize) -> Interval {
@@ -753,11 +730,11 @@ mod tests {
         assert!(r.lo <= math::sin(1.0));
     }
 
-    /// `DotSum` against the exact sum (astro-float at 4096 bits holds every sum of
-    /// products of doubles exactly): 20 000 dot products of up to 65 terms with `f32`
-    /// weights, over intervals of mixed scales, near cancellation and subnormal.
+    /// `sum_enclosure` against the exact sum (astro-float at 4096 bits holds every sum
+    /// of products of doubles exactly): 20 000 dot products of up to 65 terms with
+    /// `f32` weights, over intervals of mixed scales, near cancellation and subnormal.
     #[test]
-    fn a_dot_sum_encloses_the_exact_sum() {
+    fn a_sum_enclosure_holds_the_exact_sum() {
         use astro_float::{BigFloat, RoundingMode};
         const BITS: usize = 4096;
         let rm = RoundingMode::None;
@@ -790,11 +767,14 @@ mod tests {
                 terms[k - 1] = (1.0, Interval::new(lo, lo + lo.abs() * 1e-9));
                 cancelled += 1;
             }
-            let mut sum = DotSum::new(b);
+            let (mut mid, mut rad, mut mag) = (b, 0.0, b.abs());
             for (w, a) in &terms {
-                sum.add(*w, *a);
+                let (m, r) = a.mid_rad();
+                mid += w * m;
+                rad += w.abs() * r;
+                mag += w.abs() * m.abs();
             }
-            let e = sum.enclosure().expect("finite terms");
+            let e = sum_enclosure(mid, rad, mag, k + 1).expect("finite terms");
             let (mut lo, mut hi) = (big(b), big(b));
             for (w, a) in &terms {
                 let (p, q) = (
@@ -817,9 +797,11 @@ mod tests {
             Interval::ENTIRE,
             Interval::new(0.0, f64::INFINITY),
         ] {
-            let mut sum = DotSum::new(0.5);
-            sum.add(0.0, a);
-            assert!(sum.enclosure().is_none(), "{a:?}");
+            let (m, r) = a.mid_rad();
+            assert!(
+                sum_enclosure(0.5 + m, r, 0.5 + m.abs(), 2).is_none(),
+                "{a:?}"
+            );
         }
     }
 }

@@ -4,7 +4,7 @@
 
 use crate::error::{Error, Result};
 use crate::expr::{Names, Program, Smoothness};
-use crate::interval::{DotSum, Interval};
+use crate::interval::{sum_enclosure, Interval};
 use crate::limits::*;
 use crate::model::Model;
 use crate::symbolic::Scalar;
@@ -806,21 +806,36 @@ impl Mlp {
         let (mut pre, mut rounding) = (Vec::new(), Vec::new());
         for (k, layer) in self.layers.iter().enumerate() {
             let (mut z, mut eps) = (Vec::with_capacity(layer.out), Vec::with_capacity(layer.out));
+            // Midpoint-radius sums over the inputs, column by column of `W` (the inner
+            // loop runs over the outputs, with no reduction, and vectorizes).
+            let mut mid: Vec<f64> = layer.b.iter().map(|b| *b as f64).collect();
+            let mut rad = vec![0.0; layer.out];
+            let mut mag: Vec<f64> = mid.iter().map(|b| b.abs()).collect();
+            for (i, ai) in a.iter().enumerate() {
+                let (m, r) = ai.mid_rad();
+                let am = m.abs();
+                let column = &layer.wt[i * layer.out..(i + 1) * layer.out];
+                for (((md, rd), mg), w) in mid.iter_mut().zip(&mut rad).zip(&mut mag).zip(column) {
+                    let (w, aw) = (*w as f64, w.abs() as f64);
+                    *md += w * m;
+                    *rd += aw * r;
+                    *mg += aw * am;
+                }
+            }
             for j in 0..layer.out {
                 let bj = layer.b[j] as f64;
                 let row = &layer.w[j * layer.inp..(j + 1) * layer.inp];
-                let mut sum = DotSum::new(bj);
-                let mut magnitude = bj.abs();
-                for (w, ai) in row.iter().zip(&a) {
-                    let w = *w as f64;
-                    sum.add(w, *ai);
-                    magnitude += w.abs() * ai.mag();
-                }
-                let y = sum.enclosure().unwrap_or_else(|| {
-                    row.iter()
-                        .zip(&a)
-                        .fold(Interval::point(bj), |y, (w, ai)| y.add(ai.scale(*w as f64)))
-                });
+                // `|b| + sum |w_i| mag(a_i)`, as `mag(a_i) <= |m_i| + r_i`.
+                let (y, magnitude) = match sum_enclosure(mid[j], rad[j], mag[j], layer.inp + 1) {
+                    Some(y) => (y, mag[j] + rad[j]),
+                    None => row.iter().zip(&a).fold(
+                        (Interval::point(bj), bj.abs()),
+                        |(y, magnitude), (w, ai)| {
+                            let w = *w as f64;
+                            (y.add(ai.scale(w)), magnitude + w.abs() * ai.mag())
+                        },
+                    ),
+                };
                 // Each of the `inp` rounded products may also underflow, and the
                 // sums carry that error on (the bound holds with a fused multiply-add
                 // too, whose product is exact).
@@ -1004,22 +1019,31 @@ impl Mlp {
         let mut c = Interval::point(0.0);
         for k in (0..=last).rev() {
             let layer = &self.layers[k];
-            // Through the affine map (and its rounding) of layer k: `back = W' lambda`.
-            let mut sums = vec![DotSum::new(0.0); layer.inp];
+            // Through the affine map (and its rounding) of layer k: `back = W' lambda`,
+            // in midpoint-radius sums row by row of `W`.
+            let inp = layer.inp;
+            let (mut mid, mut rad, mut mag) = (vec![0.0; inp], vec![0.0; inp], vec![0.0; inp]);
+            let mut terms = 1;
             for (o, l) in lambda.iter().enumerate() {
                 if *l == Interval::point(0.0) {
                     continue;
                 }
                 c = c.add(l.scale(layer.b[o] as f64));
                 c = c.sub(Interval::point(l.mag() * rounding[k][o]));
-                let row = &layer.w[o * layer.inp..(o + 1) * layer.inp];
-                for (sum, w) in sums.iter_mut().zip(row) {
-                    sum.add(*w as f64, *l);
+                let (m, r) = l.mid_rad();
+                let am = m.abs();
+                let row = &layer.w[o * inp..(o + 1) * inp];
+                for (((md, rd), mg), w) in mid.iter_mut().zip(&mut rad).zip(&mut mag).zip(row) {
+                    let (w, aw) = (*w as f64, w.abs() as f64);
+                    *md += w * m;
+                    *rd += aw * r;
+                    *mg += aw * am;
                 }
+                terms += 1;
             }
-            let back: Vec<Interval> = (0..layer.inp)
+            let back: Vec<Interval> = (0..inp)
                 .map(|i| {
-                    sums[i].enclosure().unwrap_or_else(|| {
+                    sum_enclosure(mid[i], rad[i], mag[i], terms).unwrap_or_else(|| {
                         lambda
                             .iter()
                             .enumerate()
@@ -1027,7 +1051,7 @@ impl Mlp {
                                 if *l == Interval::point(0.0) {
                                     b
                                 } else {
-                                    b.add(l.scale(layer.w[o * layer.inp + i] as f64))
+                                    b.add(l.scale(layer.w[o * inp + i] as f64))
                                 }
                             })
                     })
