@@ -714,6 +714,109 @@ fn falsified_apart_counts_the_boxes_that_touch_no_proven_infeasible_box() {
     );
 }
 
+/// The report's `falsified_apart` and `delta` (found through an index of the
+/// proven-infeasible boxes) against every pair compared, on 20 random tilings of a 3-D
+/// region into about 3000 boxes each.
+#[test]
+fn falsified_apart_and_delta_agree_with_every_pair_compared() {
+    use cbfd_core::certify::{CertifyPart, CertifyReport, Leaf};
+    let (lower, upper) = (vec![0.0, -1.0, -3.0], vec![10.0, 12.0, 3.0]);
+    let width: Vec<f64> = (0..3).map(|i| upper[i] - lower[i]).collect();
+    let mut with_boxes_apart = 0;
+    for seed in 0..20 {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        let mut open = vec![(lower.clone(), upper.clone(), 0)];
+        let mut leaves = Vec::new();
+        while let Some((lo, hi, depth)) = open.pop() {
+            if open.len() + leaves.len() > 3000 || (depth > 4 && rng.random_range(0.0..1.0) < 0.3) {
+                let verdict = match rng.random_range(0..10) {
+                    0 => Verdict::Falsified,
+                    1 | 2 => Verdict::ProvenInfeasible,
+                    _ => Verdict::Verified,
+                };
+                leaves.push(Leaf {
+                    lower: lo,
+                    upper: hi,
+                    verdict,
+                    bound: -1.0,
+                    margin: 0.0,
+                    safe_share: 1.0,
+                    no_control_seen: false,
+                    layer_shares: vec![1.0],
+                    losses: vec![Some(0.0)],
+                    rows_verified: vec![verdict == Verdict::Verified],
+                });
+                continue;
+            }
+            let i = rng.random_range(0..3);
+            let mid = 0.5 * (lo[i] + hi[i]);
+            let (mut left_hi, mut right_lo) = (hi.clone(), lo.clone());
+            left_hi[i] = mid;
+            right_lo[i] = mid;
+            open.push((lo.clone(), left_hi, depth + 1));
+            open.push((right_lo, hi, depth + 1));
+        }
+        let part = CertifyPart {
+            region_lower: lower.clone(),
+            region_upper: upper.clone(),
+            hold: 0.01,
+            boxes: leaves.len(),
+            dropped_outside_union_set: 0,
+            seconds: 0.0,
+            leaves: leaves.clone(),
+            outside: Vec::new(),
+            root_lower: lower.clone(),
+            root_upper: upper.clone(),
+            witnesses: Vec::new(),
+            infeasible_witnesses: Vec::new(),
+            lipschitz: None,
+            barriers: vec!["disc".to_string()],
+            rate_bounded: false,
+        };
+        let r = CertifyReport::from_parts(&[(0, part)], 10, 1.0);
+        let volume = |l: &Leaf| {
+            (0..3)
+                .map(|i| (l.upper[i] - l.lower[i]) / width[i])
+                .product::<f64>()
+        };
+        let gap = |a: &Leaf, b: &Leaf| {
+            (0..3)
+                .map(|i| {
+                    (b.lower[i] - a.upper[i])
+                        .max(a.lower[i] - b.upper[i])
+                        .max(0.0)
+                        / width[i]
+                })
+                .fold(0.0, f64::max)
+        };
+        let of = |v: Verdict| leaves.iter().filter(move |l| l.verdict == v);
+        let apart: f64 = of(Verdict::Falsified)
+            .filter(|l| of(Verdict::ProvenInfeasible).all(|b| gap(l, b) > 0.0))
+            .map(volume)
+            .sum();
+        let delta = of(Verdict::Falsified)
+            .map(|l| {
+                of(Verdict::ProvenInfeasible)
+                    .map(|b| gap(l, b))
+                    .fold(1.0, f64::min)
+            })
+            .reduce(f64::max);
+        let total: f64 = leaves.iter().map(volume).sum();
+        assert!(
+            (r.falsified_apart - apart / total).abs() < 1e-12,
+            "seed {seed}: {} vs {}",
+            r.falsified_apart,
+            apart / total
+        );
+        assert_eq!(r.falsified_gap, delta, "seed {seed}");
+        with_boxes_apart += (delta.is_some_and(|d| d > 0.0) && apart > 0.0) as usize;
+    }
+    assert!(
+        with_boxes_apart >= 10,
+        "{with_boxes_apart} of 20 tilings with boxes apart"
+    );
+}
+
 /// Under a constant `w*` a trajectory from the robust safe set stays in
 /// `C_1 n C_2(w*)`, which reaches past the robust safe set: the certificate asks the
 /// rows on the union `K = {h >= 0, max_W psi_1 >= 0}`. Every state of `K` drawn in the
