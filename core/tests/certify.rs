@@ -779,15 +779,15 @@ fn falsified_apart_and_delta_agree_with_every_pair_compared() {
                 .map(|i| (l.upper[i] - l.lower[i]) / width[i])
                 .product::<f64>()
         };
+        // The distance of the centres less the half widths (exact: every coordinate
+        // is dyadic), the widest over the sides.
         let gap = |a: &Leaf, b: &Leaf| {
-            (0..3)
-                .map(|i| {
-                    (b.lower[i] - a.upper[i])
-                        .max(a.lower[i] - b.upper[i])
-                        .max(0.0)
-                        / width[i]
-                })
-                .fold(0.0, f64::max)
+            let side = |i: usize| {
+                let centre = |l: &Leaf| 0.5 * (l.lower[i] + l.upper[i]);
+                let half = |l: &Leaf| 0.5 * (l.upper[i] - l.lower[i]);
+                ((centre(a) - centre(b)).abs() - half(a) - half(b)).max(0.0) / width[i]
+            };
+            side(0).max(side(1)).max(side(2))
         };
         let of = |v: Verdict| leaves.iter().filter(move |l| l.verdict == v);
         let apart: f64 = of(Verdict::Falsified)
