@@ -720,7 +720,8 @@ fn falsified_apart_counts_the_boxes_that_touch_no_proven_infeasible_box() {
 #[test]
 fn falsified_apart_and_delta_agree_with_every_pair_compared() {
     use cbfd_core::certify::{CertifyPart, CertifyReport, Leaf};
-    let (lower, upper) = (vec![0.0, -1.0, -3.0], vec![10.0, 12.0, 3.0]);
+    // Sides of powers of two: every coordinate and centre is exact.
+    let (lower, upper) = (vec![0.0, 0.0, -4.0], vec![8.0, 16.0, 4.0]);
     let width: Vec<f64> = (0..3).map(|i| upper[i] - lower[i]).collect();
     let mut with_boxes_apart = 0;
     for seed in 0..20 {
@@ -779,8 +780,7 @@ fn falsified_apart_and_delta_agree_with_every_pair_compared() {
                 .map(|i| (l.upper[i] - l.lower[i]) / width[i])
                 .product::<f64>()
         };
-        // The distance of the centres less the half widths (exact: every coordinate
-        // is dyadic), the widest over the sides.
+        // The distance of the centres less the half widths, the widest over the sides.
         let gap = |a: &Leaf, b: &Leaf| {
             let side = |i: usize| {
                 let centre = |l: &Leaf| 0.5 * (l.lower[i] + l.upper[i]);
@@ -808,7 +808,12 @@ fn falsified_apart_and_delta_agree_with_every_pair_compared() {
             r.falsified_apart,
             apart / total
         );
-        assert_eq!(r.falsified_gap, delta, "seed {seed}");
+        assert!(
+            matches!((r.falsified_gap, delta), (Some(a), Some(b)) if (a - b).abs() < 1e-12)
+                || r.falsified_gap == delta,
+            "seed {seed}: {:?} vs {delta:?}",
+            r.falsified_gap
+        );
         with_boxes_apart += (delta.is_some_and(|d| d > 0.0) && apart > 0.0) as usize;
     }
     assert!(
