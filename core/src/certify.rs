@@ -550,8 +550,9 @@ impl<'a> ProvenIndex<'a> {
         }
     }
 
-    /// The leaves that meet the box `lower..upper` widened by `by` on each side
-    /// (closed boxes: a shared face or corner meets), and maybe a few more.
+    /// The leaves that meet the box `lower..upper` widened by `by` on each side (none
+    /// where `by` is short; closed boxes: a shared face or corner meets), and maybe a
+    /// few more.
     fn within(&self, lower: &[f64], upper: &[f64], by: &[f64]) -> Vec<&'a Leaf> {
         // One ulp more, so that no rounding of the widening loses a box; the callers
         // test each leaf exactly.
@@ -635,7 +636,7 @@ impl CertifyReport {
             .par_iter()
             .map(|l| {
                 !proven
-                    .within(&l.lower, &l.upper, &vec![0.0; n])
+                    .within(&l.lower, &l.upper, &[])
                     .into_iter()
                     .any(|b| touches(l, b))
             })

@@ -823,18 +823,20 @@ impl Mlp {
                 }
             }
             for j in 0..layer.out {
-                let bj = layer.b[j] as f64;
-                let row = &layer.w[j * layer.inp..(j + 1) * layer.inp];
                 // `|b| + sum |w_i| mag(a_i)`, as `mag(a_i) <= |m_i| + r_i`.
                 let (y, magnitude) = match sum_enclosure(mid[j], rad[j], mag[j], layer.inp + 1) {
                     Some(y) => (y, mag[j] + rad[j]),
-                    None => row.iter().zip(&a).fold(
-                        (Interval::point(bj), bj.abs()),
-                        |(y, magnitude), (w, ai)| {
-                            let w = *w as f64;
-                            (y.add(ai.scale(w)), magnitude + w.abs() * ai.mag())
-                        },
-                    ),
+                    None => {
+                        let bj = layer.b[j] as f64;
+                        let row = &layer.w[j * layer.inp..(j + 1) * layer.inp];
+                        row.iter().zip(&a).fold(
+                            (Interval::point(bj), bj.abs()),
+                            |(y, magnitude), (w, ai)| {
+                                let w = *w as f64;
+                                (y.add(ai.scale(w)), magnitude + w.abs() * ai.mag())
+                            },
+                        )
+                    }
                 };
                 // Each of the `inp` rounded products may also underflow, and the
                 // sums carry that error on (the bound holds with a fused multiply-add
