@@ -9,11 +9,12 @@
 //!   `E` with `B + [0, hold] F(E) ⊆ E`, `F(E) = f(E) + g(E) U_B + M W`, which holds
 //!   the solution by the Picard-Lindelöf argument (Lohner 1987; Nedialkov, Jackson
 //!   and Corliss 1999, "Validated solutions of initial value problems", section 3);
-//! - the margin `hold * sum_i G_i V_i`, with `V_i` bounding `|x_i'|` over `E` and
-//!   `G_i` bounding `|d row / d x_i|` over `E`, every `u` in `U_B` and `w` in `W`. The
-//!   robust row is a minimum over `w` of functions with these gradient bounds, less
-//!   the rate term (`sum_k L_k |L_{M_k} h|`, Lipschitz with `sum_k L_k |grad L_{M_k} h|`),
-//!   so along the step it stays within the margin of its value at the sample.
+//! - the margin `hold * max(0, -inf dr/dt) + hold * sum_k L_k sup |d LM_k h / dt|`,
+//!   with `dr/dt = sum_i (d r / d x_i) x_i'` enclosed over `E`, every `u` in `U_B`
+//!   and `w` in `W` (signed: a row that rises along the flow loses nothing). The
+//!   robust row is a minimum over `w` of such `r`, less the rate term
+//!   (`sum_k L_k |L_{M_k} h|`), so along the step it stays within the margin of its
+//!   value at the sample.
 //!
 //! A row whose lower bound over `B` is at least its margin therefore holds at every
 //! state of the step (docs/math.md derives it). The gradients are the rows' pieces
@@ -199,14 +200,13 @@ impl HeldStep {
         };
         let (m, l) = (self.m, self.l);
         let w = self.w();
-        let speed: Vec<Interval> = self
-            .velocity(&e, u, &w)
-            .iter()
-            .map(|v| Interval::point(v.mag()))
-            .collect();
+        let velocity = self.velocity(&e, u, &w);
         let per_axis = m + 1 + l + l * l + l;
         for (b, tapes) in self.gradients.iter().enumerate() {
-            let mut total = Interval::point(0.0);
+            // `d r / dt` along the flow (signed: only a fall costs margin), and
+            // `d LM_k h / dt` for the rate term.
+            let mut rate = Interval::point(0.0);
+            let mut lm_rate = [Interval::point(0.0); MAX_DISTURBANCES];
             for (tape, axes) in tapes {
                 tape.with_outputs(&e, |d| {
                     for (slot, i) in axes.clone().enumerate() {
@@ -222,19 +222,26 @@ impl HeldStep {
                                 g = g.add(at(m + 1 + l + k * l + q).mul(ww));
                             }
                         }
-                        let mut slope = Interval::point(g.mag());
-                        if self.relative_degree[b] == 2 {
-                            for k in 0..l {
-                                let lk = Interval::point(self.rate_bound[k]);
-                                let d_lm = Interval::point(at(m + 1 + l + l * l + k).mag());
-                                slope = slope.add(lk.mul(d_lm));
-                            }
+                        rate = rate.add(g.mul(velocity[i]));
+                        for (k, r) in lm_rate[..l].iter_mut().enumerate() {
+                            *r = r.add(at(m + 1 + l + l * l + k).mul(velocity[i]));
                         }
-                        total = total.add(slope.mul(speed[i]));
                     }
                 });
             }
-            let margin = total.mul(Interval::point(self.hold)).hi;
+            // NaN anywhere proves nothing (and `f64::max` would hide it).
+            if rate.is_nan() || lm_rate[..l].iter().any(Interval::is_nan) {
+                out[b] = f64::INFINITY;
+                continue;
+            }
+            let mut fall = Interval::point((-rate.lo).max(0.0));
+            if self.relative_degree[b] == 2 {
+                for (k, r) in lm_rate[..l].iter().enumerate() {
+                    let lk = Interval::point(self.rate_bound[k]);
+                    fall = fall.add(lk.mul(Interval::point(r.mag())));
+                }
+            }
+            let margin = fall.mul(Interval::point(self.hold)).hi;
             out[b] = if margin.is_nan() {
                 f64::INFINITY
             } else {

@@ -42,8 +42,9 @@ fn rk4(sys: &System, x: &mut [f64], u: &[f64], w: impl Fn(f64) -> Vec<f64>, t: f
 // 10^5 states in 1000 random boxes, on every kind of system (the built-in water vehicle
 // with and without a rate bound on `w`, expression systems with one, two and four
 // inputs): with the network's control held and `w` constant or moving at its rate
-// bound, every state along the step (20 RK4 substeps) lies in the enclosure, and each
-// barrier's robust row there is at least the box's certified bound less its margin.
+// bound, every state along the step (20 RK4 substeps) lies in the enclosure, each
+// barrier's robust row there is at least the box's certified bound less its margin,
+// and it has fallen from its value at the sample by at most the sample's own margin.
 #[test]
 fn the_held_step_margin_bounds_the_row_along_every_step() {
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
@@ -114,6 +115,20 @@ fn the_held_step_margin_bounds_the_row_along_every_step() {
                         })
                         .collect()
                 };
+                // The margin of the sample alone (a point box, its own control): the
+                // row may fall from its value at the sample by no more than that.
+                let point: Vec<Interval> = s.iter().map(|v| Interval::point(*v)).collect();
+                let held_u: Vec<Interval> = u0[..m].iter().map(|v| Interval::point(*v)).collect();
+                let mut own = vec![0.0; sc.barriers.len()];
+                held.margins(&point, &held_u, &mut own);
+                let row_value = |s: &[f64]| -> Vec<f64> {
+                    let rows = sc.rows(s, true);
+                    rows.rows()
+                        .iter()
+                        .map(|c| (0..m).map(|j| c.a[j] * u0[j]).sum::<f64>() - c.b)
+                        .collect()
+                };
+                let at_sample = row_value(&s);
                 let steps = 20;
                 let h = sc.dt / steps as f64;
                 for k in 0..=steps {
@@ -127,6 +142,15 @@ fn the_held_step_margin_bounds_the_row_along_every_step() {
                             "{name}: state {i} = {} left the enclosure {:?}",
                             s[i],
                             e[i]
+                        );
+                    }
+                    for (b, value) in row_value(&s).iter().enumerate() {
+                        let fall = at_sample[b] - value;
+                        assert!(
+                            fall <= own[b] + 1e-9 * (1.0 + value.abs()),
+                            "{name}: row {b} fell by {fall} from its sample, past the \
+                             sample's margin {} at step {k}",
+                            own[b]
                         );
                     }
                     let rows = sc.rows(&s, true);
