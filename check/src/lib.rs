@@ -148,7 +148,7 @@ impl Checker<'_> {
     /// control at least its held-step margin (`verified`), or, failing that, the
     /// network's control the row's best in `U` over the box (`best_control`).
     fn prove_rows(&self, x: &[Enclosure], claim: Claim) -> Result<(), String> {
-        let pieces = self.rows.pieces(x);
+        let pieces = self.rows.pieces_centred(x);
         if pieces.iter().any(rows::Pieces::may_be_nan) {
             return Err("a row's piece may be NaN".into());
         }
@@ -237,7 +237,7 @@ impl Checker<'_> {
     /// is below zero over the box, or, for one input, rows whose thresholds
     /// `u >= -d/a` and `u <= -d/a` leave no room in `U` at any state.
     fn prove_infeasible(&self, x: &[Enclosure], asked: &[bool]) -> Result<(), String> {
-        let pieces = self.rows.pieces(x);
+        let pieces = self.rows.pieces_centred(x);
         if pieces.iter().any(rows::Pieces::may_be_nan) {
             return Err("a row's piece may be NaN".into());
         }
@@ -291,7 +291,7 @@ impl Checker<'_> {
     }
 
     fn prove_outside(&self, x: &[Enclosure]) -> Result<(), String> {
-        let pieces = self.rows.pieces(x);
+        let pieces = self.rows.pieces_centred(x);
         if pieces
             .iter()
             .enumerate()

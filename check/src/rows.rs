@@ -6,8 +6,9 @@
 
 use crate::enclosure::Enclosure;
 use cbfd_core::barrier::{RowsGraph, RowsTape};
+use cbfd_core::expr::Func2;
 use cbfd_core::model::Model;
-use cbfd_core::symbolic::{NodeId, SymbolicError, Tape};
+use cbfd_core::symbolic::{Node, NodeId, SymbolicError, Tape};
 
 /// One barrier's pieces over a box, in the order of [`RowsTape::per_barrier`].
 #[derive(Clone, Debug)]
@@ -69,8 +70,9 @@ pub struct Rows<'a> {
     /// `f` (n), then `g` row-major (n x m).
     field: Tape,
     /// Per barrier: the derivatives along each state (axis-major) of `a` (m), `Psi`,
-    /// `c` (l), `Q` (l x l), `LM h` (l).
-    gradients: Vec<Vec<Tape>>,
+    /// `c` (l), `Q` (l x l), `LM h` (l); `None` where a piece is computed from an
+    /// `atan2`, which jumps across its branch cut while its derivative does not.
+    gradients: Vec<Option<Vec<Tape>>>,
     w: Vec<Enclosure>,
 }
 
@@ -94,6 +96,15 @@ impl<'a> Rows<'a> {
         wanted.extend(2..2 + l);
         let mut gradients = Vec::new();
         for b in 0..model.barriers.len() {
+            let jumps = wanted.iter().any(|p| {
+                rows.graph.reaches(rows.outputs[b * per + p], |node| {
+                    matches!(node, Node::Call2(Func2::Atan2, ..))
+                })
+            });
+            if jumps {
+                gradients.push(None);
+                continue;
+            }
             // One tape per axis: each stays within the tape's size limit.
             let mut axes = Vec::new();
             for i in 0..n {
@@ -103,7 +114,7 @@ impl<'a> Rows<'a> {
                 }
                 axes.push(rows.graph.tape(&d)?);
             }
-            gradients.push(axes);
+            gradients.push(Some(axes));
         }
         let w = (0..l)
             .map(|k| Enclosure::new(sys.w_box.lower[k], sys.w_box.upper[k]))
@@ -129,6 +140,59 @@ impl<'a> Rows<'a> {
         self.pieces.eval(x, &mut out);
         let per = RowsTape::per_barrier(m, l);
         out.chunks(per).map(|c| Pieces::read(c, m, l)).collect()
+    }
+
+    /// Every barrier's pieces over the box `x`, with `a`, `Psi`, `c`, `Q` and `LM h`
+    /// also by their mean-value forms about the box's centre `mid`,
+    /// `p(mid) + sum_i (dp/dx_i)(x) (x_i - mid_i)`, each met with its own enclosure
+    /// (docs/certify.md, "How the bounds are sound").
+    pub fn pieces_centred(&self, x: &[Enclosure]) -> Vec<Pieces> {
+        let (n, m, l) = self.dims();
+        let mut pieces = self.pieces(x);
+        let mid: Vec<f64> = x.iter().map(|e| 0.5 * (e.lo + e.hi)).collect();
+        if mid.iter().zip(x).any(|(c, e)| !(e.lo <= *c && *c <= e.hi)) {
+            return pieces;
+        }
+        let at_mid: Vec<Enclosure> = mid.iter().map(|c| Enclosure::point(*c)).collect();
+        let centre = self.pieces(&at_mid);
+        let offsets: Vec<Enclosure> = x.iter().zip(&at_mid).map(|(e, c)| e.minus(*c)).collect();
+        let meet = |own: Enclosure, form: Enclosure| {
+            if own.nan || form.nan || own.lo.max(form.lo) > own.hi.min(form.hi) {
+                own
+            } else {
+                Enclosure::new(own.lo.max(form.lo), own.hi.min(form.hi))
+            }
+        };
+        for (b, p) in pieces.iter_mut().enumerate() {
+            let Some(axes) = &self.gradients[b] else {
+                continue;
+            };
+            let d: Vec<Vec<Enclosure>> = axes
+                .iter()
+                .map(|t| {
+                    let mut d = vec![Enclosure::point(0.0); t.outputs()];
+                    t.eval(x, &mut d);
+                    d
+                })
+                .collect();
+            let form =
+                |k: usize, at: Enclosure| (0..n).fold(at, |v, i| v.plus(d[i][k].times(offsets[i])));
+            let c = &centre[b];
+            for j in 0..m {
+                p.a[j] = meet(p.a[j], form(j, c.a[j]));
+            }
+            p.psi = meet(p.psi, form(m, c.psi));
+            for k in 0..l {
+                p.c[k] = meet(p.c[k], form(m + 1 + k, c.c[k]));
+            }
+            for kq in 0..l * l {
+                p.q[kq] = meet(p.q[kq], form(m + 1 + l + kq, c.q[kq]));
+            }
+            for k in 0..l {
+                p.lm_h[k] = meet(p.lm_h[k], form(m + 1 + l + l * l + k, c.lm_h[k]));
+            }
+        }
+        pieces
     }
 
     fn relative_degree(&self, b: usize) -> usize {
@@ -288,15 +352,21 @@ impl<'a> Rows<'a> {
     }
 
     /// How far barrier `b`'s row can fall during one hold from a state of `x` with a
-    /// control in `u`, over the held states `e`: `hold sum_i G_i V_i` (`G_i` bounds
-    /// the row's slope along `x_i`, `V_i` the speed of `x_i`). Infinite when unbounded.
+    /// control in `u`, over the held states `e`: `hold (max(0, -D) + sum_k L_k D_k)`,
+    /// `D` the least rate of the row along the flow (`sum_i (d row / d x_i) x_i'`,
+    /// signed), `D_k` the largest `|d LM_k h / dt|`. Infinite when unbounded or when
+    /// the barrier has no gradients.
     pub fn margin(&self, b: usize, e: &[Enclosure], u: &[Enclosure], hold: f64) -> f64 {
         let (n, m, l) = self.dims();
-        let speed = self.velocity(e, u);
-        let rate = &self.model.system.rate_bound;
-        let mut total = Enclosure::point(0.0);
+        let Some(axes) = &self.gradients[b] else {
+            return f64::INFINITY;
+        };
+        let velocity = self.velocity(e, u);
+        let rate_bound = &self.model.system.rate_bound;
+        let mut rate = Enclosure::point(0.0);
+        let mut lm_rate = vec![Enclosure::point(0.0); l];
         for i in 0..n {
-            let tape = &self.gradients[b][i];
+            let tape = &axes[i];
             let mut d = vec![Enclosure::point(0.0); tape.outputs()];
             tape.eval(e, &mut d);
             let mut g = d[m];
@@ -314,20 +384,22 @@ impl<'a> Rows<'a> {
                     g = g.plus(d[m + 1 + l + k * l + q].times(ww));
                 }
             }
-            let mut slope = Enclosure::point(g.mag());
-            if self.relative_degree(b) == 2 {
-                for k in 0..l {
-                    let d_lm = Enclosure::point(d[m + 1 + l + l * l + k].mag());
-                    slope = slope.plus(Enclosure::point(rate[k]).times(d_lm));
-                }
-            }
-            total = total.plus(slope.times(Enclosure::point(speed[i].mag())));
-            if total.nan {
-                return f64::INFINITY;
+            rate = rate.plus(g.times(velocity[i]));
+            for (k, r) in lm_rate.iter_mut().enumerate() {
+                *r = r.plus(d[m + 1 + l + l * l + k].times(velocity[i]));
             }
         }
-        let margin = total.times(Enclosure::point(hold));
-        if margin.nan {
+        if rate.nan || rate.lo.is_nan() || lm_rate.iter().any(|r| r.nan) {
+            return f64::INFINITY;
+        }
+        let mut fall = Enclosure::point(if rate.lo < 0.0 { -rate.lo } else { 0.0 });
+        if self.relative_degree(b) == 2 {
+            for (k, r) in lm_rate.iter().enumerate() {
+                fall = fall.plus(Enclosure::point(rate_bound[k]).times(Enclosure::point(r.mag())));
+            }
+        }
+        let margin = fall.times(Enclosure::point(hold));
+        if margin.nan || margin.hi.is_nan() {
             f64::INFINITY
         } else {
             margin.hi

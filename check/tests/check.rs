@@ -246,6 +246,7 @@ fn the_network_enclosure_holds_both_kernels_at_sampled_states() {
 
 #[test]
 fn the_row_pieces_hold_the_deployed_rows_at_sampled_states() {
+    // Boxes of sides 0.001 to 0.2 about random states, 10 states in each.
     for name in [
         "water_vehicle.toml",
         "unicycle_accel.toml",
@@ -257,28 +258,38 @@ fn the_row_pieces_hold_the_deployed_rows_at_sampled_states() {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
         for _ in 0..200 {
             let c: Vec<f64> = (0..n).map(|_| rng.random_range(-3.0..3.0)).collect();
-            let x: Vec<Enclosure> = c.iter().map(|v| Enclosure::new(*v, v + 1e-3)).collect();
-            let pieces = rows.pieces(&x);
-            let s: Vec<f64> = c
-                .iter()
-                .map(|v| v + 1e-3 * rng.random_range(0.0..=1.0))
-                .collect();
-            // The deployed values are rounded: a tolerance far below any real error.
-            let near = |e: &Enclosure, v: f64| {
-                let slack = 1e-9 * (1.0 + v.abs());
-                e.nan || (e.lo - slack <= v && v <= e.hi + slack)
-            };
-            model.rows_tape().rows(&model.barriers, &s, |b, r| {
-                let p = &pieces[b];
-                assert!(near(&p.h, r.h), "{name} h");
-                assert!(near(&p.psi, r.psi_x), "{name} Psi: {:?} {}", p.psi, r.psi_x);
-                for j in 0..m {
-                    assert!(near(&p.a[j], r.lg_lf_h[j]), "{name} a");
+            let side = rng.random_range(1e-3..0.2);
+            let x: Vec<Enclosure> = c.iter().map(|v| Enclosure::new(*v, v + side)).collect();
+            // The pieces alone and by their mean-value forms.
+            for pieces in [rows.pieces(&x), rows.pieces_centred(&x)] {
+                for _ in 0..10 {
+                    let s: Vec<f64> = c
+                        .iter()
+                        .map(|v| v + side * rng.random_range(0.0..=1.0))
+                        .collect();
+                    // The deployed values are rounded: a tolerance far below any real error.
+                    let near = |e: &Enclosure, v: f64| {
+                        let slack = 1e-9 * (1.0 + v.abs());
+                        e.nan || (e.lo - slack <= v && v <= e.hi + slack)
+                    };
+                    model.rows_tape().rows(&model.barriers, &s, |b, r| {
+                        let p = &pieces[b];
+                        assert!(near(&p.h, r.h), "{name} h");
+                        assert!(near(&p.psi, r.psi_x), "{name} Psi: {:?} {}", p.psi, r.psi_x);
+                        for j in 0..m {
+                            assert!(near(&p.a[j], r.lg_lf_h[j]), "{name} a");
+                        }
+                        let l = model.system.l();
+                        for k in 0..l {
+                            assert!(near(&p.c[k], r.p_lin[k]), "{name} c");
+                            assert!(near(&p.lm_h[k], r.lm_h[k]), "{name} LM h");
+                            for q in 0..l {
+                                assert!(near(&p.q[k * l + q], r.p_quad[k][q]), "{name} Q");
+                            }
+                        }
+                    });
                 }
-                for k in 0..model.system.l() {
-                    assert!(near(&p.c[k], r.p_lin[k]), "{name} c");
-                }
-            });
+            }
         }
     }
 }

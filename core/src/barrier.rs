@@ -894,6 +894,48 @@ pub struct RowEnclosure {
 }
 
 impl RowEnclosure {
+    /// The pieces `a`, `Psi`, `c`, `Q` and `LM h` tightened by their mean-value forms
+    /// over the box `x`: `p(x) in p(mid) + sum_i (dp/dx_i)(x) (x_i - mid_i)`, with
+    /// `p(mid)` from `centre` (the enclosure at the point `mid`) and the gradients over
+    /// the box in `gradient` (axis-major, [`crate::row_gradients::RowGradients::over`]),
+    /// each met with the piece's own enclosure. The form needs each piece continuous
+    /// on the box with its symbolic gradient there; a box where a gradient may be
+    /// infinite or NaN keeps its own enclosure.
+    pub fn tighten_centred(
+        &mut self,
+        centre: &RowEnclosure,
+        x: &[Interval],
+        mid: &[f64],
+        gradient: &[Interval],
+    ) {
+        let (m, l) = (self.m, self.l);
+        let per_axis = m + 1 + l + l * l + l;
+        let offsets: Vec<Interval> = x
+            .iter()
+            .zip(mid)
+            .map(|(xi, c)| xi.sub(Interval::point(*c)))
+            .collect();
+        let form = |p: usize, at_mid: Interval| {
+            let mut v = at_mid;
+            for (i, d) in offsets.iter().enumerate() {
+                v = v.add(gradient[i * per_axis + p].mul(*d));
+            }
+            v
+        };
+        for j in 0..m {
+            self.a[j] = self.a[j].tightened_by(form(j, centre.a[j]));
+        }
+        self.psi_x = self.psi_x.tightened_by(form(m, centre.psi_x));
+        for k in 0..l {
+            self.p_lin[k] = self.p_lin[k].tightened_by(form(m + 1 + k, centre.p_lin[k]));
+            for q in 0..l {
+                self.p_quad[k][q] = self.p_quad[k][q]
+                    .tightened_by(form(m + 1 + l + k * l + q, centre.p_quad[k][q]));
+            }
+            self.lm_h[k] = self.lm_h[k].tightened_by(form(m + 1 + l + l * l + k, centre.lm_h[k]));
+        }
+    }
+
     /// Whether some piece may be NaN somewhere in the box: then nothing about the box
     /// is proven (not verified, not dropped, not cleared, not proven infeasible).
     pub fn may_be_nan(&self) -> bool {

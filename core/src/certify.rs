@@ -33,7 +33,7 @@
 //! control meets the row). Volumes are of the layers: each box counts the share of the
 //! states drawn in it that lie in `K` and in some layer.
 
-use crate::barrier::{RowEnclosure, RowsTape};
+use crate::barrier::{RowEnclosure, RowsGraph, RowsTape};
 use crate::error::{Error, Result};
 use crate::held_step::HeldStep;
 use crate::interval::Interval;
@@ -41,6 +41,7 @@ use crate::limits::*;
 use crate::model::Model;
 use crate::nn::Mlp;
 use crate::qp::{admits_control, safe_window};
+use crate::row_gradients::{RowGradients, MAX_GRADIENTS};
 use crate::shard::Shard;
 use crate::symbolic::Scalar;
 use crate::system::BoxSet;
@@ -464,6 +465,20 @@ pub fn certify_parts(
     } else {
         None
     };
+    let config_error = |e: crate::symbolic::SymbolicError| {
+        Error::argument("config", format!("the rows' gradients: {e}"))
+    };
+    let own_gradients;
+    let gradients = match &held_step {
+        Some(h) => h.gradients(),
+        None => {
+            let (m, l) = (model.system.m(), model.system.l());
+            let mut rows = RowsGraph::new(&model.system, &model.barriers).map_err(config_error)?;
+            own_gradients = RowGradients::new(&mut rows, model.barriers.len(), n, m, l)
+                .map_err(config_error)?;
+            &own_gradients
+        }
+    };
     let width: Vec<f64> = (0..n)
         .map(|i| (region.upper[i] - region.lower[i]).max(1e-12))
         .collect();
@@ -486,6 +501,7 @@ pub fn certify_parts(
                 mlp,
                 tape,
                 held_step.as_ref(),
+                gradients,
                 &width,
                 lo,
                 hi,
@@ -793,6 +809,7 @@ fn branch_and_bound(
     mlp: &Mlp,
     tape: &RowsTape,
     held: Option<&HeldStep>,
+    gradients: &RowGradients,
     width: &[f64],
     lo: Vec<f64>,
     hi: Vec<f64>,
@@ -805,6 +822,7 @@ fn branch_and_bound(
         mlp,
         tape,
         held,
+        gradients,
         features: mlp.features.bounds()?,
         u_box: model.system.u_box.as_ref().map(|b| {
             (0..model.system.m())
@@ -961,6 +979,8 @@ struct Judge<'a> {
     mlp: &'a Mlp,
     tape: &'a RowsTape,
     held: Option<&'a HeldStep>,
+    /// The rows' gradients, for the mean-value form of their pieces over a box.
+    gradients: &'a RowGradients,
     features: crate::nn::FeatureBounds,
     /// `U` as intervals (`None`: unbounded).
     u_box: Option<Vec<Interval>>,
@@ -1002,8 +1022,20 @@ impl Judge<'_> {
         let (n, m) = (model.system.n(), model.system.m());
         let w_box = &model.system.w_box;
         let x: Vec<Interval> = (0..n).map(|i| Interval::new(lo[i], hi[i])).collect();
-        let enclosures = self.enclose(&x);
+        let mut enclosures = self.enclose(&x);
         let mut nan = enclosures.iter().any(RowEnclosure::may_be_nan);
+        // Each piece also by its mean-value form about the box's centre.
+        if !nan {
+            let mid: Vec<f64> = (0..n).map(|i| 0.5 * (lo[i] + hi[i])).collect();
+            let at_mid: Vec<Interval> = mid.iter().map(|c| Interval::point(*c)).collect();
+            let centre = self.enclose(&at_mid);
+            let mut gradient = [Interval::point(0.0); MAX_GRADIENTS];
+            for (b, e) in enclosures.iter_mut().enumerate() {
+                if self.gradients.over(b, &x, &mut gradient) {
+                    e.tighten_centred(&centre[b], &x, &mid, &gradient);
+                }
+            }
+        }
         // Only a number below zero drops a box (NaN proves nothing).
         if !nan
             && enclosures

@@ -23,12 +23,12 @@
 //!
 //! [`RowsTape`]: crate::barrier::RowsTape
 
-use crate::barrier::{Barrier, RowsGraph, RowsTape};
+use crate::barrier::{Barrier, RowsGraph};
 use crate::interval::Interval;
 use crate::limits::*;
+use crate::row_gradients::{RowGradients, MAX_GRADIENTS};
 use crate::symbolic::{NodeId, Scalar, SymbolicError, Tape};
 use crate::system::{BoxSet, System};
-use std::ops::Range;
 
 /// Gradients of the rows' pieces and the vector field, compiled for one system and
 /// its barriers, with the hold they are used at.
@@ -40,29 +40,11 @@ pub struct HeldStep {
     l: usize,
     /// `f` (n), then `g` row-major (n x m).
     dynamics: Tape,
-    /// Per barrier: tapes over ranges of state axes, each writing, axis by axis, the
-    /// derivatives of [`Piece`]s in order.
-    gradients: Vec<Vec<(Tape, Range<usize>)>>,
+    gradients: RowGradients,
     relative_degree: Vec<usize>,
     disturbance_matrix: [[f64; MAX_DISTURBANCES]; MAX_STATES],
     w_box: BoxSet,
     rate_bound: [f64; MAX_DISTURBANCES],
-}
-
-/// The pieces of a row whose gradients are taken: `a` (m), `Psi`, `c` (l), `Q` (l x l),
-/// `LM h` (l), as offsets into one barrier's outputs of [`RowsGraph`].
-fn pieces(m: usize, l: usize) -> Vec<usize> {
-    let lm_h = 2;
-    let a = 2 + l + m;
-    let psi = a + m;
-    let c = psi + 1;
-    let q = c + l;
-    let mut p: Vec<usize> = (a..a + m).collect();
-    p.push(psi);
-    p.extend(c..c + l);
-    p.extend(q..q + l * l);
-    p.extend(lm_h..lm_h + l);
-    p
 }
 
 impl HeldStep {
@@ -81,33 +63,7 @@ impl HeldStep {
             }
         }
         let dynamics = rows.graph.tape(&field)?;
-        let per = RowsTape::per_barrier(m, l);
-        let wanted = pieces(m, l);
-        let mut gradients = Vec::with_capacity(barriers.len());
-        for b in 0..barriers.len() {
-            let of = |axes: Range<usize>, rows: &mut RowsGraph| {
-                let mut out = Vec::new();
-                for i in axes.clone() {
-                    for p in &wanted {
-                        out.push(rows.graph.derivative(rows.outputs[b * per + p], i)?);
-                    }
-                }
-                Ok::<_, SymbolicError>((rows.graph.tape(&out), axes))
-            };
-            // One tape for all axes; one per axis when that does not fit.
-            let (whole, axes) = of(0..n, &mut rows)?;
-            let tapes = match whole {
-                Ok(t) => vec![(t, axes)],
-                Err(SymbolicError::TooLarge(_)) => (0..n)
-                    .map(|i| {
-                        let (t, axes) = of(i..i + 1, &mut rows)?;
-                        Ok((t?, axes))
-                    })
-                    .collect::<std::result::Result<_, SymbolicError>>()?,
-                Err(e) => return Err(e),
-            };
-            gradients.push(tapes);
-        }
+        let gradients = RowGradients::new(&mut rows, barriers.len(), n, m, l)?;
         Ok(HeldStep {
             hold,
             n,
@@ -190,6 +146,11 @@ impl HeldStep {
         None
     }
 
+    /// The rows' gradients the margin is taken from.
+    pub fn gradients(&self) -> &RowGradients {
+        &self.gradients
+    }
+
     /// Each barrier's margin (into `out`): how far below its value at the sample the
     /// robust row can fall during the hold, from a state in `x` with a control in `u`.
     /// Infinite when the enclosure does not close.
@@ -201,33 +162,34 @@ impl HeldStep {
         let (m, l) = (self.m, self.l);
         let w = self.w();
         let velocity = self.velocity(&e, u, &w);
-        let per_axis = m + 1 + l + l * l + l;
-        for (b, tapes) in self.gradients.iter().enumerate() {
+        let per_axis = self.gradients.per_axis();
+        let mut d = [Interval::point(0.0); MAX_GRADIENTS];
+        for b in 0..out.len() {
+            if !self.gradients.over(b, &e, &mut d) {
+                out[b] = f64::INFINITY;
+                continue;
+            }
             // `d r / dt` along the flow (signed: only a fall costs margin), and
             // `d LM_k h / dt` for the rate term.
             let mut rate = Interval::point(0.0);
             let mut lm_rate = [Interval::point(0.0); MAX_DISTURBANCES];
-            for (tape, axes) in tapes {
-                tape.with_outputs(&e, |d| {
-                    for (slot, i) in axes.clone().enumerate() {
-                        let at = |p: usize| d.get(slot * per_axis + p);
-                        let mut g = at(m);
-                        for j in 0..m {
-                            g = g.add(at(j).mul(u[j]));
-                        }
-                        for k in 0..l {
-                            g = g.add(at(m + 1 + k).mul(w[k]));
-                            for q in 0..l {
-                                let ww = if k == q { w[k].powi(2) } else { w[k].mul(w[q]) };
-                                g = g.add(at(m + 1 + l + k * l + q).mul(ww));
-                            }
-                        }
-                        rate = rate.add(g.mul(velocity[i]));
-                        for (k, r) in lm_rate[..l].iter_mut().enumerate() {
-                            *r = r.add(at(m + 1 + l + l * l + k).mul(velocity[i]));
-                        }
+            for (i, v) in velocity.iter().enumerate() {
+                let at = |p: usize| d[i * per_axis + p];
+                let mut g = at(m);
+                for j in 0..m {
+                    g = g.add(at(j).mul(u[j]));
+                }
+                for k in 0..l {
+                    g = g.add(at(m + 1 + k).mul(w[k]));
+                    for q in 0..l {
+                        let ww = if k == q { w[k].powi(2) } else { w[k].mul(w[q]) };
+                        g = g.add(at(m + 1 + l + k * l + q).mul(ww));
                     }
-                });
+                }
+                rate = rate.add(g.mul(*v));
+                for (k, r) in lm_rate[..l].iter_mut().enumerate() {
+                    *r = r.add(at(m + 1 + l + l * l + k).mul(*v));
+                }
             }
             // NaN anywhere proves nothing (and `f64::max` would hide it).
             if rate.is_nan() || lm_rate[..l].iter().any(Interval::is_nan) {

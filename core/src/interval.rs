@@ -179,6 +179,21 @@ impl Interval {
         Interval::outward(self.lo - r, self.hi + r, 1)
     }
 
+    /// The meet of two enclosures of the same values: `self` when either may be NaN
+    /// (a NaN `self` stays NaN; a NaN `o` proves nothing) or when they do not meet
+    /// (which only an enclosure that is not one can make).
+    pub fn tightened_by(&self, o: Interval) -> Interval {
+        if self.is_nan() || o.is_nan() {
+            return *self;
+        }
+        let (lo, hi) = (self.lo.max(o.lo), self.hi.min(o.hi));
+        if lo <= hi {
+            Interval { lo, hi }
+        } else {
+            *self
+        }
+    }
+
     pub fn hull(&self, o: &Interval) -> Interval {
         Interval::hull_of(&[self.lo, self.hi, o.lo, o.hi])
     }

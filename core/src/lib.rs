@@ -41,6 +41,7 @@ pub mod nn;
 pub mod policy;
 pub mod qp;
 pub mod reference;
+pub mod row_gradients;
 pub mod scenario;
 pub mod shard;
 pub mod simulate;

@@ -111,6 +111,23 @@ impl Graph {
         self.nodes[id as usize]
     }
 
+    /// Whether some node that `id` is computed from (itself included) satisfies `pred`.
+    pub fn reaches(&self, id: NodeId, pred: impl Fn(&Node) -> bool) -> bool {
+        let mut seen = vec![false; self.nodes.len()];
+        let mut stack = vec![id];
+        while let Some(at) = stack.pop() {
+            if std::mem::replace(&mut seen[at as usize], true) {
+                continue;
+            }
+            let node = self.node(at);
+            if pred(&node) {
+                return true;
+            }
+            stack.extend(children(&node));
+        }
+        false
+    }
+
     fn constant_of(&self, id: NodeId) -> Option<f64> {
         match self.node(id) {
             Node::Const(c) => Some(c),
