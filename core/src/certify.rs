@@ -1030,8 +1030,11 @@ impl Judge<'_> {
             let at_mid: Vec<Interval> = mid.iter().map(|c| Interval::point(*c)).collect();
             let centre = self.enclose(&at_mid);
             let mut gradient = [Interval::point(0.0); MAX_GRADIENTS];
+            // The form's segments start at the centre, which must lie in the box (it
+            // does unless `lo + hi` overflows).
+            let inside = (0..n).all(|i| lo[i] <= mid[i] && mid[i] <= hi[i]);
             for (b, e) in enclosures.iter_mut().enumerate() {
-                if self.gradients.over(b, &x, &mut gradient) {
+                if inside && self.gradients.over(b, &x, &mut gradient) {
                     e.tighten_centred(&centre[b], &x, &mid, &gradient);
                 }
             }
