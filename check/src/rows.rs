@@ -6,9 +6,9 @@
 
 use crate::enclosure::Enclosure;
 use cbfd_core::barrier::{RowsGraph, RowsTape};
-use cbfd_core::expr::Func2;
 use cbfd_core::model::Model;
-use cbfd_core::symbolic::{Node, NodeId, SymbolicError, Tape};
+use cbfd_core::row_gradients::may_jump;
+use cbfd_core::symbolic::{NodeId, SymbolicError, Tape};
 
 /// One barrier's pieces over a box, in the order of [`RowsTape::per_barrier`].
 #[derive(Clone, Debug)]
@@ -96,12 +96,10 @@ impl<'a> Rows<'a> {
         wanted.extend(2..2 + l);
         let mut gradients = Vec::new();
         for b in 0..model.barriers.len() {
-            let jumps = wanted.iter().any(|p| {
-                rows.graph.reaches(rows.outputs[b * per + p], |node| {
-                    matches!(node, Node::Call2(Func2::Atan2, ..))
-                })
-            });
-            if jumps {
+            if wanted
+                .iter()
+                .any(|p| may_jump(&rows.graph, rows.outputs[b * per + p]))
+            {
                 gradients.push(None);
                 continue;
             }

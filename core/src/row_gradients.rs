@@ -14,12 +14,21 @@ use crate::barrier::{RowsGraph, RowsTape};
 use crate::expr::Func2;
 use crate::interval::Interval;
 use crate::limits::*;
-use crate::symbolic::{Node, SymbolicError, Tape};
+use crate::symbolic::{Graph, Node, NodeId, SymbolicError, Tape};
 use std::ops::Range;
 
 /// Most values [`RowGradients::over`] writes: every piece by every axis.
 pub const MAX_GRADIENTS: usize =
     MAX_STATES * (MAX_INPUTS + 1 + 2 * MAX_DISTURBANCES + MAX_DISTURBANCES * MAX_DISTURBANCES);
+
+/// Whether the value of `id` may jump where its symbolic derivative is finite: it is
+/// computed from an `atan2` (its branch cut).
+pub fn may_jump(graph: &Graph, id: NodeId) -> bool {
+    graph.reaches(id, |node| matches!(node, Node::Call2(Func2::Atan2, ..)))
+}
+
+/// One barrier's tapes, each over a range of state axes.
+type AxisTapes = Vec<(Tape, Range<usize>)>;
 
 /// Per barrier, tapes over ranges of state axes, each writing, axis by axis, the
 /// derivatives of the pieces in order; `None` for a barrier whose pieces may jump.
@@ -27,7 +36,7 @@ pub const MAX_GRADIENTS: usize =
 pub struct RowGradients {
     m: usize,
     l: usize,
-    tapes: Vec<Option<Vec<(Tape, Range<usize>)>>>,
+    tapes: Vec<Option<AxisTapes>>,
 }
 
 /// The pieces of a row whose gradients are taken: `a` (m), `Psi`, `c` (l), `Q` (l x l),
@@ -60,12 +69,10 @@ impl RowGradients {
         let wanted = pieces(m, l);
         let mut tapes = Vec::with_capacity(barriers);
         for b in 0..barriers {
-            let jumps = wanted.iter().any(|p| {
-                rows.graph.reaches(rows.outputs[b * per + p], |node| {
-                    matches!(node, Node::Call2(Func2::Atan2, ..))
-                })
-            });
-            if jumps {
+            if wanted
+                .iter()
+                .any(|p| may_jump(&rows.graph, rows.outputs[b * per + p]))
+            {
                 tapes.push(None);
                 continue;
             }
