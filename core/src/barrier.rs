@@ -895,26 +895,21 @@ pub struct RowEnclosure {
 
 impl RowEnclosure {
     /// The pieces `a`, `Psi`, `c`, `Q` and `LM h` tightened by their mean-value forms
-    /// over the box `x`: `p(x) in p(mid) + sum_i (dp/dx_i)(x) (x_i - mid_i)`, with
-    /// `p(mid)` from `centre` (the enclosure at the point `mid`) and the gradients over
-    /// the box in `gradient` (axis-major, [`crate::row_gradients::RowGradients::over`]),
-    /// each met with the piece's own enclosure. The form needs each piece continuous
-    /// on the box with its symbolic gradient there; a box where a gradient may be
-    /// infinite or NaN keeps its own enclosure.
+    /// over the box `X`: `p(x) in p(mid) + sum_i (dp/dx_i)(X) (X_i - mid_i)`, with
+    /// `p(mid)` from `centre` (the enclosure at the point `mid`, which lies in `X`),
+    /// `offsets` the intervals `X_i - mid_i` and the gradients over the box in
+    /// `gradient` (axis-major, [`crate::row_gradients::RowGradients::over`]), each met
+    /// with the piece's own enclosure. The form needs each piece continuous on the box
+    /// with its symbolic gradient there; a box where a gradient may be infinite or NaN
+    /// keeps its own enclosure.
     pub fn tighten_centred(
         &mut self,
         centre: &RowEnclosure,
-        x: &[Interval],
-        mid: &[f64],
+        offsets: &[Interval],
         gradient: &[Interval],
     ) {
         let (m, l) = (self.m, self.l);
         let per_axis = m + 1 + l + l * l + l;
-        let offsets: Vec<Interval> = x
-            .iter()
-            .zip(mid)
-            .map(|(xi, c)| xi.sub(Interval::point(*c)))
-            .collect();
         let form = |p: usize, at_mid: Interval| {
             let mut v = at_mid;
             for (i, d) in offsets.iter().enumerate() {

@@ -1033,9 +1033,10 @@ impl Judge<'_> {
             // The form's segments start at the centre, which must lie in the box (it
             // does unless `lo + hi` overflows).
             let inside = (0..n).all(|i| lo[i] <= mid[i] && mid[i] <= hi[i]);
+            let offsets: Vec<Interval> = x.iter().zip(&at_mid).map(|(xi, c)| xi.sub(*c)).collect();
             for (b, e) in enclosures.iter_mut().enumerate() {
                 if inside && self.gradients.over(b, &x, &mut gradient) {
-                    e.tighten_centred(&centre[b], &x, &mid, &gradient);
+                    e.tighten_centred(&centre[b], &offsets, &gradient);
                 }
             }
         }

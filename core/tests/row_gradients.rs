@@ -8,6 +8,7 @@ use cbfd_core::held_step::HeldStep;
 use cbfd_core::interval::Interval;
 use cbfd_core::prelude::*;
 use cbfd_core::row_gradients::{RowGradients, MAX_GRADIENTS};
+use cbfd_core::symbolic::Scalar;
 use rand::rngs::Xoshiro256PlusPlus;
 use rand::{RngExt, SeedableRng};
 
@@ -79,6 +80,7 @@ fn the_centred_pieces_hold_every_value_in_their_box() {
             tape.enclose(&sc.barriers, &x, |_, e| boxes.push(e.clone()));
             let mut centres: Vec<RowEnclosure> = Vec::new();
             tape.enclose(&sc.barriers, &at_mid, |_, e| centres.push(e.clone()));
+            let offsets: Vec<Interval> = x.iter().zip(&at_mid).map(|(xi, c)| xi.sub(*c)).collect();
             let mut d = [Interval::point(0.0); MAX_GRADIENTS];
             let mut tightened = boxes.clone();
             for (b, e) in tightened.iter_mut().enumerate() {
@@ -86,7 +88,7 @@ fn the_centred_pieces_hold_every_value_in_their_box() {
                     grads.over(b, &x, &mut d),
                     "{name}: barrier {b} has no gradients"
                 );
-                e.tighten_centred(&centres[b], &x, &mid, &d);
+                e.tighten_centred(&centres[b], &offsets, &d);
                 natural_width += boxes[b].psi_x.width();
                 centred_width += e.psi_x.width();
             }
