@@ -143,6 +143,11 @@ pub struct NnConfig {
     pub row_loss: f64,
     /// The distance inside every row the row loss asks for.
     pub row_margin: f64,
+    /// The share of each epoch's samples (and of the validation loss) taken from the
+    /// states drawn over a certificate's layers, the rest from the episodes' states
+    /// (`None`: the dataset drawn as a whole). Millions of layer states otherwise
+    /// drown the episodes that carry the way to the goal.
+    pub layer_share: Option<f64>,
 }
 
 impl Default for NnConfig {
@@ -161,6 +166,7 @@ impl Default for NnConfig {
             seed: 3,
             row_loss: 0.0,
             row_margin: 0.05,
+            layer_share: None,
         }
     }
 }
@@ -1278,6 +1284,11 @@ fn run_settings(raw: &ScenarioFile, horizon_s: f64, dt: f64, n: usize) -> Result
     ] {
         if !(v.is_finite() && v >= 0.0) {
             return Err(Error::invalid(key, "must be finite and >= 0"));
+        }
+    }
+    if let Some(share) = nn.layer_share {
+        if !(0.0..=1.0).contains(&share) {
+            return Err(Error::invalid("nn.layer_share", "must be within [0, 1]"));
         }
     }
     if !(nn.weight_decay.is_finite() && nn.weight_decay >= 0.0) {

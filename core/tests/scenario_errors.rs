@@ -140,6 +140,20 @@ fn each_bad_field_is_named() {
             "nn.activation",
         ),
         (
+            replaced(
+                "activation = \"relu\"",
+                "activation = \"relu\"\nlayer_share = 1.5",
+            ),
+            "nn.layer_share",
+        ),
+        (
+            replaced(
+                "activation = \"relu\"",
+                "activation = \"relu\"\nlayer_share = nan",
+            ),
+            "nn.layer_share",
+        ),
+        (
             replaced("p = 0.5", "p = 0.5\nselect = \"certified\""),
             "dagger.select",
         ),

@@ -474,7 +474,7 @@ fn label_certificate_states(
         if teacher.control(x, &mut u[..m]).status != QpStatus::Solved {
             expert.control(x, &mut u[..m]);
         }
-        dataset.push(x, &u[..m]);
+        dataset.push_from_layers(x, &u[..m]);
     };
     let mut added = 0;
     for w in &report.witnesses {

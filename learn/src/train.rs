@@ -22,6 +22,10 @@ pub struct Dataset {
     pub m: usize,
     pub states: Vec<f64>,
     pub labels: Vec<f64>,
+    /// Per sample: drawn over a certificate's layers (its witnesses, states in its
+    /// falsified boxes, `dagger.layer_samples`) rather than along an episode.
+    /// `nn.layer_share` weighs the two parts.
+    pub from_layers: Vec<bool>,
 }
 
 impl Dataset {
@@ -31,6 +35,7 @@ impl Dataset {
             m,
             states: Vec::new(),
             labels: Vec::new(),
+            from_layers: Vec::new(),
         }
     }
     pub fn len(&self) -> usize {
@@ -39,13 +44,23 @@ impl Dataset {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// A state visited along an episode, and its label.
     pub fn push(&mut self, x: &[f64], u: &[f64]) {
+        self.push_from(x, u, false);
+    }
+    /// A state drawn over a certificate's layers, and its label.
+    pub fn push_from_layers(&mut self, x: &[f64], u: &[f64]) {
+        self.push_from(x, u, true);
+    }
+    fn push_from(&mut self, x: &[f64], u: &[f64], from_layers: bool) {
         self.states.extend_from_slice(&x[..self.n]);
         self.labels.extend_from_slice(&u[..self.m]);
+        self.from_layers.push(from_layers);
     }
     pub fn extend(&mut self, other: &Dataset) {
         self.states.extend_from_slice(&other.states);
         self.labels.extend_from_slice(&other.labels);
+        self.from_layers.extend_from_slice(&other.from_layers);
     }
     pub fn state(&self, i: usize) -> &[f64] {
         &self.states[i * self.n..(i + 1) * self.n]
@@ -54,13 +69,16 @@ impl Dataset {
         &self.labels[i * self.m..(i + 1) * self.m]
     }
 
-    /// As safetensors (`states` `[N, n]`, `labels` `[N, m]`, f64).
+    /// As safetensors (`states` `[N, n]`, `labels` `[N, m]`, f64; `from_layers`
+    /// `[N]`, u8 0 or 1).
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         use safetensors::tensor::{Dtype, TensorView};
         let sb: Vec<u8> = self.states.iter().flat_map(|v| v.to_le_bytes()).collect();
         let lb: Vec<u8> = self.labels.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let fb: Vec<u8> = self.from_layers.iter().map(|&f| f as u8).collect();
         let n = self.len();
         let views = vec![
+            ("from_layers", TensorView::new(Dtype::U8, vec![n], &fb)),
             ("labels", TensorView::new(Dtype::F64, vec![n, self.m], &lb)),
             ("states", TensorView::new(Dtype::F64, vec![n, self.n], &sb)),
         ];
@@ -100,11 +118,31 @@ impl Dataset {
         if ss[0] != ls[0] {
             return Err(bad("states and labels differ in length".into()));
         }
+        // A dataset written without it holds episodes alone.
+        let from_layers = match st.tensor("from_layers") {
+            Err(_) => vec![false; ss[0]],
+            Ok(t) => {
+                if t.dtype() != safetensors::Dtype::U8 || t.shape() != [ss[0]] {
+                    return Err(bad(format!(
+                        "`from_layers` is not a u8 tensor of {} samples",
+                        ss[0]
+                    )));
+                }
+                t.data()
+                    .iter()
+                    .map(|&b| match b {
+                        0 | 1 => Ok(b == 1),
+                        _ => Err(bad(format!("`from_layers` holds {b}, not 0 or 1"))),
+                    })
+                    .collect::<Result<_>>()?
+            }
+        };
         Ok(Dataset {
             n: ss[1],
             m: ls[1],
             states,
             labels,
+            from_layers,
         })
     }
 }
@@ -325,6 +363,9 @@ struct Split {
     /// `((a, b) of training, (a, b) of validation)`.
     rows: Option<((Tensor, Tensor), (Tensor, Tensor))>,
     n_tr: usize,
+    /// [`Dataset::from_layers`] of the training and the validation samples, in order.
+    tr_from_layers: Vec<bool>,
+    val_from_layers: Vec<bool>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -367,6 +408,11 @@ fn split(
         Ok::<_, candle_core::Error>((rows_of(train_idx)?, rows_of(val_idx)?))
     });
     let rows = rows.transpose().map_err(terr)?;
+    let from_layers = |idx: &[usize]| -> Vec<bool> {
+        idx.iter()
+            .map(|&i| data.from_layers.get(i).copied().unwrap_or(false))
+            .collect()
+    };
     Ok(Split {
         x_tr,
         y_tr,
@@ -374,6 +420,8 @@ fn split(
         y_val,
         rows,
         n_tr: train_idx.len(),
+        tr_from_layers: from_layers(train_idx),
+        val_from_layers: from_layers(val_idx),
     })
 }
 
@@ -484,6 +532,8 @@ pub fn train(
         y_val,
         rows,
         n_tr,
+        tr_from_layers,
+        val_from_layers,
     } = split(
         sc,
         data,
@@ -518,16 +568,70 @@ pub fn train(
             None => Ok(loss),
         }
     };
+    // With `nn.layer_share`, each epoch draws the layers' states and the episodes'
+    // at that share (each part cycled if it is short), and validates alike.
+    let shares = cfg.layer_share.and_then(|share| {
+        let part = |of: &[bool], layers: bool| -> Vec<u32> {
+            (0..of.len() as u32)
+                .filter(|&i| of[i as usize] == layers)
+                .collect()
+        };
+        let (layers, episodes) = (part(&tr_from_layers, true), part(&tr_from_layers, false));
+        let (val_layers, val_episodes) =
+            (part(&val_from_layers, true), part(&val_from_layers, false));
+        [&layers, &episodes, &val_layers, &val_episodes]
+            .iter()
+            .all(|p| !p.is_empty())
+            .then_some((share, layers, episodes, val_layers, val_episodes))
+    });
+    let pick = |idx: &[u32], t: &Tensor| -> candle_core::Result<Tensor> {
+        t.index_select(&Tensor::from_slice(idx, idx.len(), &dev)?, 0)
+    };
+    let val_rows = rows.as_ref().map(|(_, v)| v.clone());
+    // `(weight, x, y, rows)` of each part of the validation loss.
+    type ValPart = (f64, Tensor, Tensor, Option<(Tensor, Tensor)>);
+    let val_parts: Vec<ValPart> = match &shares {
+        None => vec![(1.0, x_val.clone(), y_val.clone(), val_rows)],
+        Some((share, _, _, val_layers, val_episodes)) => {
+            [(*share, val_layers), (1.0 - share, val_episodes)]
+                .into_iter()
+                .map(|(w, idx)| -> candle_core::Result<ValPart> {
+                    let rows = val_rows
+                        .as_ref()
+                        .map(|(a, b)| Ok::<_, candle_core::Error>((pick(idx, a)?, pick(idx, b)?)))
+                        .transpose()?;
+                    Ok((w, pick(idx, &x_val)?, pick(idx, &y_val)?, rows))
+                })
+                .collect::<candle_core::Result<_>>()
+                .map_err(terr)?
+        }
+    };
     let mut best = (f64::INFINITY, snapshot(&params).map_err(terr)?, 0.0);
     let mut since_best = 0;
     let mut epochs = 0;
     let mut perm: Vec<u32> = (0..n_tr as u32).collect();
+    let mut shares = shares;
     for epoch in 0..cfg.epochs {
-        perm.shuffle(&mut rng);
         let mut total = 0.0;
         let mut batches = 0;
         let take = cfg.samples_per_epoch.min(n_tr);
-        for chunk in perm[..take].chunks(cfg.batch_size) {
+        let drawn: &[u32] = match &mut shares {
+            None => {
+                perm.shuffle(&mut rng);
+                &perm[..take]
+            }
+            Some((share, layers, episodes, _, _)) => {
+                let from_layers = (*share * take as f64).round() as usize;
+                layers.shuffle(&mut rng);
+                episodes.shuffle(&mut rng);
+                perm.clear();
+                perm.extend(layers.iter().cycle().take(from_layers));
+                perm.extend(episodes.iter().cycle().take(take - from_layers));
+                perm.shuffle(&mut rng);
+                &perm
+            }
+        };
+        for chunk in drawn.chunks(cfg.batch_size) {
             let idx = Tensor::from_slice(chunk, chunk.len(), &dev).map_err(terr)?;
             let xb = x_tr.index_select(&idx, 0).map_err(terr)?;
             let yb = y_tr.index_select(&idx, 0).map_err(terr)?;
@@ -547,15 +651,14 @@ pub fn train(
             batches += 1;
         }
         let train_loss = total / batches.max(1) as f64;
-        let val = loss_of(
-            &params,
-            &x_val,
-            &y_val,
-            rows.as_ref().map(|(_, v)| v.clone()),
-        )
-        .and_then(|l| l.to_dtype(DType::F64))
-        .and_then(|l| l.to_scalar::<f64>())
-        .map_err(terr)?;
+        let mut val = 0.0;
+        for (weight, x, y, r) in &val_parts {
+            val += weight
+                * loss_of(&params, x, y, r.clone())
+                    .and_then(|l| l.to_dtype(DType::F64))
+                    .and_then(|l| l.to_scalar::<f64>())
+                    .map_err(terr)?;
+        }
         epochs = epoch + 1;
         on_epoch(epochs, train_loss, val);
         if !val.is_finite() {

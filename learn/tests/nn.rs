@@ -444,6 +444,56 @@ fn layer_samples_join_d_from_the_certificates_layers() {
     }
     // The layers ring every obstacle of the workspace; X0 holds few of them.
     assert!(outside_x0 > 2000, "{outside_x0} of 3000 outside X0");
+    // They are D's part from the layers (`nn.layer_share`); the episodes' are not.
+    let from_layers = &state.dataset.from_layers;
+    assert_eq!(from_layers.len(), state.dataset.len());
+    assert!(from_layers[end - r[0].witness_samples..end]
+        .iter()
+        .all(|&f| f));
+    assert!(!from_layers[..r[0].new_samples].iter().any(|&f| f));
+    let back = Dataset::from_safetensors(&state.dataset.to_safetensors().unwrap()).unwrap();
+    assert_eq!(back, state.dataset);
+}
+
+/// `nn.layer_share`: the episodes' and the layers' parts of `D` label the same states
+/// +1 and -1, the layers nine times as many. The imitation (MSE) settles on the mean
+/// of the labels as the epochs draw them: -0.8 with `D` drawn as a whole, `1 - 2 s`
+/// at a share `s`.
+#[test]
+fn the_layer_share_weighs_the_layers_against_the_episodes() {
+    let sc = scenario("double_integrator.toml");
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(9);
+    let mut data = Dataset::new(2, 1);
+    for k in 0..5000 {
+        let x = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+        if k % 10 == 0 {
+            data.push(&x, &[1.0]);
+        } else {
+            data.push_from_layers(&x, &[-1.0]);
+        }
+    }
+    let probes: Vec<[f64; 2]> = (0..200)
+        .map(|_| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)])
+        .collect();
+    for (share, want) in [(None, -0.8), (Some(0.5), 0.0), (Some(0.25), 0.5)] {
+        let mut cfg = quick_cfg(&sc);
+        cfg.loss = cbfd_core::scenario::Loss::Mse;
+        cfg.layer_share = share;
+        let (mlp, _) = train(&sc.model, &data, &cfg, None, 7, &mut |_, _, _| {}).unwrap();
+        let mean = probes
+            .iter()
+            .map(|x| {
+                let mut u = [0.0];
+                mlp.forward(x, &mut u);
+                u[0]
+            })
+            .sum::<f64>()
+            / probes.len() as f64;
+        assert!(
+            (mean - want).abs() < 0.1,
+            "share {share:?}: {mean} vs {want}"
+        );
+    }
 }
 
 /// `best` follows the stated order on reports made to disagree on each criterion.
