@@ -145,8 +145,8 @@ pub struct NnConfig {
     pub row_margin: f64,
     /// The share of each epoch's samples (and of the validation loss) taken from the
     /// states drawn over a certificate's layers, the rest from the episodes' states
-    /// (`None`: the dataset drawn as a whole). Millions of layer states otherwise
-    /// drown the episodes that carry the way to the goal.
+    /// (`None`, or a dataset without both parts: drawn as a whole): the episodes carry
+    /// the way to the goal, which millions of layer states can outweigh.
     pub layer_share: Option<f64>,
 }
 

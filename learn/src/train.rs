@@ -569,8 +569,9 @@ pub fn train(
         }
     };
     // With `nn.layer_share`, each epoch draws the layers' states and the episodes'
-    // at that share (each part cycled if it is short), and validates alike.
-    let shares = cfg.layer_share.and_then(|share| {
+    // at that share (each part cycled if it is short), and validates alike; a dataset
+    // without both parts (the first network's) is drawn as a whole.
+    let mut shares = cfg.layer_share.and_then(|share| {
         let part = |of: &[bool], layers: bool| -> Vec<u32> {
             (0..of.len() as u32)
                 .filter(|&i| of[i as usize] == layers)
@@ -610,7 +611,6 @@ pub fn train(
     let mut since_best = 0;
     let mut epochs = 0;
     let mut perm: Vec<u32> = (0..n_tr as u32).collect();
-    let mut shares = shares;
     for epoch in 0..cfg.epochs {
         let mut total = 0.0;
         let mut batches = 0;
