@@ -116,15 +116,22 @@ impl Pacing {
     /// sending again every `resend` until the give-up (lockstep). `None`: no reply in
     /// time, or a stop was asked for.
     pub fn exchange<E: Exchange>(&self, due: &Due, e: &mut E) -> Option<E::Reply> {
+        // Lockstep resends keep to a grid from the step's start, so the loop's own time
+        // does not stretch their period; a grid point already past is skipped.
+        let resend = (self.resend.as_nanos() as u64).max(1);
+        let start = due
+            .deadline_ns
+            .saturating_sub(self.give_up.as_nanos() as u64);
         loop {
             if !e.send() {
                 return None;
             }
             let until = match self.clock {
                 Clock::Realtime => due.deadline_ns,
-                Clock::Lockstep => due
-                    .deadline_ns
-                    .min(now_ns() + self.resend.as_nanos() as u64),
+                Clock::Lockstep => {
+                    let next = start + (now_ns().saturating_sub(start) / resend + 1) * resend;
+                    due.deadline_ns.min(next)
+                }
             };
             if let Some(reply) = e.wait(until) {
                 return Some(reply);
