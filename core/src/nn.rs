@@ -377,11 +377,14 @@ impl Mlp {
     }
 
     /// The network saturated to `model`'s `U` when it has one (unsaturated otherwise).
+    /// Its `f32` bounds are `U`'s rounded inward, so the kernel's output stays in `U`
+    /// (`0.3 as f32` is above `0.3`).
     pub fn saturated_to(mut self, model: &Model) -> Mlp {
         let m = model.system.m();
-        let bound = |v: &[f64]| v[..m].iter().map(|v| *v as f32).collect();
+        let lower = |v: &[f64]| v[..m].iter().map(|&v| f32_at_least(v)).collect();
+        let upper = |v: &[f64]| v[..m].iter().map(|&v| -f32_at_least(-v)).collect();
         (self.u_lower, self.u_upper) = match &model.system.u_box {
-            Some(b) => (Some(bound(b.lower())), Some(bound(b.upper()))),
+            Some(b) => (Some(lower(b.lower())), Some(upper(b.upper()))),
             None => (None, None),
         };
         self
@@ -1154,5 +1157,15 @@ pub(crate) fn open_tagged<'a>(
         Some(f) if f == format => Ok((st, meta)),
         Some(f) => Err(bad(format!("format `{f}` is not {format}"))),
         None => Err(bad("metadata `format` missing".into())),
+    }
+}
+
+/// The least `f32` at or above `v` (`v` itself when it is one).
+fn f32_at_least(v: f64) -> f32 {
+    let f = v as f32;
+    if (f as f64) < v {
+        f.next_up()
+    } else {
+        f
     }
 }

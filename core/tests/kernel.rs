@@ -58,3 +58,41 @@ fn every_path_of_the_network_kernel_gives_the_same_bits() {
     }
     assert!(compared >= 100_000, "{compared}");
 }
+
+/// The kernel's saturation keeps its output in `U` where `U`'s bounds are not `f32`
+/// values: `0.3 as f32` is above `0.3`, so the bounds are rounded inward, to the
+/// nearest `f32` inside.
+#[test]
+fn the_saturation_keeps_the_output_inside_u_rounded_inward() {
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/double_integrator.toml"),
+    )
+    .unwrap()
+    .replace("lower = [-20.0]", "lower = [-0.3]")
+    .replace("upper = [20.0]", "upper = [0.1]");
+    let model = Scenario::from_toml(&text).unwrap().model;
+    assert!((0.3f32 as f64) > 0.3 && (0.1f32 as f64) > 0.1);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(35);
+    let features = FeatureMap::for_model(&model);
+    let layers = vec![
+        common::random_layer(&mut rng, features.dim(), 8, 1.0),
+        common::random_layer(&mut rng, 8, 1, 1.0),
+    ];
+    let mut mlp = common::network(&model, features, layers, Activation::Tanh);
+    mlp.out_std = vec![100.0];
+    let (lo, hi) = (
+        mlp.u_lower.clone().unwrap()[0],
+        mlp.u_upper.clone().unwrap()[0],
+    );
+    assert_eq!((lo, hi), ((-0.3f32).next_up(), 0.1f32.next_down()));
+    let (mut at_lo, mut at_hi) = (0, 0);
+    for _ in 0..10_000 {
+        let x = [rng.random_range(-12.0..12.0), rng.random_range(-12.0..12.0)];
+        let mut u = [0.0];
+        mlp.forward(&x, &mut u);
+        assert!((-0.3..=0.1).contains(&u[0]), "{} at {x:?}", u[0]);
+        at_lo += usize::from(u[0] == lo as f64);
+        at_hi += usize::from(u[0] == hi as f64);
+    }
+    assert!(at_lo > 100 && at_hi > 100, "{at_lo} {at_hi}");
+}
